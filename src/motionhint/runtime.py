@@ -1,0 +1,46 @@
+"""Run-time set-up shared by every stage: device choice, seeds, determinism, threads."""
+
+from __future__ import annotations
+
+import os
+import random
+
+import numpy as np
+
+
+def resolve_device(name: str = "auto") -> "torch.device":  # noqa: F821
+    """``auto`` -> CUDA when present, else CPU; ``cpu``, ``cuda``, ``cuda:1`` as given."""
+    import torch
+
+    from motionhint.errors import ParamsError
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ParamsError(f"device '{name}' asked for, but CUDA is not available here", "params.yaml")
+    try:
+        return torch.device(name)
+    except RuntimeError as e:
+        raise ParamsError(f"unknown device '{name}': {e}", "params.yaml") from None
+
+
+def seed_everything(seed: int, deterministic: bool = True) -> None:
+    """Seed python, numpy and torch; make torch kernels deterministic (same seed -> same numbers)."""
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+    if deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.backends.cudnn.benchmark = False
+        torch.backends.cudnn.deterministic = True
+
+
+def configure_threads(num_threads: int | None = None) -> None:
+    """Pin torch's intra-op threads (0/None: leave torch's default)."""
+    import torch
+
+    if num_threads:
+        torch.set_num_threads(int(num_threads))
