@@ -83,6 +83,8 @@ evaluate:
 # ---- report: the paper's tables and figures --------------------------------------------------------------------------
 report:
   out: reports
+  metrics_dir: metrics/eval
+  profile: default      # named in the tables' captions (the smoke and paper profiles set their own)
   # rows of each table, in the paper's order (dvc.yaml's report stage lists the same files as deps)
   tables:
     table1: [monodepth2-baseline, monodepth2-ground_truth, monodepth2-paired, monodepth2-unpaired]

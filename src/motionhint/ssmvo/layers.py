@@ -1,0 +1,245 @@
+"""Building blocks of the SSM-VO systems: conv blocks, camera geometry, warping, SSIM, smoothness helpers.
+
+Everything here is a pure tensor function (or a parameter-light ``nn.Module``); nothing reads files.
+
+Shapes: images ``(B, C, H, W)``; depth / disparity ``(B, 1, H, W)``; intrinsics ``(B, 3, 3)``; rigid
+transforms ``(B, 4, 4)``. Pixel ``(u, v)`` is column ``u``, row ``v``; pixel centres sit on integer
+coordinates, and sampling grids are normalised with ``align_corners=True`` semantics (``u = 0`` maps to
+-1, ``u = W - 1`` to +1), so a warp by the identity reproduces an image exactly.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from motionhint.geometry import axis_angle_to_matrix_torch
+
+__all__ = [
+    "Conv3x3", "ConvBlock", "upsample_nearest", "disp_to_depth", "pixel_grid", "backproject", "project",
+    "sample", "transformation_from_parameters", "euler_to_matrix", "pose_vec_euler_to_matrix",
+    "ssim_map", "gradient_x", "gradient_y", "edge_aware_smoothness", "mean_normalise", "resize_area",
+    "normalise_image", "IMAGE_MEAN", "IMAGE_STD",
+]
+
+# The image normalisation both systems apply before their ResNet encoders.
+IMAGE_MEAN = 0.45
+IMAGE_STD = 0.225
+
+
+def normalise_image(x: torch.Tensor) -> torch.Tensor:
+    """``(x - 0.45) / 0.225``: the input normalisation of both systems' encoders."""
+    return (x - IMAGE_MEAN) / IMAGE_STD
+
+
+# --------------------------------------------------------------------------------------------------------------
+# conv blocks (parameter names follow the published decoders: ``conv`` inside ``Conv3x3``, ``conv`` in ``ConvBlock``)
+# --------------------------------------------------------------------------------------------------------------
+
+class Conv3x3(nn.Module):
+    """Reflection-padded 3x3 convolution (``pad`` then ``conv``)."""
+
+    def __init__(self, in_channels: int, out_channels: int, reflect: bool = True):
+        super().__init__()
+        self.pad = nn.ReflectionPad2d(1) if reflect else nn.ZeroPad2d(1)
+        self.conv = nn.Conv2d(int(in_channels), int(out_channels), 3)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv(self.pad(x))
+
+
+class ConvBlock(nn.Module):
+    """``Conv3x3`` followed by ELU."""
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.conv = Conv3x3(in_channels, out_channels)
+        self.nonlin = nn.ELU(inplace=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.nonlin(self.conv(x))
+
+
+def upsample_nearest(x: torch.Tensor) -> torch.Tensor:
+    """Nearest-neighbour x2 upsampling."""
+    return F.interpolate(x, scale_factor=2, mode="nearest")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# depth
+# --------------------------------------------------------------------------------------------------------------
+
+def disp_to_depth(disp: torch.Tensor, min_depth: float, max_depth: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """MonoDepth2's mapping of a sigmoid output ``disp`` in [0, 1] to ``(scaled_disp, depth)``.
+
+    ``scaled_disp`` spans ``[1 / max_depth, 1 / min_depth]`` linearly; ``depth = 1 / scaled_disp``.
+    """
+    if not 0 < min_depth < max_depth:
+        raise ValueError(f"disp_to_depth: need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
+    min_disp = 1.0 / max_depth
+    max_disp = 1.0 / min_depth
+    scaled = min_disp + (max_disp - min_disp) * disp
+    return scaled, 1.0 / scaled
+
+
+def mean_normalise(disp: torch.Tensor, eps: float = 1e-7) -> torch.Tensor:
+    """Divide each map by its own spatial mean (the normalisation before the smoothness term)."""
+    return disp / (disp.mean(dim=(2, 3), keepdim=True) + eps)
+
+
+def resize_area(img: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Area-averaging resize (identity when the size already matches)."""
+    if tuple(img.shape[-2:]) == tuple(size):
+        return img
+    return F.interpolate(img, size=size, mode="area")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# camera geometry
+# --------------------------------------------------------------------------------------------------------------
+
+def pixel_grid(height: int, width: int, device: torch.device | None = None,
+               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Homogeneous pixel coordinates ``(3, H * W)``: rows ``u``, ``v``, ``1`` in row-major pixel order."""
+    v, u = torch.meshgrid(torch.arange(height, device=device, dtype=dtype),
+                          torch.arange(width, device=device, dtype=dtype), indexing="ij")
+    return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(height * width, device=device, dtype=dtype)], 0)
+
+
+def backproject(depth: torch.Tensor, K_inv: torch.Tensor) -> torch.Tensor:
+    """Camera-frame points ``(B, 3, H * W)`` of every pixel of ``depth (B, 1, H, W)``: ``depth * K^-1 [u v 1]``."""
+    if depth.dim() != 4 or depth.shape[1] != 1:
+        raise ValueError(f"backproject: depth must be (B, 1, H, W), got {list(depth.shape)}")
+    b, _, h, w = depth.shape
+    pix = pixel_grid(h, w, depth.device, depth.dtype)
+    rays = K_inv[:, :3, :3].to(depth.dtype) @ pix                                   # (B, 3, N)
+    return rays * depth.reshape(b, 1, h * w)
+
+
+def project(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor, height: int, width: int,
+            eps: float = 1e-7, min_z: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project points ``(B, 3, N)`` (``N = H * W``) after the rigid transform ``T (B, 4, 4)`` with ``K``.
+
+    Returns the sampling grid ``(B, H, W, 2)`` normalised to [-1, 1] (``align_corners=True``) and the
+    depth ``z (B, 1, H, W)`` of the transformed points. ``min_z`` clamps ``z`` from below, both for the
+    division and in the returned depth (SC-Depth clamps at 1e-3); otherwise ``eps`` is added to the
+    divisor only (MonoDepth2).
+    """
+    b, _, n = points.shape
+    if n != height * width:
+        raise ValueError(f"project: {n} points for a {height}x{width} grid")
+    cam = T[:, :3, :3] @ points + T[:, :3, 3:4]                                      # (B, 3, N)
+    pix = K[:, :3, :3] @ cam
+    z = pix[:, 2:3]                       # K's last row is [0 0 1]: the transformed points' depth
+    zc = z.clamp(min=min_z) if min_z is not None else z + eps
+    uv = pix[:, :2] / zc
+    gx = uv[:, 0] / (width - 1) * 2.0 - 1.0
+    gy = uv[:, 1] / (height - 1) * 2.0 - 1.0
+    grid = torch.stack([gx, gy], -1).reshape(b, height, width, 2)
+    depth = zc if min_z is not None else z
+    return grid, depth.reshape(b, 1, height, width)
+
+
+def sample(img: torch.Tensor, grid: torch.Tensor, padding_mode: str = "border") -> torch.Tensor:
+    """Bilinear sampling of ``img`` at ``grid`` (``align_corners=True``, matching :func:`project`)."""
+    return F.grid_sample(img, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# pose parameterisations of the two systems
+# --------------------------------------------------------------------------------------------------------------
+
+def _translation_matrix(t: torch.Tensor) -> torch.Tensor:
+    T = torch.eye(4, dtype=t.dtype, device=t.device).repeat(t.shape[0], 1, 1)
+    T[:, :3, 3] = t
+    return T
+
+
+def transformation_from_parameters(axisangle: torch.Tensor, translation: torch.Tensor,
+                                   invert: bool = False) -> torch.Tensor:
+    """MonoDepth2's ``M = T(t) R(axisangle)`` (``(B, 3)`` each -> ``(B, 4, 4)``); ``invert``: ``M^-1``."""
+    R = axis_angle_to_matrix_torch(axisangle)
+    M = torch.zeros(axisangle.shape[0], 4, 4, dtype=axisangle.dtype, device=axisangle.device)
+    M[:, 3, 3] = 1.0
+    if invert:
+        Rt = R.transpose(1, 2)
+        M[:, :3, :3] = Rt
+        M[:, :3, 3] = -(Rt @ translation.unsqueeze(-1)).squeeze(-1)
+    else:
+        M[:, :3, :3] = R
+        M[:, :3, 3] = translation
+    return M
+
+
+def euler_to_matrix(angles: torch.Tensor) -> torch.Tensor:
+    """SC-Depth's Euler convention: ``R = Rx(a_x) @ Ry(a_y) @ Rz(a_z)`` for ``angles (B, 3)``."""
+    x, y, z = angles[:, 0], angles[:, 1], angles[:, 2]
+    zero = torch.zeros_like(x)
+    one = torch.ones_like(x)
+    cz, sz = torch.cos(z), torch.sin(z)
+    cy, sy = torch.cos(y), torch.sin(y)
+    cx, sx = torch.cos(x), torch.sin(x)
+    Rz = torch.stack([cz, -sz, zero, sz, cz, zero, zero, zero, one], 1).reshape(-1, 3, 3)
+    Ry = torch.stack([cy, zero, sy, zero, one, zero, -sy, zero, cy], 1).reshape(-1, 3, 3)
+    Rx = torch.stack([one, zero, zero, zero, cx, -sx, zero, sx, cx], 1).reshape(-1, 3, 3)
+    return Rx @ Ry @ Rz
+
+
+def pose_vec_euler_to_matrix(vec: torch.Tensor) -> torch.Tensor:
+    """SC-Depth's pose vector ``[tx, ty, tz, ax, ay, az]`` (Euler angles) -> ``(B, 4, 4)``."""
+    M = torch.zeros(vec.shape[0], 4, 4, dtype=vec.dtype, device=vec.device)
+    M[:, :3, :3] = euler_to_matrix(vec[:, 3:])
+    M[:, :3, 3] = vec[:, :3]
+    M[:, 3, 3] = 1.0
+    return M
+
+
+# --------------------------------------------------------------------------------------------------------------
+# image similarity and smoothness helpers
+# --------------------------------------------------------------------------------------------------------------
+
+_C1 = 0.01 ** 2
+_C2 = 0.03 ** 2
+
+
+def ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Per-pixel SSIM dissimilarity ``clamp((1 - SSIM) / 2, 0, 1)`` (3x3 mean, reflection padding).
+
+    Same shape as the inputs (per channel); 0 where the 3x3 neighbourhoods agree.
+    """
+    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x = F.avg_pool2d(x, 3, 1)
+    mu_y = F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x * mu_x
+    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y * mu_y
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    num = (2 * mu_x * mu_y + _C1) * (2 * sigma_xy + _C2)
+    den = (mu_x * mu_x + mu_y * mu_y + _C1) * (sigma_x + sigma_y + _C2)
+    return torch.clamp((1 - num / den) / 2, 0, 1)
+
+
+def gradient_x(img: torch.Tensor) -> torch.Tensor:
+    """Horizontal forward differences ``(B, C, H, W - 1)``."""
+    return img[:, :, :, :-1] - img[:, :, :, 1:]
+
+
+def gradient_y(img: torch.Tensor) -> torch.Tensor:
+    """Vertical forward differences ``(B, C, H - 1, W)``."""
+    return img[:, :, :-1, :] - img[:, :, 1:, :]
+
+
+def edge_aware_smoothness(disp: torch.Tensor, img: torch.Tensor) -> torch.Tensor:
+    """Per-sample edge-aware smoothness ``(B,)``: ``mean|d_x disp| e^{-|d_x I|} + mean|d_y disp| e^{-|d_y I|}``.
+
+    Image gradients are averaged over the colour channels. The batch mean of the result equals the
+    published (batch-pooled) term, since every sample has the same number of pixels.
+    """
+    gdx = gradient_x(disp).abs()
+    gdy = gradient_y(disp).abs()
+    gix = gradient_x(img).abs().mean(1, keepdim=True)
+    giy = gradient_y(img).abs().mean(1, keepdim=True)
+    sx = (gdx * torch.exp(-gix)).mean(dim=(1, 2, 3))
+    sy = (gdy * torch.exp(-giy)).mean(dim=(1, 2, 3))
+    return sx + sy

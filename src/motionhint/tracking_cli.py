@@ -1,0 +1,52 @@
+"""``motionhint tracking-init`` and ``motionhint ui``."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+
+from motionhint import tracking
+
+
+def add_arguments_tracking_init(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--uri", default=None, help="tracking URI (default: MLFLOW_TRACKING_URI or sqlite:///<repo>/mlflow.db)")
+
+
+def run_tracking_init(args: argparse.Namespace) -> int:
+    uri = args.uri or tracking.tracking_uri(_params())
+    try:
+        exp = tracking.init_store(uri, tracking.experiment_name(_params()))
+    except Exception as e:
+        tracking.warn(f"could not initialise the MLflow store {uri}: {type(e).__name__}: {str(e)[:300]}")
+        return 0
+    print(f"MLflow store ready: {uri} (experiment id {exp})")
+    return 0
+
+
+def add_arguments_ui(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
+    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--uri", default=None, help="backend store URI (default: the project's store)")
+
+
+def run_ui(args: argparse.Namespace) -> int:
+    root = tracking.project_root()
+    uri = args.uri or tracking.tracking_uri(_params(), root)
+    tracking.init_store(uri, tracking.experiment_name(_params()), root)
+    cmd = [sys.executable, "-m", "mlflow", "ui", "--host", args.host, "--port", str(args.port),
+           "--backend-store-uri", uri, "--default-artifact-root", (root / "mlartifacts").as_uri()]
+    print("running:", " ".join(cmd))
+    print(f"open http://{args.host}:{args.port} (experiment '{tracking.experiment_name(_params())}')")
+    return subprocess.call(cmd, env=os.environ.copy())
+
+
+def _params() -> dict:
+    from motionhint.config import load_params
+
+    p = tracking.project_root() / "params.yaml"
+    try:
+        return load_params(p) if p.exists() else {}
+    except Exception:
+        return {}

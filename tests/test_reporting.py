@@ -1,0 +1,65 @@
+import json
+
+import pytest
+
+from motionhint.errors import FormatError
+from motionhint.reporting import build_table, load_table_inputs, paper_numbers, to_latex, to_markdown
+
+ROWS = ["monodepth2-baseline", "monodepth2-ground_truth", "monodepth2-paired", "monodepth2-unpaired"]
+
+
+def _m(t, r, a):
+    return {"t_err_pct": t, "r_err_deg_per_100m": r, "ate_m": a}
+
+
+def measured():
+    return {
+        "monodepth2-baseline": {"09": _m(10.0, 3.0, 50.0), "10": _m(9.0, 4.0, 20.0)},
+        "monodepth2-ground_truth": {"09": _m(8.0, 2.5, 40.0), "10": _m(9.5, 3.5, 18.0)},
+        "monodepth2-paired": {"09": _m(9.0, 2.0, 45.0), "10": _m(8.0, 3.9, 25.0)},
+        "monodepth2-unpaired": {"09": _m(12.0, 3.5, 55.0), "10": _m(7.0, 3.0, 10.0)},
+    }
+
+
+def test_ranks_and_changes():
+    t = build_table("table1", ROWS, measured())
+    by = {r.key: r for r in t.rows}
+    assert by["monodepth2-ground_truth"].rank["09"] == [1, 2, 1]
+    assert by["monodepth2-paired"].rank["09"] == [2, 1, 2]
+    assert by["monodepth2-unpaired"].rank["10"] == [1, 1, 1]
+    assert by["monodepth2-baseline"].ate_change_pct["09"] == 0.0
+    assert by["monodepth2-ground_truth"].ate_change_pct["09"] == pytest.approx(-20.0)
+    assert by["monodepth2-unpaired"].ate_change_pct["10"] == pytest.approx(-50.0)
+    # the paper's block carries the paper's numbers, with its own relative change
+    pby = {r.key: r for r in t.paper_rows}
+    assert pby["monodepth2-unpaired"].values["09"] == [11.562, 2.601, 54.456]
+    assert pby["monodepth2-unpaired"].ate_change_pct["09"] == pytest.approx(100 * (54.456 - 68.180) / 68.180)
+
+
+def test_markdown_and_latex_render_every_cell():
+    t = build_table("table1", ROWS, measured())
+    md = to_markdown(t, "Data: test")
+    assert "**8.000**" in md and "<u>9.000</u>" in md
+    assert "MonoDepth2 + PPnet (Unpaired Pose)" in md
+    assert "-20.0%" in md
+    tex = to_latex(t)
+    assert r"\textbf{8.000}" in tex and r"\underline{9.000}" in tex
+    assert tex.count(r"\\") >= 2 + 2 * len(ROWS)
+
+
+def test_table3_paper_crosses():
+    rows = paper_numbers()["tables"]["table3"]["rows"]
+    assert rows["monodepth2-no_centralization"]["09"] is None
+    t = build_table("table3", list(rows), {})
+    md = to_markdown(t)
+    assert "×" in md
+
+
+def test_load_inputs_errors(tmp_path):
+    with pytest.raises(FormatError, match="monodepth2-baseline"):
+        load_table_inputs(tmp_path, ["monodepth2-baseline"])
+    (tmp_path / "monodepth2-baseline.json").write_text("{bad")
+    with pytest.raises(FormatError, match="invalid JSON"):
+        load_table_inputs(tmp_path, ["monodepth2-baseline"])
+    (tmp_path / "monodepth2-baseline.json").write_text(json.dumps({"sequences": {"09": _m(1, 2, 3)}}))
+    assert load_table_inputs(tmp_path, ["monodepth2-baseline"])["monodepth2-baseline"]["09"]["ate_m"] == 3
