@@ -57,7 +57,7 @@ from motionhint.errors import MotionHintError
 
 __all__ = [
     "ALIGN_MODES", "DEFAULT_SEGMENT_LENGTHS", "DEPTH_KEYS", "DepthParams", "EvaluateParams",
-    "SegmentErrors", "OdometryResult", "as_pose_array", "common_frames", "rebase", "alignment",
+    "SegmentErrors", "OdometryResult", "as_pose_array", "common_frames", "inv_affine", "rebase", "alignment",
     "apply_alignment", "trajectory_distances", "segment_errors", "summarize_segments", "ate", "rpe",
     "rotation_error", "translation_error", "evaluate_odometry", "evaluate_pooled", "mean_of_sequences",
     "length_key", "depth_errors", "depth_metrics", "resize_depth",
@@ -123,6 +123,9 @@ def as_pose_array(poses: Any, name: str = "poses") -> np.ndarray:
     if not np.all(np.isfinite(P)):
         bad = int(np.argmax(~np.all(np.isfinite(P), axis=(1, 2))))
         raise MotionHintError(f"{name}: pose {bad} is not finite")
+    if not np.all(P[:, 3, :] == (0.0, 0.0, 0.0, 1.0)):
+        bad = int(np.argmax(np.any(P[:, 3, :] != (0.0, 0.0, 0.0, 1.0), axis=1)))
+        raise MotionHintError(f"{name}: pose {bad} is not affine (its last row is not 0 0 0 1)")
     return P
 
 
@@ -150,6 +153,41 @@ def _poses_and_frames(traj: Any, name: str) -> tuple[np.ndarray, np.ndarray]:
 def common_frames(gt_frames: np.ndarray, pred_frames: np.ndarray) -> np.ndarray:
     """Sorted frame indices present in both."""
     return np.intersect1d(np.asarray(gt_frames), np.asarray(pred_frames))
+
+
+def inv_affine(T: np.ndarray) -> np.ndarray:
+    """Inverse of affine 4x4 matrices ``[..., 4, 4]`` (last row ``0 0 0 1``): ``[A^-1 | -A^-1 t]``.
+
+    ``A`` is inverted in closed form (adjugate over determinant), so the result equals a general 4x4
+    inverse (``np.linalg.inv``) to rounding, without assuming ``A`` is exactly orthonormal (a rigid
+    inverse ``R^T`` would not reproduce the toolbox on files printed with 7-9 digits), and it is several
+    times faster than LAPACK on stacks of small matrices.
+    """
+    T = np.asarray(T, dtype=np.float64)
+    a, b, c = T[..., 0, 0], T[..., 0, 1], T[..., 0, 2]
+    d, e, f = T[..., 1, 0], T[..., 1, 1], T[..., 1, 2]
+    g, h, k = T[..., 2, 0], T[..., 2, 1], T[..., 2, 2]
+    c00, c01, c02 = e * k - f * h, f * g - d * k, d * h - e * g
+    det = a * c00 + b * c01 + c * c02
+    if np.any(det == 0):
+        raise MotionHintError("a pose has a singular rotation part")
+    r = 1.0 / det
+    out = np.zeros(T.shape)
+    out[..., 0, 0] = c00 * r
+    out[..., 0, 1] = (c * h - b * k) * r
+    out[..., 0, 2] = (b * f - c * e) * r
+    out[..., 1, 0] = c01 * r
+    out[..., 1, 1] = (a * k - c * g) * r
+    out[..., 1, 2] = (c * d - a * f) * r
+    out[..., 2, 0] = c02 * r
+    out[..., 2, 1] = (b * g - a * h) * r
+    out[..., 2, 2] = (a * e - b * d) * r
+    t = T[..., :3, 3]
+    Ai = out[..., :3, :3]
+    out[..., :3, 3] = -(Ai[..., :, 0] * t[..., None, 0] + Ai[..., :, 1] * t[..., None, 1]
+                        + Ai[..., :, 2] * t[..., None, 2])
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def rebase(poses: np.ndarray, reference: np.ndarray) -> np.ndarray:
@@ -285,15 +323,13 @@ def segment_errors(gt_poses: np.ndarray, pred_poses: np.ndarray, valid: np.ndarr
     first, last, length = first[keep], ends[keep], length[keep]
     if len(first) == 0:
         return SegmentErrors.empty()
-    # batched inverses over the frames that take part, then one product chain per segment
-    used = np.unique(np.concatenate([first, last]))
-    inv_g = np.empty_like(G)
-    inv_p = np.empty_like(P)
-    inv_g[used] = np.linalg.inv(G[used])
-    inv_p[used] = np.linalg.inv(P[used])
-    delta_gt = inv_g[first] @ G[last]
-    delta_pred = inv_p[first] @ P[last]
-    E = np.linalg.inv(delta_pred) @ delta_gt
+    # batched inverses of the start frames, then one product chain per segment
+    starts_used, which = np.unique(first, return_inverse=True)
+    inv_g = inv_affine(G[starts_used])[which]
+    inv_p = inv_affine(P[starts_used])[which]
+    delta_gt = inv_g @ G[last]
+    delta_pred = inv_p @ P[last]
+    E = inv_affine(delta_pred) @ delta_gt
     return SegmentErrors(first.astype(np.int64), last.astype(np.int64), length.copy(),
                          translation_error(E) / length, rotation_error(E) / length)
 
@@ -366,9 +402,9 @@ def rpe(gt_poses: np.ndarray, pred_poses: np.ndarray, frames: np.ndarray | None 
     i = np.nonzero(np.diff(frames) == 1)[0]
     if len(i) == 0:
         return float("nan"), float("nan"), 0
-    gt_rel = np.linalg.inv(G[i]) @ G[i + 1]
-    pred_rel = np.linalg.inv(P[i]) @ P[i + 1]
-    E = np.linalg.inv(gt_rel) @ pred_rel
+    gt_rel = inv_affine(G[i]) @ G[i + 1]
+    pred_rel = inv_affine(P[i]) @ P[i + 1]
+    E = inv_affine(gt_rel) @ pred_rel
     return float(np.mean(translation_error(E))), float(np.mean(rotation_error(E)) * 180 / np.pi), int(len(i))
 
 

@@ -118,8 +118,8 @@ class ImportParams:
     max_gap_frames: int = 20
     # split where one step (per frame) is longer than jump_factor x the local median step (a new map's origin)
     jump_factor: float = 8.0
-    # split where the median step changes abruptly by more than this factor (a new map with a new scale)
-    scale_ratio: float = 3.0
+    # split where the step length changes abruptly by more than this factor (a new map with a new scale)
+    scale_ratio: float = 4.0
     # split where consecutive poses rotate faster than this (degrees per frame; a car turns < 5 deg/frame)
     max_rotation_deg_per_frame: float = 15.0
     # keyframe steps on each side of a step for its local medians
@@ -325,11 +325,20 @@ def _run_breaks(frames: np.ndarray, poses: np.ndarray, offset: int, p: ImportPar
     jump = has_ref & (jump_ratio > p.jump_factor)
     rot = omega > p.max_rotation_deg_per_frame
 
-    # scale: abrupt change of the median step, both sides with enough steps and above the floor
+    # scale: an abrupt change of the step length, sustained (the medians of the windows on both sides differ
+    # by more than scale_ratio) and immediate (so do the steps just before and just after); a car's speed
+    # changes smoothly, so the immediate test tells an acceleration from a new map. Steps below the floor
+    # (near stand-still, where ratios of tiny steps mean nothing) are no evidence.
     need = max(2, p.window // 2)
-    enough = (nb >= need) & (na >= need) & (mb > floor) & (ma > floor) & (mb > 0) & (ma > 0)
+    vb = np.concatenate([[np.nan], v[:-1]])
+    va = np.concatenate([v[1:], [np.nan]])
+    enough = ((nb >= need) & (na >= need) & (mb > floor) & (ma > floor) & (mb > 0) & (ma > 0)
+              & (vb > floor) & (va > floor) & (vb > 0) & (va > 0))
     with np.errstate(divide="ignore", invalid="ignore"):
-        log_r = np.where(enough, np.abs(np.log(ma / mb)), 0.0)
+        log_w = np.where(enough, np.log(ma / mb), 0.0)
+        log_a = np.where(enough, np.log(va / vb), 0.0)
+    same_sign = np.sign(log_w) == np.sign(log_a)
+    log_r = np.where(enough & same_sign, np.minimum(np.abs(log_w), np.abs(log_a)), 0.0)
     cand = log_r > math.log(p.scale_ratio)
     scale = np.zeros(m - 1, dtype=bool)
     # non-maximum suppression: of each run of neighbouring candidates keep the strongest one

@@ -71,8 +71,10 @@ from motionhint import geometry as geo
 from motionhint.config import require
 from motionhint.errors import CheckpointError, DatasetError, FormatError, MotionHintError, ParamsError
 
+import torch
+from torch import nn
+
 if TYPE_CHECKING:  # pragma: no cover
-    import torch
     from matplotlib.figure import Figure
 
 __all__ = [
@@ -202,59 +204,33 @@ def parse_ppnet_params(section: Any, where: str = "ppnet") -> PPnetParams:
 # The network
 # ==============================================================================================================
 
-def _torch():
-    import torch
+class PPNet(nn.Module):
+    """PPnet: ``forward(x[B, seq_len, 6]) -> (mean[B, 6], logvar[B, 6])``.
 
-    return torch
+    One LSTM (input 6, ``hidden``, ``layers``, batch-first); its whole output sequence, flattened
+    (``seq_len * hidden``), feeds two linear heads to 6 numbers: ``fn_mean`` and ``fn_variance`` (log-variance).
+    """
 
+    def __init__(self, seq_len: int = 20, hidden: int = 8, layers: int = 1):
+        super().__init__()
+        if seq_len < 1 or hidden < 1 or layers < 1:
+            raise ValueError(f"PPNet: seq_len, hidden, layers must be positive, got {seq_len}, {hidden}, {layers}")
+        self.seq_len = int(seq_len)
+        self.hidden = int(hidden)
+        self.layers = int(layers)
+        self.lstm = nn.LSTM(POSE_DIM, self.hidden, self.layers, batch_first=True)
+        self.fn_mean = nn.Linear(self.seq_len * self.hidden, POSE_DIM)
+        self.fn_variance = nn.Linear(self.seq_len * self.hidden, POSE_DIM)
 
-def _build_ppnet_class():
-    torch = _torch()
-    nn = torch.nn
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if x.ndim != 3 or x.shape[1] != self.seq_len or x.shape[2] != POSE_DIM:
+            raise ValueError(f"PPNet: expected input [B, {self.seq_len}, {POSE_DIM}], got {list(x.shape)}")
+        out, _ = self.lstm(x)
+        flat = out.reshape(out.shape[0], self.seq_len * self.hidden)
+        return self.fn_mean(flat), self.fn_variance(flat)
 
-    class PPNet(nn.Module):
-        """PPnet: ``forward(x[B, seq_len, 6]) -> (mean[B, 6], logvar[B, 6])``."""
-
-        def __init__(self, seq_len: int = 20, hidden: int = 8, layers: int = 1):
-            super().__init__()
-            if seq_len < 1 or hidden < 1 or layers < 1:
-                raise ValueError(f"PPNet: seq_len, hidden, layers must be positive, got {seq_len}, {hidden}, {layers}")
-            self.seq_len = int(seq_len)
-            self.hidden = int(hidden)
-            self.layers = int(layers)
-            self.lstm = nn.LSTM(POSE_DIM, self.hidden, self.layers, batch_first=True)
-            self.fn_mean = nn.Linear(self.seq_len * self.hidden, POSE_DIM)
-            self.fn_variance = nn.Linear(self.seq_len * self.hidden, POSE_DIM)
-
-        def forward(self, x: "torch.Tensor") -> tuple["torch.Tensor", "torch.Tensor"]:
-            if x.ndim != 3 or x.shape[1] != self.seq_len or x.shape[2] != POSE_DIM:
-                raise ValueError(f"PPNet: expected input [B, {self.seq_len}, {POSE_DIM}], got {list(x.shape)}")
-            out, _ = self.lstm(x)
-            flat = out.reshape(out.shape[0], self.seq_len * self.hidden)
-            return self.fn_mean(flat), self.fn_variance(flat)
-
-        def config(self) -> dict[str, int]:
-            return {"seq_len": self.seq_len, "hidden": self.hidden, "layers": self.layers}
-
-    PPNet.__module__ = __name__
-    PPNet.__qualname__ = "PPNet"
-    return PPNet
-
-
-_PPNET_CLASS = None
-
-
-def __getattr__(name: str) -> Any:  # torch is imported only when the network is first needed
-    global _PPNET_CLASS
-    if name == "PPNet":
-        if _PPNET_CLASS is None:
-            _PPNET_CLASS = _build_ppnet_class()
-        return _PPNET_CLASS
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def _ppnet_class():
-    return __getattr__("PPNet")
+    def config(self) -> dict[str, int]:
+        return {"seq_len": self.seq_len, "hidden": self.hidden, "layers": self.layers}
 
 
 def state_dict_shapes(seq_len: int = 20, hidden: int = 8, layers: int = 1) -> dict[str, tuple[int, ...]]:
@@ -275,13 +251,12 @@ def state_dict_shapes(seq_len: int = 20, hidden: int = 8, layers: int = 1) -> di
 STATE_DICT_KEYS = tuple(state_dict_shapes())
 
 
-def ppnet_loss(mean: "torch.Tensor", logvar: "torch.Tensor", target: "torch.Tensor",
-               gamma: float = 0.1, k: float = 0.5) -> "torch.Tensor":
+def ppnet_loss(mean: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor,
+               gamma: float = 0.1, k: float = 0.5) -> torch.Tensor:
     """Paper eq. 2, averaged over the batch: ``gamma * sum logvar + (sum (y - mean)^2 / exp(logvar))^k``.
 
     A tiny constant (1e-12) inside the power keeps the gradient finite at a zero residual.
     """
-    torch = _torch()
     resid = ((target - mean) ** 2 * torch.exp(-logvar)).sum(-1)
     return (gamma * logvar.sum(-1) + (resid + 1e-12) ** k).mean()
 
@@ -295,27 +270,51 @@ def centre_index(seq_len: int, centralize: bool) -> int:
     return seq_len // 2 if centralize else 0
 
 
-def _chain_torch(rel: "torch.Tensor", centre: int) -> tuple["torch.Tensor", "torch.Tensor"]:
-    """Rotations ``[..., n+1, 3, 3]`` and translations ``[..., n+1, 3]`` of ``T_{centre<-frame}``."""
-    torch = _torch()
-    R_rel = geo.axis_angle_to_matrix_torch(rel[..., 3:])
-    t_rel = rel[..., :3]
+def _cumprod_torch(M: torch.Tensor) -> torch.Tensor:
+    """Left-to-right cumulative matrix products along dim -3: ``out_k = M_0 @ M_1 @ ... @ M_k``.
+
+    A Hillis-Steele scan: ``ceil(log2 n)`` batched products instead of ``n`` sequential ones.
+    """
+    n = M.shape[-3]
+    d = 1
+    while d < n:
+        M = torch.cat([M[..., :d, :, :], M[..., :-d, :, :] @ M[..., d:, :, :]], -3)
+        d *= 2
+    return M
+
+
+def _chain_torch(rel: torch.Tensor, centre: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotations ``[..., n+1, 3, 3]`` and translations ``[..., n+1, 3]`` of ``T_{centre<-frame}``.
+
+    Walking out from the centre: ``T_{c<-f} = rel_{c+1} @ ... @ rel_f`` after it and
+    ``T_{c<-f} = inv(rel_c) @ ... @ inv(rel_{f+1})`` before it (both as cumulative products).
+    """
     n = rel.shape[-2]
-    eye = torch.eye(3, dtype=rel.dtype, device=rel.device).expand(rel.shape[:-2] + (3, 3))
-    zero = torch.zeros(rel.shape[:-2] + (3,), dtype=rel.dtype, device=rel.device)
-    Rs: list[Any] = [None] * (n + 1)
-    ts: list[Any] = [None] * (n + 1)
-    Rs[centre], ts[centre] = eye, zero
-    for f in range(centre + 1, n + 1):          # forwards: T_f = T_{f-1} @ rel_f   (rel_f is rel[f-1])
-        Rp, tp = Rs[f - 1], ts[f - 1]
-        Rs[f] = Rp @ R_rel[..., f - 1, :, :]
-        ts[f] = tp + (Rp @ t_rel[..., f - 1, :, None])[..., 0]
-    for f in range(centre - 1, -1, -1):         # backwards: T_f = T_{f+1} @ inv(rel_{f+1})
-        Rn, tn = Rs[f + 1], ts[f + 1]
-        Rf = Rn @ R_rel[..., f, :, :].transpose(-1, -2)
-        Rs[f] = Rf
-        ts[f] = tn - (Rf @ t_rel[..., f, :, None])[..., 0]
-    return torch.stack(Rs, -3), torch.stack(ts, -2)
+    lead = rel.shape[:-2]
+    R_rel = geo.axis_angle_to_matrix_torch(rel[..., 3:])
+    t_rel = rel[..., :3, None]
+    fwd_n, bwd_n = n - centre, centre
+    m = max(fwd_n, bwd_n)
+    # forward factors rel_{c+1..n} and backward factors inv(rel_c), inv(rel_{c-1}), ..., inv(rel_1)
+    Rf, tf = R_rel[..., centre:, :, :], t_rel[..., centre:, :, :]
+    Rb = R_rel[..., :centre, :, :].flip(-3).transpose(-1, -2)
+    tb = -(Rb @ t_rel[..., :centre, :, :].flip(-3))
+
+    def homog(R: torch.Tensor, t: torch.Tensor, count: int) -> torch.Tensor:
+        top = torch.cat([R, t], -1)
+        bottom = torch.zeros(top.shape[:-2] + (1, 4), dtype=rel.dtype, device=rel.device)
+        bottom[..., 0, 3] = 1.0
+        T = torch.cat([top, bottom], -2)
+        if count < m:
+            pad = torch.eye(4, dtype=rel.dtype, device=rel.device).expand(lead + (m - count, 4, 4))
+            T = torch.cat([T, pad], -3)
+        return T
+
+    both = _cumprod_torch(torch.stack([homog(Rf, tf, fwd_n), homog(Rb, tb, bwd_n)], 0))
+    fwd, bwd = both[0, ..., :fwd_n, :, :], both[1, ..., :bwd_n, :, :].flip(-3)
+    centre_T = torch.eye(4, dtype=rel.dtype, device=rel.device).expand(lead + (1, 4, 4))
+    T = torch.cat([bwd, centre_T, fwd], -3)
+    return T[..., :3, :3], T[..., :3, 3]
 
 
 def _chain_numpy(rel: np.ndarray, centre: int) -> tuple[np.ndarray, np.ndarray]:
@@ -355,7 +354,6 @@ def window_inputs(rel: Any, centralize: bool = True) -> Any:
         rel = np.asarray(rel, dtype=np.float64)
         R, t = _chain_numpy(rel, centre)
         return np.concatenate([t, geo.matrix_to_axis_angle(R)], -1)
-    torch = _torch()
     R, t = _chain_torch(rel, centre)
     return torch.cat([t, geo.matrix_to_axis_angle_torch(R)], -1)
 
@@ -386,7 +384,7 @@ def confidence(u: Any) -> Any:
     return np.exp(-c * np.asarray(u, dtype=np.float64))
 
 
-def pseudo_label(model: Any, rel: "torch.Tensor", centralize: bool = True) -> tuple["torch.Tensor", "torch.Tensor"]:
+def pseudo_label(model: Any, rel: torch.Tensor, centralize: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """PPnet's pseudo label for the motion (target-1 -> target) and its uncertainty.
 
     ``rel[B, seq_len - 1, 6]`` are the relative motions (project convention) between the ``seq_len`` frames
@@ -396,7 +394,6 @@ def pseudo_label(model: Any, rel: "torch.Tensor", centralize: bool = True) -> tu
     Returns ``(label[B, 6], u[B])`` with ``u = sum_j exp(logvar_j)``, in ``rel``'s dtype. Differentiable in
     ``rel`` and in the model's parameters (wrap in ``torch.no_grad()`` for a frozen PPnet).
     """
-    torch = _torch()
     _check_rel(rel, "pseudo_label")
     n = rel.shape[-2]
     seq_len = getattr(model, "seq_len", n + 1)
@@ -506,11 +503,16 @@ def make_windows(segments: Sequence[Segment], seq_len: int = 20, centralize: boo
 def scale_windows(ws: WindowSet, factor: float | np.ndarray) -> WindowSet:
     """The same windows with every translation multiplied by ``factor`` (a scalar or one per window)."""
     f = np.asarray(factor, dtype=np.float64)
-    fi = f[..., None] if f.ndim == 1 else f
+    if f.ndim not in (0, 1) or (f.ndim == 1 and len(f) != len(ws)):
+        raise ValueError(f"scale_windows: expected a scalar or {len(ws)} factors, got shape {list(f.shape)}")
     inputs = ws.inputs.copy()
     targets = ws.targets.copy()
-    inputs[..., :3] *= fi[..., None] if f.ndim == 1 else fi
-    targets[..., :3] *= fi
+    if f.ndim == 0:
+        inputs[..., :3] *= f
+        targets[..., :3] *= f
+    else:
+        inputs[..., :3] *= f[:, None, None]
+        targets[..., :3] *= f[:, None]
     return dataclasses.replace(ws, inputs=inputs, targets=targets)
 
 
@@ -531,13 +533,12 @@ def split_windows(ws: WindowSet, val_every: int = 10, val_block: int = 250) -> t
     L = ws.seq_len
     keep = ~val
     for g in np.unique(ws.group[val]):
-        in_g = ws.group == g
-        vs = ws.start[val & in_g]
-        # a training window [s, s+L] overlaps validation window [v, v+L] when |s - v| <= L
-        lo = np.searchsorted(np.sort(vs), ws.start[in_g] - L, side="left")
-        hi = np.searchsorted(np.sort(vs), ws.start[in_g] + L, side="right")
-        overlap = hi > lo
-        keep[np.flatnonzero(in_g)[overlap]] = False
+        in_g = np.flatnonzero(ws.group == g)
+        vs = np.sort(ws.start[in_g][val[in_g]])
+        s = ws.start[in_g]
+        # training window [s, s+L] shares a frame with validation window [v, v+L] when |s - v| <= L
+        overlap = np.searchsorted(vs, s + L, side="right") > np.searchsorted(vs, s - L, side="left")
+        keep[in_g[overlap]] = False
     train_idx = np.flatnonzero(keep)
     if len(train_idx) == 0:
         raise DatasetError(f"only {W} windows: nothing left for training after the validation split")
@@ -744,13 +745,12 @@ class TrainResult:
     seconds: float
 
 
-def _tensor(x: np.ndarray) -> "torch.Tensor":
-    return _torch().from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+def _tensor(x: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
 
-def _batched_loss(model: Any, x: "torch.Tensor", y: "torch.Tensor", gamma: float, k: float,
+def _batched_loss(model: Any, x: torch.Tensor, y: torch.Tensor, gamma: float, k: float,
                   batch: int = 8192) -> float:
-    torch = _torch()
     total, n = 0.0, x.shape[0]
     with torch.no_grad():
         for i in range(0, n, batch):
@@ -769,7 +769,6 @@ def train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tra
     data order and the factors from a generator seeded with ``seed``: same seed, same weights (on CPU, bit
     for bit). ``on_epoch(epoch, {"train_loss", "val_loss"})`` is called after each epoch (1-based).
     """
-    torch = _torch()
     if len(train) == 0 or len(val) == 0:
         raise DatasetError(f"PPnet training needs windows: got {len(train)} training and {len(val)} validation")
     if train.seq_len != model_params.seq_len:
@@ -778,7 +777,7 @@ def train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tra
     progress = tp.progress if progress is None else progress
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = _ppnet_class()(model_params.seq_len, model_params.hidden, model_params.layers)
+        model = PPNet(model_params.seq_len, model_params.hidden, model_params.layers)
     gen = torch.Generator().manual_seed(int(seed))
     val_gen = torch.Generator().manual_seed(int(seed) + 1)
     X, Y = _tensor(train.inputs), _tensor(train.targets)
@@ -842,7 +841,6 @@ def train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tra
 
 def predict(model: Any, inputs: np.ndarray, batch: int = 8192) -> tuple[np.ndarray, np.ndarray]:
     """``(mean[W, 6], logvar[W, 6])`` of PPnet on ``inputs[W, L, 6]`` (float64 out, no gradients)."""
-    torch = _torch()
     means, logvars = [], []
     model.eval()
     with torch.no_grad():
@@ -987,7 +985,6 @@ def save_ppnet(directory: str | Path, model: Any, info: dict[str, Any]) -> None:
 
     ``info`` should hold at least ``centralize`` and ``scale_range_used``; the model's shape is added.
     """
-    torch = _torch()
     from motionhint.fileio import atomic_path, write_json
 
     directory = Path(directory)
@@ -1034,7 +1031,6 @@ def load_ppnet(path: str | Path) -> Any:
     dicts load; a ``module.`` prefix from DataParallel is accepted). Wrong keys, wrong shapes, a truncated
     or non-checkpoint file raise :class:`CheckpointError` naming the file.
     """
-    torch = _torch()
     path = Path(path)
     if path.is_dir():
         path = path / "ppnet.pth"
@@ -1067,7 +1063,7 @@ def load_ppnet(path: str | Path) -> Any:
                                   f"(seq_len {cfg['seq_len']}, hidden {cfg['hidden']})", path)
         if not torch.isfinite(state[k]).all():
             raise CheckpointError(f"{k}: non-finite weights", path)
-    model = _ppnet_class()(**cfg)
+    model = PPNet(**cfg)
     model.load_state_dict({k: v.float() for k, v in state.items()})
     model.eval()
     return model

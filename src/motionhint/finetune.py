@@ -1,0 +1,636 @@
+"""MotionHint phase 3: the Pose Manager, pseudo labels, the motion loss and MLRA.
+
+The fine-tuning loss is ``L = w1 * L_origin + w2 * L_motion`` (paper, "Combining Losses"). Everything here is
+numerics without file I/O; :mod:`stages.finetune` (and :func:`run_finetune`, which takes already-loaded
+objects) put it together with the shared SSM-VO trainer.
+
+Conventions
+-----------
+* **Motions are compared in the project convention.** The Pose Manager stores ``rel_k = inv(G_{k-1}) @ G_k``
+  as ``[t, axis-angle]`` 6-vectors (docs/architecture.md), PPnet consumes and produces that convention, and the
+  systems report their predictions ``rel_prev`` (t-1 -> t) and ``rel_next`` (t -> t+1) in it, so the label and
+  the prediction are compared without any conversion. The authors' MonoDepth2 code compares the pose network's
+  own matrices ``M`` (``cam_T_cam``), i.e. ``inv(rel)`` for the +1 source and ``rel`` for the -1 source. The
+  rotation part of the error is the same in both conventions (the axis-angle of an inverse is the negated
+  vector); the translation parts differ only by the rotation of the translation (``-R^T t``), a second-order
+  difference for the few-degree rotations between consecutive frames. One convention for both sources keeps
+  the two errors comparable and the code free of per-system special cases.
+* **Flipped samples** (``batch["flip"]``): a horizontally mirrored image pair sees the mirrored motion
+  ``S rel S`` with ``S = diag(-1, 1, 1)``, whose 6-vector is ``[-tx, ty, tz, rx, -ry, -rz]`` (:func:`mirror`).
+  There is one store per (sequence, camera side); a flipped sample's predictions are mirrored back before they
+  are stored, and its pseudo labels (computed from the unflipped store) are mirrored into the flipped frame
+  before they are compared with its predictions. Mirroring is an isometry of the 6-vectors, so the error is
+  the same as comparing in the unflipped frame. (The authors' code stores flipped predictions unmirrored.)
+* **Per-pixel combination.** In MonoDepth2 every pixel takes the motion error of the source frame that its
+  minimum reprojection chose (identity-reprojection winners included: they too belong to one source), and the
+  result is averaged over pixels and scales like the photometric loss. The motion error of a source is one
+  number per sample, so that pixel average equals exactly ``sum_s share_s * err_s`` with ``share_s`` the
+  fraction of pixels that chose source ``s`` -- the systems' ``source_weights``. SC-Depth has no per-pixel
+  minimum: both directions' photometric losses are averaged, every pixel contributing to each direction; the
+  natural equivalent is to weight each pair's motion error by the share of the photometric loss that its
+  direction carries, which is what its ``source_weights`` report.
+* **Samples without a label** (no valid 20-frame window, or a confidence at or below the threshold) get no
+  motion loss; their original loss still counts. ``L_motion`` is the batch mean of the per-sample motion losses
+  (0 for the unlabelled ones), the same averaging as ``L_origin``. (The authors' script drops unlabelled samples
+  from the whole update; keeping their original loss makes every row differ from the baseline only by the
+  motion term, which is what the tables compare.)
+* **Window validity.** The label for target ``T`` needs the 19 motions of frames ``T-20 .. T-1`` (entries
+  ``T-19 .. T-1``), all filled; entry 0 never exists (no motion into frame 0), so ``T >= 20``. The two pairs of
+  a sample at frame ``f`` (targets ``f`` and ``f + 1``) are gated separately.
+* **MLRA normalisation.** After each re-balancing the weights are rescaled to sum to 1 (they start at
+  ``(0.5, 0.5)``, so they stay a convex combination). Only the ratio ``w2 / w1`` shapes an Adam update (Adam is
+  invariant to a common scale of the loss), so the normalisation only fixes the scale in which the losses are
+  logged. MLRA's statistics are the mean batch losses over the last ``mlra_samples`` training samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Literal, Mapping, Sequence
+
+import numpy as np
+
+from motionhint.config import require
+from motionhint.errors import DatasetError, FormatError, MotionHintError
+
+__all__ = [
+    "AblationConfig", "FinetuneConfig", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
+    "centred_last_pose", "ground_truth_labels", "gt_target_in_centre", "confidence_from_uncertainty",
+    "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update",
+    "normalise_weights", "MotionHint", "FinetuneResult", "run_finetune",
+]
+
+WINDOW = 20          # poses PPnet sees
+CENTRE = 10          # index of the centred frame in the window
+MIRROR = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0], dtype=np.float32)
+
+PAPER_THRESHOLD_PAIRED = 0.85
+PAPER_THRESHOLD = 0.825
+
+
+# --------------------------------------------------------------------------------------------------------------
+# params
+# --------------------------------------------------------------------------------------------------------------
+
+@dataclass
+class AblationConfig:
+    """``ablations.<name>``: one fine-tuned row of Tables I-III.
+
+    ``motion_loss: false`` is the baseline (continued training with the original loss only). ``use_uncertainty:
+    false`` sets the confidence ``c = 1``; ``use_threshold: false`` keeps every label, still weighted by ``c``.
+    ``label_source: ground_truth`` is the paper's "w/o PPnet" row: ``p_t^m`` in Eqn 3 is replaced by the
+    ground-truth pose of the target in the centred frame (metric, so its scale disagrees with the SSM-VO's);
+    there is no uncertainty then (``c = 1``). ``mlra: false`` sums both losses (``w1 = w2 = 1``).
+    ``threshold`` on the confidence: 0.825 for the ground-truth and unpaired setups, 0.85 for the paired one.
+    """
+
+    system: Literal["monodepth2", "scdepth"]
+    ppnet: str
+    motion_loss: bool = True
+    use_uncertainty: bool = True
+    use_threshold: bool = True
+    label_source: Literal["ppnet", "ground_truth"] = "ppnet"
+    mlra: bool = True
+    threshold: float = PAPER_THRESHOLD
+
+    def validate(self, where: str) -> None:
+        require(bool(self.ppnet), f"{where}.ppnet", "must name a PPnet variant")
+        require(0.0 <= self.threshold < 1.0, f"{where}.threshold", f"must be in [0, 1), got {self.threshold}")
+
+
+@dataclass
+class FinetuneConfig:
+    """``finetune:`` shared by every row (same optimiser, length, learning rate and seed for all of them).
+
+    The embedded default is sized so the 14 fine-tunes fit the one-hour pipeline on two CPU cores; the paper
+    profile sets the authors' values (lr 1e-7, batch 12, 20 epochs, x0.1 at epoch 15, MLRA after 1250 samples).
+    ``steps > 0`` caps the run at that many optimizer steps (0: ``epochs`` full passes). ``fill: forward``
+    fills the Pose Manager with a full forward pass of the pre-trained model over the training set, storing
+    each prediction with its photometric loss (the authors' procedure); ``fill: pose`` runs the pose network
+    only, storing the motions with loss +inf (cheaper; any training sample then overwrites them).
+    ``predict_batch``: batch size of the fill pass and of the test-sequence inference.
+    """
+
+    epochs: int = 1
+    steps: int = 0
+    lr: float = 1e-5
+    batch_size: int = 4
+    lr_decay_epochs: list[int] = field(default_factory=list)
+    lr_decay_gamma: float = 0.1
+    weight_decay: float = 0.0
+    augment: bool = True
+    num_workers: int = 0
+    cache: Any = "memory"
+    mlra_samples: int = 1250
+    mlra_mode: Literal["once", "periodic"] = "once"
+    mlra_lambda: float = 1.0
+    mlra_initial: list[float] = field(default_factory=lambda: [0.5, 0.5])
+    fill: Literal["forward", "pose"] = "forward"
+    predict_batch: int = 8
+    log_every: int = 1
+    checkpoint_every: int = 0
+
+    def validate(self, where: str) -> None:
+        require(self.epochs >= 0, f"{where}.epochs", "must be >= 0")
+        require(self.steps >= 0, f"{where}.steps", "must be >= 0")
+        require(self.epochs > 0 or self.steps > 0, f"{where}", "one of epochs, steps must be > 0")
+        require(self.lr > 0, f"{where}.lr", f"must be > 0, got {self.lr}")
+        require(self.batch_size >= 1, f"{where}.batch_size", "must be >= 1")
+        require(0 < self.lr_decay_gamma <= 1, f"{where}.lr_decay_gamma", "must be in (0, 1]")
+        require(all(e > 0 for e in self.lr_decay_epochs), f"{where}.lr_decay_epochs", "epochs must be > 0")
+        require(self.weight_decay >= 0, f"{where}.weight_decay", "must be >= 0")
+        require(self.num_workers >= 0, f"{where}.num_workers", "must be >= 0")
+        require(self.cache in (False, True, "memory"), f"{where}.cache", "must be false, true or 'memory'")
+        require(self.mlra_samples >= 1, f"{where}.mlra_samples", "must be >= 1")
+        require(self.mlra_lambda >= 0, f"{where}.mlra_lambda", "must be >= 0")
+        require(len(self.mlra_initial) == 2 and all(w > 0 for w in self.mlra_initial),
+                f"{where}.mlra_initial", "must be two positive weights")
+        require(self.predict_batch >= 1, f"{where}.predict_batch", "must be >= 1")
+        require(self.log_every >= 1, f"{where}.log_every", "must be >= 1")
+        require(self.checkpoint_every >= 0, f"{where}.checkpoint_every", "must be >= 0")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# small helpers
+# --------------------------------------------------------------------------------------------------------------
+
+def mirror(v: Any) -> Any:
+    """The 6-vector of the horizontally mirrored motion, ``[-tx, ty, tz, rx, -ry, -rz]`` (numpy or torch)."""
+    if isinstance(v, np.ndarray):
+        return v * MIRROR.astype(v.dtype, copy=False)
+    import torch
+
+    if isinstance(v, torch.Tensor):
+        return v * torch.as_tensor(MIRROR, dtype=v.dtype, device=v.device)
+    return np.asarray(v, dtype=np.float64) * MIRROR.astype(np.float64)
+
+
+def _as_numpy(x: Any, dtype: Any = None) -> np.ndarray:
+    try:
+        import torch
+
+        if isinstance(x, torch.Tensor):
+            x = x.detach().cpu().numpy()
+    except ImportError:  # pragma: no cover
+        pass
+    a = np.asarray(x)
+    return a.astype(dtype, copy=False) if dtype is not None else a
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the Pose Manager
+# --------------------------------------------------------------------------------------------------------------
+
+class PoseManager:
+    """The relative poses the SSM-VO predicted for the training frames, one store per (sequence, camera side).
+
+    Entry ``k`` of a store holds ``rel_k`` (frames k-1 -> k, float32 6-vector), the loss of the sample that
+    produced it (``+inf`` until then) and whether it has been written at all. Memory is ``N * (6 + 1) * 4 + N``
+    bytes for a sequence of ``N`` frames.
+    """
+
+    def __init__(self, frames_per_store: Mapping[tuple[int, int], int]):
+        self._rel: dict[tuple[int, int], np.ndarray] = {}
+        self._loss: dict[tuple[int, int], np.ndarray] = {}
+        self._filled: dict[tuple[int, int], np.ndarray] = {}
+        for key, n in sorted(frames_per_store.items()):
+            seq, side = int(key[0]), int(key[1])
+            n = int(n)
+            if n < 1:
+                raise ValueError(f"PoseManager: store {key} needs at least one frame, got {n}")
+            self._rel[(seq, side)] = np.zeros((n, 6), dtype=np.float32)
+            self._loss[(seq, side)] = np.full(n, np.inf, dtype=np.float32)
+            self._filled[(seq, side)] = np.zeros(n, dtype=bool)
+
+    @classmethod
+    def for_dataset(cls, dataset: Any) -> "PoseManager":
+        """One store for each sequence of a :class:`motionhint.ssmvo.data.TripletDataset` (its camera side)."""
+        from motionhint.kitti import KittiOdometry
+
+        kitti = KittiOdometry(dataset.root)
+        side = int(getattr(dataset, "side", 2))
+        sizes = {}
+        for name, number in zip(dataset.sequences, dataset.sequence_numbers):
+            sizes[(int(number), side)] = kitti.sequence(name, validate=False).num_frames
+        return cls(sizes)
+
+    # -- inspection ------------------------------------------------------------------------------------------------
+    def keys(self) -> list[tuple[int, int]]:
+        return list(self._rel)
+
+    def _key(self, seq: int, side: int) -> tuple[int, int]:
+        key = (int(seq), int(side))
+        if key not in self._rel:
+            raise KeyError(f"PoseManager has no store for sequence {key[0]:02d}, side {key[1]} "
+                           f"(stores: {sorted(self._rel)})")
+        return key
+
+    def num_frames(self, seq: int, side: int = 2) -> int:
+        return int(self._rel[self._key(seq, side)].shape[0])
+
+    def motions(self, seq: int, side: int = 2) -> np.ndarray:
+        """A copy of the store's ``[N, 6]`` motions (entry 0 unused)."""
+        return self._rel[self._key(seq, side)].copy()
+
+    def losses(self, seq: int, side: int = 2) -> np.ndarray:
+        return self._loss[self._key(seq, side)].copy()
+
+    def filled(self, seq: int, side: int = 2) -> np.ndarray:
+        return self._filled[self._key(seq, side)].copy()
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(self._rel[k].nbytes + self._loss[k].nbytes + self._filled[k].nbytes for k in self._rel))
+
+    def filled_fraction(self) -> float:
+        """Share of the entries that can be filled (1..N-1 of each store) that are."""
+        total = sum(max(len(f) - 1, 0) for f in self._filled.values())
+        done = sum(int(f[1:].sum()) for f in self._filled.values())
+        return done / total if total else 0.0
+
+    # -- writing ---------------------------------------------------------------------------------------------------
+    def set_motions(self, seq: int, motions: Any, losses: Any = None, side: int = 2) -> None:
+        """Overwrite entries ``1..N-1`` with ``motions[N-1, 6]`` (losses default to +inf)."""
+        key = self._key(seq, side)
+        n = self._rel[key].shape[0]
+        m = _as_numpy(motions, np.float32)
+        if m.shape != (n - 1, 6):
+            raise ValueError(f"PoseManager.set_motions: expected [{n - 1}, 6] for sequence {seq:02d}, "
+                             f"got {list(m.shape)}")
+        if not np.all(np.isfinite(m)):
+            raise ValueError(f"PoseManager.set_motions: non-finite motions for sequence {seq:02d}")
+        self._rel[key][1:] = m
+        self._loss[key][1:] = np.inf if losses is None else _as_numpy(losses, np.float32)
+        self._filled[key][1:] = True
+
+    def update(self, seqs: Any, frames: Any, rel_prev: Any, rel_next: Any, sample_loss: Any,
+               flips: Any = None, side: int = 2) -> int:
+        """Store a batch's predictions where they beat the stored ones; returns the number of entries written.
+
+        Sample ``i`` at frame ``f`` predicted ``rel_prev[i]`` (f-1 -> f, entry f) and ``rel_next[i]`` (f -> f+1,
+        entry f+1) with loss ``sample_loss[i]``; each is written only where that loss is strictly lower than the
+        entry's. Samples are taken in batch order (an exact tie keeps the earlier one). Flipped samples' motions
+        are mirrored back first. Non-finite predictions or losses are never stored.
+        """
+        seqs = _as_numpy(seqs, np.int64).reshape(-1)
+        frames = _as_numpy(frames, np.int64).reshape(-1)
+        prev = _as_numpy(rel_prev, np.float32).reshape(-1, 6)
+        nxt = _as_numpy(rel_next, np.float32).reshape(-1, 6)
+        loss = _as_numpy(sample_loss, np.float32).reshape(-1)
+        b = len(frames)
+        if not (len(seqs) == len(prev) == len(nxt) == len(loss) == b):
+            raise ValueError(f"PoseManager.update: batch sizes differ ({len(seqs)}, {b}, {len(prev)}, "
+                             f"{len(nxt)}, {len(loss)})")
+        if flips is not None:
+            fl = _as_numpy(flips, bool).reshape(-1)
+            if len(fl) != b:
+                raise ValueError(f"PoseManager.update: {len(fl)} flip flags for {b} samples")
+            if fl.any():
+                prev = np.where(fl[:, None], prev * MIRROR, prev)
+                nxt = np.where(fl[:, None], nxt * MIRROR, nxt)
+        written = 0
+        for i in range(b):
+            key = self._key(seqs[i], side)
+            rel, stored, filled = self._rel[key], self._loss[key], self._filled[key]
+            n = rel.shape[0]
+            li = loss[i]
+            if not np.isfinite(li):
+                continue
+            f = int(frames[i])
+            for entry, value in ((f, prev[i]), (f + 1, nxt[i])):
+                if 1 <= entry < n and li < stored[entry] and np.all(np.isfinite(value)):
+                    rel[entry] = value
+                    stored[entry] = li
+                    filled[entry] = True
+                    written += 1
+        return written
+
+    # -- reading ---------------------------------------------------------------------------------------------------
+    def windows(self, seqs: Any, targets: Any, side: int = 2) -> tuple[np.ndarray, np.ndarray]:
+        """The 19 motions before each target, ``rel[B, 19, 6]`` float32 (entries ``T-19 .. T-1``), and a mask
+        ``valid[B]``: the target exists, ``T >= 20`` and all 19 entries are filled (invalid rows are zeros)."""
+        seqs = _as_numpy(seqs, np.int64).reshape(-1)
+        targets = _as_numpy(targets, np.int64).reshape(-1)
+        if len(seqs) != len(targets):
+            raise ValueError(f"PoseManager.windows: {len(seqs)} sequences for {len(targets)} targets")
+        b = len(targets)
+        out = np.zeros((b, WINDOW - 1, 6), dtype=np.float32)
+        valid = np.zeros(b, dtype=bool)
+        offs = np.arange(-(WINDOW - 1), 0)
+        for i in range(b):
+            key = self._key(seqs[i], side)
+            t = int(targets[i])
+            if t < WINDOW or t >= self._rel[key].shape[0]:
+                continue
+            idx = t + offs
+            if self._filled[key][idx].all():
+                out[i] = self._rel[key][idx]
+                valid[i] = True
+        return out, valid
+
+    # -- the initial pass ------------------------------------------------------------------------------------------
+    def fill(self, system: Any, dataset: Any, batch_size: int, device: Any = "cpu", mode: str = "forward",
+             num_workers: int = 0) -> dict[str, Any]:
+        """One pass of the (pre-trained) system over ``dataset`` in eval mode without gradients.
+
+        ``mode="forward"``: the full forward pass of every sample, written with :meth:`update` (its photometric
+        loss decides, as during training). ``mode="pose"``: the pose network on consecutive frames of every
+        sequence (``System.predict_relative``), stored with loss +inf. Use an un-augmented dataset.
+        """
+        import torch
+        from torch.utils.data import DataLoader
+
+        side = int(getattr(dataset, "side", 2))
+        was_training = system.training
+        system.eval()
+        t0 = time.perf_counter()
+        written = 0
+        try:
+            with torch.no_grad():
+                if mode == "forward":
+                    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
+                    for batch in loader:
+                        batch = _to_device(batch, device)
+                        out = system(batch)
+                        written += self.update(batch["sequence"], batch["frame"], out.rel_prev, out.rel_next,
+                                               out.sample_loss, batch.get("flip"), side=side)
+                elif mode == "pose":
+                    for si, number in enumerate(dataset.sequence_numbers):
+                        n = self.num_frames(number, side)
+                        motions = np.zeros((n - 1, 6), dtype=np.float32)
+                        for start in range(0, n - 1, batch_size):
+                            ks = range(start, min(start + batch_size, n - 1))
+                            a = torch.stack([_frame_tensor(dataset, si, k) for k in ks]).to(device)
+                            b = torch.stack([_frame_tensor(dataset, si, k + 1) for k in ks]).to(device)
+                            motions[start:start + len(ks)] = _as_numpy(system.predict_relative(a, b), np.float32)
+                        self.set_motions(number, motions, side=side)
+                        written += n - 1
+                else:
+                    raise ValueError(f"PoseManager.fill: unknown mode {mode!r}")
+        finally:
+            system.train(was_training)
+        return {"mode": mode, "entries_written": int(written), "filled_fraction": self.filled_fraction(),
+                "seconds": time.perf_counter() - t0}
+
+    # -- state -----------------------------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        out = {}
+        for (seq, side) in self._rel:
+            out[f"{seq}_{side}_rel"] = self._rel[(seq, side)].copy()
+            out[f"{seq}_{side}_loss"] = self._loss[(seq, side)].copy()
+            out[f"{seq}_{side}_filled"] = self._filled[(seq, side)].copy()
+        return out
+
+    def load_state_dict(self, state: Mapping[str, Any], source: str | Path | None = None) -> None:
+        for key in self._rel:
+            name = f"{key[0]}_{key[1]}"
+            try:
+                rel = np.asarray(state[f"{name}_rel"], dtype=np.float32)
+                loss = np.asarray(state[f"{name}_loss"], dtype=np.float32)
+                filled = np.asarray(state[f"{name}_filled"], dtype=bool)
+            except KeyError as e:
+                raise FormatError(f"Pose Manager state lacks {e.args[0]}", source) from None
+            if rel.shape != self._rel[key].shape or loss.shape != self._loss[key].shape \
+                    or filled.shape != self._filled[key].shape:
+                raise FormatError(f"Pose Manager state of store {name} has the wrong size "
+                                  f"({list(rel.shape)} for {list(self._rel[key].shape)})", source)
+            self._rel[key][...] = rel
+            self._loss[key][...] = loss
+            self._filled[key][...] = filled
+
+
+def _frame_tensor(dataset: Any, si: int, k: int) -> Any:
+    import torch
+
+    img = dataset.frame(si, k)
+    return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).to(torch.float32).div_(255.0)
+
+
+def _to_device(batch: Mapping[str, Any], device: Any) -> dict[str, Any]:
+    import torch
+
+    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# pseudo labels from the ground truth (the "w/o PPnet" row)
+# --------------------------------------------------------------------------------------------------------------
+
+def centred_last_pose(rel_window: Any) -> np.ndarray:
+    """The pose of the window's last frame in the centred frame, ``T_{centre<-19}`` ``[B, 4, 4]`` float64.
+
+    ``rel_window[B, 19, 6]``: motion ``j`` goes from window frame ``j`` to ``j + 1``; the centre is frame 10, so
+    the last frame's pose is the product of motions 10..18.
+    """
+    from motionhint import geometry
+
+    rel = _as_numpy(rel_window, np.float64)
+    if rel.ndim != 3 or rel.shape[1:] != (WINDOW - 1, 6):
+        raise ValueError(f"centred_last_pose: expected [B, {WINDOW - 1}, 6], got {list(rel.shape)}")
+    T = geometry.vec_to_se3(rel[:, CENTRE:])                   # [B, 9, 4, 4]
+    out = np.broadcast_to(np.eye(4), (rel.shape[0], 4, 4)).copy()
+    for j in range(T.shape[1]):
+        out = out @ T[:, j]
+    return out
+
+
+def gt_target_in_centre(gt_poses: Any, targets: Any) -> np.ndarray:
+    """The ground-truth pose of each target ``T`` in the centred frame of its window,
+    ``inv(G_{T-10}) @ G_T`` ``[B, 4, 4]`` (``gt_poses[N, 4, 4]`` camera-to-world, ``T >= 10``)."""
+    from motionhint import geometry
+
+    G = _as_numpy(gt_poses, np.float64)
+    t = _as_numpy(targets, np.int64).reshape(-1)
+    if np.any(t < WINDOW - CENTRE) or np.any(t >= len(G)):
+        raise ValueError(f"gt_target_in_centre: targets must be in [{WINDOW - CENTRE}, {len(G) - 1}]")
+    return geometry.invert_se3(G[t - (WINDOW - CENTRE)]) @ G[t]
+
+
+def ground_truth_labels(rel_window: Any, target_in_centre: Any) -> np.ndarray:
+    """Eqn 3 with ``p_t^m`` replaced by the ground truth: ``se(inv(T'_{t-1}) @ T^g_t)`` ``[B, 6]`` float64.
+
+    ``T'_{t-1}`` is the pose of the frame before the target in the centred frame, chained from the SSM-VO's own
+    predicted motions (:func:`centred_last_pose`); ``T^g_t`` is the target's ground-truth pose in the centred
+    frame (:func:`gt_target_in_centre`). The two are in different scales (the SSM-VO's vs metres): the paper's
+    point about why this row harms the system.
+    """
+    from motionhint import geometry
+
+    prev = centred_last_pose(rel_window)
+    tgt = _as_numpy(target_in_centre, np.float64)
+    if tgt.shape != prev.shape:
+        raise ValueError(f"ground_truth_labels: {list(tgt.shape)} target poses for {len(prev)} windows")
+    return geometry.se3_to_vec(geometry.invert_se3(prev) @ tgt)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the motion loss (torch)
+# --------------------------------------------------------------------------------------------------------------
+
+def confidence_from_uncertainty(u: Any, use_uncertainty: bool = True) -> Any:
+    """``c = 1000 ** (-1000 u)`` (as ``exp(-1000 ln(1000) u)``), or 1 where uncertainties are not used."""
+    import torch
+
+    u = torch.as_tensor(u)
+    if not use_uncertainty:
+        return torch.ones_like(u, dtype=torch.float32)
+    return torch.exp(-1000.0 * math.log(1000.0) * u.to(torch.float32))
+
+
+def label_gate(confidence: Any, valid: Any, threshold: float, use_threshold: bool = True) -> Any:
+    """Which labels are used: a valid window and, with the threshold on, ``c > threshold``."""
+    import torch
+
+    valid = torch.as_tensor(valid, dtype=torch.bool)
+    if not use_threshold:
+        return valid.clone()
+    return valid & (torch.as_tensor(confidence) > threshold)
+
+
+def pair_errors(label: Any, pred: Any, confidence: Any, gate: Any) -> Any:
+    """Per-pair motion error ``c * || label - pred ||_2`` over the 6-vector, 0 where ``gate`` is False.
+
+    ``label`` is constant (no gradient); the gradient flows into ``pred``. Ungated rows take no part in the
+    norm, so they contribute neither value nor gradient.
+    """
+    import torch
+
+    gate = torch.as_tensor(gate, dtype=torch.bool, device=pred.device)
+    label = torch.as_tensor(label, dtype=pred.dtype, device=pred.device)
+    c = torch.as_tensor(confidence, dtype=pred.dtype, device=pred.device)
+    diff = torch.where(gate[:, None], label - pred, torch.zeros_like(pred))
+    return torch.where(gate, c * torch.linalg.vector_norm(diff, dim=-1), torch.zeros_like(c))
+
+
+def combine_sources(err_prev: Any, err_next: Any, source_weights: Any) -> Any:
+    """Per-sample motion loss ``sw[:, 0] * err_prev + sw[:, 1] * err_next`` (see the module doc)."""
+    import torch
+
+    sw = torch.as_tensor(source_weights, dtype=err_prev.dtype, device=err_prev.device).detach()
+    if sw.ndim != 2 or sw.shape[1] != 2 or sw.shape[0] != err_prev.shape[0]:
+        raise ValueError(f"combine_sources: expected source weights [{err_prev.shape[0]}, 2], got {list(sw.shape)}")
+    return sw[:, 0] * err_prev + sw[:, 1] * err_next
+
+
+# --------------------------------------------------------------------------------------------------------------
+# MLRA: multi-loss rebalancing
+# --------------------------------------------------------------------------------------------------------------
+
+def normalise_weights(w: Any) -> np.ndarray:
+    """Rescale weights to sum to 1."""
+    w = np.asarray(w, dtype=np.float64)
+    return w / w.sum()
+
+
+def equalise_weights(weights: Any, means: Any) -> np.ndarray:
+    """The first MLRA update: ``w_i <- (sum_j w_j L_j) * w_i / L_i``, normalised to sum 1.
+
+    With equal starting weights every weighted loss ``w_i * L_i`` is then the same.
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    L = np.asarray(means, dtype=np.float64)
+    total = float(np.sum(w * L))
+    return normalise_weights(total * w / L)
+
+
+def lambda_update(weights: Any, means: Any, prev_means: Any, prev_total: float, lam: float) -> np.ndarray:
+    """A periodic MLRA update: ``w_i <- w_i * clip(1 + lam * ((T / T_prev) * (L_i_prev / L_i) - 1), 0.5, 2)``,
+    normalised to sum 1; ``T = sum_j w_j L_j`` now, ``T_prev`` the same sum at the previous update."""
+    w = np.asarray(weights, dtype=np.float64)
+    L = np.asarray(means, dtype=np.float64)
+    Lp = np.asarray(prev_means, dtype=np.float64)
+    total = float(np.sum(w * L))
+    factor = np.clip(1.0 + lam * ((total / prev_total) * (Lp / L) - 1.0), 0.5, 2.0)
+    return normalise_weights(w * factor)
+
+
+class MLRA:
+    """Multi-Loss Rebalancing (Lee et al., ECCV 2020) as MotionHint uses it.
+
+    ``observe(losses, n)`` records one batch's mean losses for ``n`` samples; once ``samples`` samples have
+    been seen since the last update, the weights change: the first time by :func:`equalise_weights`, later
+    (``mode="periodic"``) by :func:`lambda_update`. ``enabled=False`` keeps ``fixed`` weights forever. An update
+    is skipped (and recorded as such) when a mean loss is not positive and finite: a loss that never occurred
+    cannot be balanced.
+    """
+
+    def __init__(self, samples: int = 1250, mode: str = "once", lam: float = 1.0,
+                 initial: Sequence[float] = (0.5, 0.5), enabled: bool = True,
+                 fixed: Sequence[float] = (1.0, 1.0)):
+        if mode not in ("once", "periodic"):
+            raise ValueError(f"MLRA: mode must be 'once' or 'periodic', got {mode!r}")
+        if samples < 1:
+            raise ValueError("MLRA: samples must be >= 1")
+        self.samples = int(samples)
+        self.mode = mode
+        self.lam = float(lam)
+        self.enabled = bool(enabled)
+        self.weights = np.asarray(initial if enabled else fixed, dtype=np.float64).copy()
+        self.n = len(self.weights)
+        self._sum = np.zeros(self.n)
+        self._count = 0
+        self._seen = 0
+        self.updates = 0
+        self.prev_means: np.ndarray | None = None
+        self.prev_total: float | None = None
+        self.history: list[dict[str, Any]] = []
+
+    def observe(self, losses: Sequence[float], n: int = 1) -> bool:
+        """Record a batch's mean losses (``n`` samples); returns True when the weights changed."""
+        losses = np.asarray(losses, dtype=np.float64)
+        if losses.shape != (self.n,):
+            raise ValueError(f"MLRA.observe: expected {self.n} losses, got {list(losses.shape)}")
+        self._seen += int(n)
+        if not self.enabled:
+            return False
+        self._sum += losses * n
+        self._count += int(n)
+        if self._count < self.samples:
+            return False
+        if self.mode == "once" and self.updates > 0:
+            self._reset()
+            return False
+        means = self._sum / self._count
+        self._reset()
+        event: dict[str, Any] = {"samples_seen": self._seen, "means": means.tolist(), "before": self.weights.tolist()}
+        if not np.all(np.isfinite(means)) or np.any(means <= 0):
+            event.update(after=self.weights.tolist(), skipped="a mean loss is not positive")
+            self.history.append(event)
+            return False
+        if self.updates == 0:
+            new = equalise_weights(self.weights, means)
+        elif self.prev_total is not None and self.prev_total > 0 and self.prev_means is not None:
+            new = lambda_update(self.weights, means, self.prev_means, self.prev_total, self.lam)
+        else:  # pragma: no cover - prev_total is positive after a successful update
+            new = self.weights.copy()
+        self.weights = new
+        self.prev_means = means
+        self.prev_total = float(np.sum(new * means))
+        self.updates += 1
+        event["after"] = new.tolist()
+        self.history.append(event)
+        return True
+
+    def _reset(self) -> None:
+        self._sum[:] = 0.0
+        self._count = 0
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"weights": self.weights.tolist(), "sum": self._sum.tolist(), "count": self._count,
+                "seen": self._seen, "updates": self.updates,
+                "prev_means": None if self.prev_means is None else self.prev_means.tolist(),
+                "prev_total": self.prev_total, "history": list(self.history)}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.weights = np.asarray(state["weights"], dtype=np.float64)
+        self._sum = np.asarray(state["sum"], dtype=np.float64)
+        self._count = int(state["count"])
+        self._seen = int(state["seen"])
+        self.updates = int(state["updates"])
+        self.prev_means = None if state["prev_means"] is None else np.asarray(state["prev_means"], np.float64)
+        self.prev_total = state["prev_total"]
+        self.history = list(state["history"])

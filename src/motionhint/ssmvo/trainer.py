@@ -1,0 +1,594 @@
+"""The one training loop of the SSM-VO systems: pre-training and MotionHint fine-tuning.
+
+:func:`train` runs Adam over the system's trainable parameters with a step-decayed learning rate and
+returns the history of the run. It is resumable bit for bit: everything that decides the numbers is a
+function of ``(seed, epoch, step)``:
+
+- the data order of epoch ``e`` is a permutation drawn from a generator seeded by ``(seed, e)``; a resumed
+  epoch skips the batches it had already consumed;
+- the augmentation of sample ``i`` in epoch ``e`` is seeded by ``(seed, e, i)`` (see :mod:`.data`), so it
+  does not depend on the worker processes;
+- the global torch generator (noise in the losses) is re-seeded from ``(seed, e, step, rank)`` before every
+  step;
+- the checkpoint ``<resume_dir>/last.pt`` holds the model, the optimizer, the learning-rate schedule, the
+  position (epoch, step in epoch), the RNG states, the history, and the state of an optional
+  ``extra_state`` object (the fine-tuner's Pose Manager and loss weights).
+
+It is written after every epoch, every ``checkpoint_every`` steps, and when the process receives SIGTERM
+(the current step finishes, the state is saved, and :class:`TrainingInterrupted` is raised; running again
+resumes). A checkpoint whose configuration does not match the run (another batch size, dataset, world size,
+...) is ignored with a warning and the run starts afresh.
+
+Hooks: ``loss_hook(batch, output, step) -> (total_loss, logs)`` replaces the default total (``output.loss``),
+e.g. to add MotionHint's motion loss; ``step_callback(batch, output, step)`` runs after each optimizer step
+(the Pose Manager update). ``step`` is the 0-based global step.
+
+Multi-process training: launched by ``torchrun`` (``WORLD_SIZE > 1``), :func:`train` joins the process
+group (gloo on the CPU, NCCL on CUDA), wraps the whole System in ``DistributedDataParallel`` (so that
+``System.forward`` is what DDP runs), gives every rank its own ``batch_size`` slice of each global batch of
+the same deterministic permutation, averages logged losses over the ranks, and lets only rank 0 write
+checkpoints, logs, progress bars and the final model.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import random
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Sampler
+
+from motionhint.config import params_hash, require, to_dict
+from motionhint.errors import CheckpointError, DatasetError, MotionHintError
+from motionhint.fileio import atomic_path, write_json
+
+__all__ = ["TrainConfig", "train", "TrainingInterrupted", "DistInfo", "dist_info", "is_main_process",
+           "EpochBatchSampler", "lr_at", "step_seed", "CHECKPOINT_NAME", "HISTORY_NAME", "to_device",
+           "disparity_image"]
+
+CHECKPOINT_NAME = "last.pt"
+HISTORY_NAME = "train_history.json"
+CHECKPOINT_VERSION = 1
+# configuration fields that do not change the numbers (a run may resume with other values)
+_NEUTRAL_FIELDS = ("epochs", "num_workers", "log_every", "disp_image_every", "checkpoint_every")
+
+
+@dataclass
+class TrainConfig:
+    """Training settings (``pretrain.common.train`` merged with ``pretrain.<system>.train``)."""
+
+    epochs: int = 20
+    batch_size: int = 12                 # per process
+    lr: float = 1e-4
+    lr_milestones: list[int] = field(default_factory=lambda: [15])   # epochs where lr *= lr_gamma
+    lr_gamma: float = 0.1
+    weight_decay: float = 0.0
+    num_workers: int = 2
+    max_steps_per_epoch: int | None = None   # a cap for small profiles; None = the whole epoch
+    log_every: int = 10                  # steps between metric logs
+    disp_image_every: int = 250          # steps between disparity images (0 = never)
+    seed: int = 0
+    grad_clip: float = 0.0               # max gradient norm; 0 = no clipping
+    checkpoint_every: int = 0            # steps between checkpoints; 0 = at the end of every epoch only
+
+    def validate(self, where: str) -> None:
+        require(self.epochs >= 0, f"{where}.epochs", "must be >= 0")
+        require(self.batch_size >= 1, f"{where}.batch_size", "must be >= 1")
+        require(self.lr > 0, f"{where}.lr", "must be > 0")
+        require(all(m >= 1 for m in self.lr_milestones), f"{where}.lr_milestones", "epochs must be >= 1")
+        require(list(self.lr_milestones) == sorted(set(self.lr_milestones)), f"{where}.lr_milestones",
+                "must be increasing")
+        require(0 < self.lr_gamma <= 1, f"{where}.lr_gamma", "must be in (0, 1]")
+        require(self.weight_decay >= 0, f"{where}.weight_decay", "must be >= 0")
+        require(self.num_workers >= 0, f"{where}.num_workers", "must be >= 0")
+        require(self.max_steps_per_epoch is None or self.max_steps_per_epoch >= 1,
+                f"{where}.max_steps_per_epoch", "must be >= 1 or null")
+        require(self.log_every >= 1, f"{where}.log_every", "must be >= 1")
+        require(self.disp_image_every >= 0, f"{where}.disp_image_every", "must be >= 0")
+        require(self.grad_clip >= 0, f"{where}.grad_clip", "must be >= 0")
+        require(self.checkpoint_every >= 0, f"{where}.checkpoint_every", "must be >= 0")
+
+
+class TrainingInterrupted(MotionHintError):
+    """Training stopped on SIGTERM after saving its state; running again resumes."""
+
+    exit_code = 128 + int(signal.SIGTERM)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# pure helpers
+# --------------------------------------------------------------------------------------------------------------
+
+def lr_at(cfg: TrainConfig, epoch: int) -> float:
+    """The learning rate of ``epoch`` (0-based): ``lr * gamma ** (number of milestones <= epoch)``."""
+    return cfg.lr * cfg.lr_gamma ** sum(1 for m in cfg.lr_milestones if epoch >= m)
+
+
+def step_seed(seed: int, epoch: int, step: int, rank: int = 0) -> int:
+    """The seed of the global torch generator for one step (a 63-bit integer)."""
+    ss = np.random.SeedSequence([int(seed), int(epoch), int(step), int(rank)], spawn_key=(2,))
+    hi, lo = (int(v) for v in ss.generate_state(2, np.uint32))
+    return ((hi << 32) | lo) & ((1 << 63) - 1)
+
+
+def epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
+    """The sample order of one epoch: a permutation of ``range(n)`` seeded by ``(seed, epoch)``."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(epoch)], spawn_key=(1,)))
+    return rng.permutation(n)
+
+
+class EpochBatchSampler(Sampler):
+    """Batches of ``(epoch, index)`` pairs: rank ``r`` of ``W`` takes slice ``r`` of each global batch.
+
+    Every rank computes the same permutation, so the shards are disjoint and deterministic; incomplete
+    global batches at the end of an epoch are dropped. ``set_epoch(e, start_step)`` selects the epoch and
+    skips the first ``start_step`` steps (a resumed epoch).
+    """
+
+    def __init__(self, num_samples: int, batch_size: int, seed: int, world_size: int = 1, rank: int = 0,
+                 max_steps: int | None = None):
+        self.num_samples = int(num_samples)
+        self.batch_size = int(batch_size)
+        self.seed = int(seed)
+        self.world_size = int(world_size)
+        self.rank = int(rank)
+        full = self.num_samples // (self.batch_size * self.world_size)
+        self.steps_per_epoch = full if max_steps is None else min(full, int(max_steps))
+        self.epoch = 0
+        self.start_step = 0
+
+    def set_epoch(self, epoch: int, start_step: int = 0) -> None:
+        self.epoch = int(epoch)
+        self.start_step = int(start_step)
+
+    def batch_indices(self, epoch: int, step: int) -> np.ndarray:
+        perm = epoch_permutation(self.seed, epoch, self.num_samples)
+        g = self.batch_size * self.world_size
+        return perm[step * g + self.rank * self.batch_size: step * g + (self.rank + 1) * self.batch_size]
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        perm = epoch_permutation(self.seed, self.epoch, self.num_samples)
+        g = self.batch_size * self.world_size
+        for step in range(self.start_step, self.steps_per_epoch):
+            lo = step * g + self.rank * self.batch_size
+            yield [(self.epoch, int(i)) for i in perm[lo: lo + self.batch_size]]
+
+    def __len__(self) -> int:
+        return max(0, self.steps_per_epoch - self.start_step)
+
+
+def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    """Tensors of a batch moved to ``device``; everything else kept."""
+    nb = device.type == "cuda"
+    return {k: (v.to(device, non_blocking=nb) if torch.is_tensor(v) else v) for k, v in batch.items()}
+
+
+def disparity_image(disp: torch.Tensor) -> np.ndarray:
+    """A ``[H, W]`` (or ``[1, H, W]``) disparity as an ``[H, W, 3]`` uint8 RGB image (magma, 95th percentile)."""
+    import cv2
+
+    d = disp.detach().float().cpu().reshape(disp.shape[-2], disp.shape[-1]).numpy()
+    lo = float(d.min())
+    hi = float(np.percentile(d, 95))
+    if not math.isfinite(hi) or hi <= lo:
+        hi = lo + 1e-6
+    u8 = (np.clip((d - lo) / (hi - lo), 0, 1) * 255).astype(np.uint8)
+    return cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_MAGMA), cv2.COLOR_BGR2RGB)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# distributed
+# --------------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def dist_info() -> DistInfo:
+    """Rank and world size from torchrun's environment (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``)."""
+    try:
+        ws = int(os.environ.get("WORLD_SIZE", "1"))
+        rank = int(os.environ.get("RANK", "0"))
+        local = int(os.environ.get("LOCAL_RANK", str(rank)))
+    except ValueError:
+        raise MotionHintError("WORLD_SIZE / RANK / LOCAL_RANK must be integers") from None
+    return DistInfo(rank=rank, world_size=max(1, ws), local_rank=local)
+
+
+def is_main_process() -> bool:
+    return dist_info().is_main
+
+
+def _init_distributed(info: DistInfo, device: torch.device) -> tuple[torch.device, bool]:
+    """Join the process group when launched by torchrun; returns (device of this rank, whether we created it)."""
+    import torch.distributed as dist
+
+    if not info.distributed:
+        return device, False
+    if device.type == "cuda":
+        device = torch.device("cuda", info.local_rank % max(1, torch.cuda.device_count()))
+        torch.cuda.set_device(device)
+    if dist.is_initialized():
+        return device, False
+    backend = "nccl" if device.type == "cuda" else "gloo"
+    dist.init_process_group(backend=backend, init_method="env://", rank=info.rank, world_size=info.world_size)
+    return device, True
+
+
+# --------------------------------------------------------------------------------------------------------------
+# RNG states and checkpoints
+# --------------------------------------------------------------------------------------------------------------
+
+def _rng_state() -> dict[str, Any]:
+    np_state = np.random.get_state()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "gauss": float(np_state[4])},
+        "python": [int(random.getstate()[0]), [int(v) for v in random.getstate()[1]]],
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), None))
+    if "cuda" in state and torch.cuda.is_available():
+        with contextlib.suppress(Exception):
+            torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _fingerprint(cfg: TrainConfig, system: torch.nn.Module, n_samples: int, world_size: int) -> str:
+    c = to_dict(cfg)
+    for k in _NEUTRAL_FIELDS:
+        c.pop(k, None)
+    shapes = [[k, list(v.shape)] for k, v in system.state_dict().items()]
+    return params_hash({"cfg": c, "system": type(system).__name__, "shapes": shapes,
+                        "samples": int(n_samples), "world_size": int(world_size)})
+
+
+def _load_checkpoint(path: Path) -> dict[str, Any]:
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise CheckpointError(f"cannot read the training checkpoint ({type(e).__name__}: {str(e)[:200]}); "
+                              "delete it to start afresh", path) from None
+    if not isinstance(ck, dict) or ck.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError("not a training checkpoint of this version; delete it to start afresh", path)
+    return ck
+
+
+def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# SIGTERM
+# --------------------------------------------------------------------------------------------------------------
+
+class _StopFlag:
+    """Sets itself on SIGTERM (main thread only); restores the previous handler on exit."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: Any = None
+        self._installed = False
+
+    def __enter__(self) -> "_StopFlag":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGTERM, self._handle)
+            self._installed = True
+        return self
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        self.signum = signum
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._installed:
+            signal.signal(signal.SIGTERM, self._previous if self._previous is not None else signal.SIG_DFL)
+
+    @property
+    def set(self) -> bool:
+        return self.signum is not None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the loop
+# --------------------------------------------------------------------------------------------------------------
+
+def _scalar(v: Any) -> float | None:
+    if torch.is_tensor(v):
+        if v.numel() != 1:
+            return None
+        return float(v.detach().float().cpu())
+    if isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool):
+        return float(v)
+    return None
+
+
+def _resolve(device: Any) -> torch.device:
+    from motionhint.runtime import resolve_device
+
+    if device is None:
+        return resolve_device("auto")
+    if isinstance(device, torch.device):
+        return device
+    return resolve_device(str(device))
+
+
+def _new_epoch_acc() -> dict[str, Any]:
+    return {"steps": 0, "loss_sum": 0.0, "terms_sum": {}, "seconds": 0.0, "samples": 0}
+
+
+def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str | Path | None = None,
+          resume_dir: str | Path | None = None, device: Any = "auto", tracker: Any = None,
+          loss_hook: Callable[[dict, Any, int], tuple[torch.Tensor, dict]] | None = None,
+          step_callback: Callable[[dict, Any, int], None] | None = None, progress: bool = True,
+          extra_state: Any = None) -> dict[str, Any]:
+    """Train ``system`` on ``dataset`` (see the module doc); returns the history dict.
+
+    ``out_dir``: where rank 0 saves the trained system (``system.save``) and ``train_history.json``
+    (None: nothing saved). ``resume_dir``: where ``last.pt`` lives (None: no checkpoints, no resumption).
+    ``extra_state``: an object with ``state_dict()`` / ``load_state_dict(d)`` (tensors, numbers, strings,
+    lists and dicts only) saved with and restored from the checkpoint.
+    """
+    import torch.distributed as dist
+    from tqdm import tqdm
+
+    from motionhint.runtime import seed_everything
+
+    info = dist_info()
+    device = _resolve(device)
+    device, created_group = _init_distributed(info, device)
+    seed_everything(cfg.seed)
+
+    n = len(dataset)
+    sampler = EpochBatchSampler(n, cfg.batch_size, cfg.seed, info.world_size, info.rank, cfg.max_steps_per_epoch)
+    if sampler.steps_per_epoch < 1 and cfg.epochs > 0:
+        raise DatasetError(f"the dataset has {n} samples, fewer than one batch of {cfg.batch_size} x "
+                           f"{info.world_size} process(es)", getattr(dataset, "root", None))
+
+    system.to(device)
+    system.train()
+    params = [p for p in system.parameters() if p.requires_grad]
+    if not params:
+        raise MotionHintError("the system has no trainable parameters")
+    optimizer = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
+
+    fingerprint = _fingerprint(cfg, system, n, info.world_size)
+    history: dict[str, Any] = {"loss": [], "logs": [], "epochs": [], "resumed_at": [],
+                               "world_size": info.world_size, "samples": n,
+                               "steps_per_epoch": sampler.steps_per_epoch}
+    start_epoch, start_step, global_step = 0, 0, 0
+    acc = _new_epoch_acc()
+    ckpt_path = Path(resume_dir) / CHECKPOINT_NAME if resume_dir is not None else None
+    main = info.is_main
+
+    if ckpt_path is not None and ckpt_path.exists():
+        ck = _load_checkpoint(ckpt_path)
+        if ck.get("fingerprint") != fingerprint:
+            if main:
+                print(f"warning: {ckpt_path}: saved by a run with other settings; starting afresh",
+                      file=sys.stderr)
+        else:
+            try:
+                system.load_state_dict(ck["model"])
+                optimizer.load_state_dict(ck["optimizer"])
+            except (RuntimeError, KeyError, ValueError) as e:
+                raise CheckpointError(f"does not fit this system: {str(e)[:300]}", ckpt_path) from None
+            if extra_state is not None and ck.get("extra") is not None:
+                extra_state.load_state_dict(ck["extra"])
+            _set_rng_state(ck["rng"])
+            history = ck["history"]
+            start_epoch, start_step = int(ck["epoch"]), int(ck["step_in_epoch"])
+            global_step = int(ck["global_step"])
+            acc = ck["epoch_acc"]
+            history["resumed_at"].append(global_step)
+            if main and progress:
+                print(f"resuming from {ckpt_path} (epoch {start_epoch + 1}, step {start_step}, "
+                      f"global step {global_step})", file=sys.stderr)
+
+    model: torch.nn.Module = system
+    if info.distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        model = DDP(system, device_ids=[device.index] if device.type == "cuda" else None,
+                    find_unused_parameters=True)
+
+    loader = DataLoader(
+        dataset, batch_sampler=sampler, num_workers=cfg.num_workers, pin_memory=device.type == "cuda",
+        persistent_workers=cfg.num_workers > 0, worker_init_fn=_worker_init if cfg.num_workers > 0 else None,
+        generator=torch.Generator().manual_seed(cfg.seed), prefetch_factor=2 if cfg.num_workers > 0 else None)
+
+    def checkpoint(epoch: int, step_in_epoch: int) -> None:
+        if ckpt_path is None or not main:
+            return
+        _save_checkpoint(ckpt_path, {
+            "version": CHECKPOINT_VERSION, "fingerprint": fingerprint,
+            "model": system.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": {"epoch": epoch, "lr": lr_at(cfg, epoch), "milestones": list(cfg.lr_milestones),
+                          "gamma": cfg.lr_gamma},
+            "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
+            "rng": _rng_state(), "history": history, "epoch_acc": acc,
+            "extra": extra_state.state_dict() if extra_state is not None else None,
+            "config": to_dict(cfg),
+        })
+
+    log_keys: list[str] | None = None
+    with _StopFlag() as stop:
+        try:
+            for epoch in range(start_epoch, cfg.epochs):
+                lr = lr_at(cfg, epoch)
+                for g in optimizer.param_groups:
+                    g["lr"] = lr
+                first = start_step if epoch == start_epoch else 0
+                if epoch != start_epoch:
+                    acc = _new_epoch_acc()
+                sampler.set_epoch(epoch, first)
+                if hasattr(dataset, "set_epoch"):
+                    dataset.set_epoch(epoch)
+                bar = tqdm(total=sampler.steps_per_epoch, initial=first, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                           disable=not (progress and main), dynamic_ncols=True, leave=False, file=sys.stderr)
+                t_prev = time.perf_counter()
+                step_in_epoch = first
+                for step_in_epoch, batch in enumerate(loader, start=first):
+                    torch.manual_seed(step_seed(cfg.seed, epoch, step_in_epoch, info.rank))
+                    batch = to_device(batch, device)
+                    output = model(batch)
+                    if loss_hook is not None:
+                        total, hook_logs = loss_hook(batch, output, global_step)
+                    else:
+                        total, hook_logs = output.loss, {}
+                    if not torch.isfinite(total.detach()).all():
+                        raise MotionHintError(f"the training loss became {float(total.detach())} at epoch "
+                                              f"{epoch + 1}, step {step_in_epoch} (global step {global_step})")
+                    optimizer.zero_grad(set_to_none=True)
+                    total.backward()
+                    if cfg.grad_clip > 0:
+                        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                    optimizer.step()
+                    if step_callback is not None:
+                        step_callback(batch, output, global_step)
+
+                    # one collective per step: the losses (averaged over ranks) and the stop flag
+                    values = {"loss": float(total.detach().float().cpu())}
+                    for k, v in dict(getattr(output, "terms", {}) or {}).items():
+                        s = _scalar(v)
+                        if s is not None:
+                            values[f"{k}"] = s
+                    for k, v in dict(hook_logs or {}).items():
+                        s = _scalar(v)
+                        if s is not None:
+                            values[f"{k}"] = s
+                    if log_keys is None:
+                        log_keys = sorted(values)
+                    vec = torch.tensor([values.get(k, 0.0) for k in log_keys] + [1.0 if stop.set else 0.0],
+                                       dtype=torch.float64)
+                    if info.distributed:
+                        dist.all_reduce(vec)          # gloo / nccl: sum
+                        vec[:-1] /= info.world_size
+                    reduced = {k: float(vec[i]) for i, k in enumerate(log_keys)}
+                    stop_now = float(vec[-1]) > 0
+
+                    now = time.perf_counter()
+                    dt = now - t_prev
+                    t_prev = now
+                    acc["steps"] += 1
+                    acc["loss_sum"] += reduced["loss"]
+                    for k, v in reduced.items():
+                        if k != "loss":
+                            acc["terms_sum"][k] = acc["terms_sum"].get(k, 0.0) + v
+                    if step_in_epoch > first:        # the first step of a segment waits for worker start-up
+                        acc["seconds"] += dt
+                        acc["samples"] += cfg.batch_size * info.world_size
+                    history["loss"].append(reduced["loss"])
+                    global_step += 1
+                    bar.update(1)
+                    if main:
+                        bar.set_postfix(loss=f"{reduced['loss']:.4f}", refresh=False)
+                    if global_step % cfg.log_every == 0:
+                        entry = {"step": global_step, "epoch": epoch, "lr": lr, **reduced}
+                        history["logs"].append(entry)
+                        if tracker is not None and main:
+                            tracker.log_metrics({f"train/{k}": v for k, v in reduced.items()} | {"train/lr": lr},
+                                                step=global_step)
+                    if (cfg.disp_image_every and tracker is not None and main
+                            and global_step % cfg.disp_image_every == 0 and getattr(output, "disp", None) is not None):
+                        tracker.log_image(disparity_image(output.disp[0]), f"disparity/step_{global_step:07d}.png")
+
+                    if stop_now:
+                        checkpoint(epoch, step_in_epoch + 1)
+                        bar.close()
+                        where = f"{ckpt_path}" if ckpt_path is not None else "nowhere (no resume_dir)"
+                        raise TrainingInterrupted(
+                            f"training stopped by SIGTERM at epoch {epoch + 1}, step {step_in_epoch + 1} "
+                            f"(global step {global_step}); state saved to {where}; run again to resume")
+                    if cfg.checkpoint_every and global_step % cfg.checkpoint_every == 0:
+                        checkpoint(epoch, step_in_epoch + 1)
+                bar.close()
+
+                steps = max(1, acc["steps"])
+                summary = {"epoch": epoch, "lr": lr, "steps": acc["steps"], "loss": acc["loss_sum"] / steps,
+                           **{k: v / steps for k, v in sorted(acc["terms_sum"].items())},
+                           "seconds": acc["seconds"],
+                           "samples_per_s": (acc["samples"] / acc["seconds"]) if acc["seconds"] > 0 else None}
+                history["epochs"].append(summary)
+                if tracker is not None and main:
+                    tracker.log_metrics({f"epoch/{k}": v for k, v in summary.items()
+                                         if k != "epoch" and v is not None}, step=global_step)
+                if main and progress:
+                    sps = summary["samples_per_s"]
+                    print(f"epoch {epoch + 1}/{cfg.epochs}: loss {summary['loss']:.5f}, lr {lr:.2e}"
+                          + (f", {sps:.2f} samples/s" if sps else ""), file=sys.stderr)
+                acc = _new_epoch_acc()
+                checkpoint(epoch + 1, 0)
+                start_step = 0
+        finally:
+            # stop persistent workers now rather than at garbage collection
+            it = getattr(loader, "_iterator", None)
+            if it is not None and hasattr(it, "_shutdown_workers"):
+                it._shutdown_workers()
+            del loader
+
+    history["global_step"] = global_step
+    history["final"] = dict(history["epochs"][-1]) if history["epochs"] else {}
+    system.eval()
+    if info.distributed:
+        dist.barrier()
+    if out_dir is not None and main:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        system.save(out)
+        write_json(out / HISTORY_NAME, _jsonable(history))
+    if info.distributed:
+        dist.barrier()
+        if created_group:
+            dist.destroy_process_group()
+    return history
+
+
+def _worker_init(worker_id: int) -> None:
+    from motionhint.ssmvo.data import worker_init
+
+    worker_init(worker_id)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if torch.is_tensor(obj):
+        return _jsonable(obj.tolist())
+    return obj

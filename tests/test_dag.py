@@ -1,0 +1,66 @@
+"""The DAG's wiring: dvc.yaml and params.yaml agree; every stage script answers --help; the CLI lists commands."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _env():
+    return {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
+
+
+def test_report_slots_match_params_tables():
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    slots = dvc["stages"]["report"]["foreach"]
+    tables = params["report"]["tables"]
+    assert set(slots) == set(tables)
+    for name, rows in tables.items():
+        listed = [slots[name][f"v{i}"] for i in range(1, 9)]
+        # the slots are the table's rows, padded by repeating the last one
+        assert listed[: len(rows)] == rows
+        assert all(v == rows[-1] for v in listed[len(rows):])
+        for r in rows:
+            assert r in params["ablations"], f"table {name} row {r} is not an ablation"
+
+
+def test_ablations_name_existing_systems_and_ppnets():
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    for name, ab in params["ablations"].items():
+        assert name.startswith(ab["system"] + "-")
+        assert ab["system"] in ("monodepth2", "scdepth")
+        assert ab["ppnet"] in params["ppnet"]["variants"], name
+
+
+def test_stage_list_expands():
+    out = subprocess.run([sys.executable, "-m", "dvc", "stage", "list"], cwd=ROOT, capture_output=True,
+                         text=True, env=_env())
+    assert out.returncode == 0, out.stderr
+    names = {line.split()[0] for line in out.stdout.splitlines() if line.strip()}
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    for ab in params["ablations"]:
+        assert f"finetune@{ab}" in names and f"evaluate@{ab}" in names
+    for v in params["ppnet"]["variants"]:
+        assert f"ppnet@{v}" in names
+    assert {"synthesize", "pretrain@monodepth2", "pretrain@scdepth", "report@table1", "report@table2",
+            "report@table3", "figures"} <= names
+
+
+def test_every_stage_script_has_help():
+    for script in sorted((ROOT / "stages").glob("*.py")):
+        out = subprocess.run([sys.executable, str(script), "--help"], cwd=ROOT, capture_output=True, text=True,
+                             env=_env(), timeout=120)
+        assert out.returncode == 0, f"{script.name}: {out.stderr[-2000:]}"
+        assert "usage" in out.stdout.lower()
+
+
+def test_cli_help_lists_commands():
+    out = subprocess.run([sys.executable, "-m", "motionhint", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0
+    for cmd in ("synthesize", "import-trajectories", "evaluate", "profile", "ui"):
+        assert cmd in out.stdout
