@@ -193,3 +193,168 @@ stages:
           cache: false
       - reports/README.md:
           cache: false
+
+# Plots of the evaluation stages (written by stages/evaluate.py under plots/eval/<name>/); one pair per
+# evaluated model, the same names as the evaluate and evaluate_pretrain stages. `dvc plots diff` overlays
+# revisions: aligned x-z trajectories of the test sequences, and the errors per segment length.
+plots:
+  - eval/pretrain-monodepth2/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: pretrain-monodepth2, aligned trajectories (x-z)
+      x: {plots/eval/pretrain-monodepth2/trajectory_09.csv: x, plots/eval/pretrain-monodepth2/trajectory_10.csv: x}
+      y: {plots/eval/pretrain-monodepth2/trajectory_09.csv: z, plots/eval/pretrain-monodepth2/trajectory_10.csv: z}
+  - eval/pretrain-monodepth2/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: pretrain-monodepth2, errors per segment length
+      x: length
+      y: {plots/eval/pretrain-monodepth2/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/pretrain-scdepth/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: pretrain-scdepth, aligned trajectories (x-z)
+      x: {plots/eval/pretrain-scdepth/trajectory_09.csv: x, plots/eval/pretrain-scdepth/trajectory_10.csv: x}
+      y: {plots/eval/pretrain-scdepth/trajectory_09.csv: z, plots/eval/pretrain-scdepth/trajectory_10.csv: z}
+  - eval/pretrain-scdepth/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: pretrain-scdepth, errors per segment length
+      x: length
+      y: {plots/eval/pretrain-scdepth/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-baseline/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-baseline, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-baseline/trajectory_09.csv: x, plots/eval/monodepth2-baseline/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-baseline/trajectory_09.csv: z, plots/eval/monodepth2-baseline/trajectory_10.csv: z}
+  - eval/monodepth2-baseline/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-baseline, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-baseline/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-ground_truth/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-ground_truth, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-ground_truth/trajectory_09.csv: x, plots/eval/monodepth2-ground_truth/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-ground_truth/trajectory_09.csv: z, plots/eval/monodepth2-ground_truth/trajectory_10.csv: z}
+  - eval/monodepth2-ground_truth/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-ground_truth, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-ground_truth/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-paired/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-paired, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-paired/trajectory_09.csv: x, plots/eval/monodepth2-paired/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-paired/trajectory_09.csv: z, plots/eval/monodepth2-paired/trajectory_10.csv: z}
+  - eval/monodepth2-paired/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-paired, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-paired/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-unpaired/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-unpaired, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-unpaired/trajectory_09.csv: x, plots/eval/monodepth2-unpaired/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-unpaired/trajectory_09.csv: z, plots/eval/monodepth2-unpaired/trajectory_10.csv: z}
+  - eval/monodepth2-unpaired/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-unpaired, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-unpaired/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-no_centralization/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-no_centralization, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-no_centralization/trajectory_09.csv: x, plots/eval/monodepth2-no_centralization/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-no_centralization/trajectory_09.csv: z, plots/eval/monodepth2-no_centralization/trajectory_10.csv: z}
+  - eval/monodepth2-no_centralization/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-no_centralization, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-no_centralization/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-no_scale_aug/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-no_scale_aug, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-no_scale_aug/trajectory_09.csv: x, plots/eval/monodepth2-no_scale_aug/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-no_scale_aug/trajectory_09.csv: z, plots/eval/monodepth2-no_scale_aug/trajectory_10.csv: z}
+  - eval/monodepth2-no_scale_aug/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-no_scale_aug, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-no_scale_aug/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-no_uncertainty/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-no_uncertainty, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-no_uncertainty/trajectory_09.csv: x, plots/eval/monodepth2-no_uncertainty/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-no_uncertainty/trajectory_09.csv: z, plots/eval/monodepth2-no_uncertainty/trajectory_10.csv: z}
+  - eval/monodepth2-no_uncertainty/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-no_uncertainty, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-no_uncertainty/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-no_threshold/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-no_threshold, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-no_threshold/trajectory_09.csv: x, plots/eval/monodepth2-no_threshold/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-no_threshold/trajectory_09.csv: z, plots/eval/monodepth2-no_threshold/trajectory_10.csv: z}
+  - eval/monodepth2-no_threshold/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-no_threshold, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-no_threshold/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-no_ppnet/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-no_ppnet, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-no_ppnet/trajectory_09.csv: x, plots/eval/monodepth2-no_ppnet/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-no_ppnet/trajectory_09.csv: z, plots/eval/monodepth2-no_ppnet/trajectory_10.csv: z}
+  - eval/monodepth2-no_ppnet/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-no_ppnet, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-no_ppnet/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-no_mlra/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-no_mlra, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-no_mlra/trajectory_09.csv: x, plots/eval/monodepth2-no_mlra/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-no_mlra/trajectory_09.csv: z, plots/eval/monodepth2-no_mlra/trajectory_10.csv: z}
+  - eval/monodepth2-no_mlra/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-no_mlra, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-no_mlra/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/scdepth-baseline/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: scdepth-baseline, aligned trajectories (x-z)
+      x: {plots/eval/scdepth-baseline/trajectory_09.csv: x, plots/eval/scdepth-baseline/trajectory_10.csv: x}
+      y: {plots/eval/scdepth-baseline/trajectory_09.csv: z, plots/eval/scdepth-baseline/trajectory_10.csv: z}
+  - eval/scdepth-baseline/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: scdepth-baseline, errors per segment length
+      x: length
+      y: {plots/eval/scdepth-baseline/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/scdepth-ground_truth/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: scdepth-ground_truth, aligned trajectories (x-z)
+      x: {plots/eval/scdepth-ground_truth/trajectory_09.csv: x, plots/eval/scdepth-ground_truth/trajectory_10.csv: x}
+      y: {plots/eval/scdepth-ground_truth/trajectory_09.csv: z, plots/eval/scdepth-ground_truth/trajectory_10.csv: z}
+  - eval/scdepth-ground_truth/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: scdepth-ground_truth, errors per segment length
+      x: length
+      y: {plots/eval/scdepth-ground_truth/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/scdepth-paired/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: scdepth-paired, aligned trajectories (x-z)
+      x: {plots/eval/scdepth-paired/trajectory_09.csv: x, plots/eval/scdepth-paired/trajectory_10.csv: x}
+      y: {plots/eval/scdepth-paired/trajectory_09.csv: z, plots/eval/scdepth-paired/trajectory_10.csv: z}
+  - eval/scdepth-paired/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: scdepth-paired, errors per segment length
+      x: length
+      y: {plots/eval/scdepth-paired/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/scdepth-unpaired/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: scdepth-unpaired, aligned trajectories (x-z)
+      x: {plots/eval/scdepth-unpaired/trajectory_09.csv: x, plots/eval/scdepth-unpaired/trajectory_10.csv: x}
+      y: {plots/eval/scdepth-unpaired/trajectory_09.csv: z, plots/eval/scdepth-unpaired/trajectory_10.csv: z}
+  - eval/scdepth-unpaired/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: scdepth-unpaired, errors per segment length
+      x: length
+      y: {plots/eval/scdepth-unpaired/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}

@@ -34,19 +34,76 @@ trajectories:
       format: tum
       dataset: data/synthetic
       sequences: ["11", "12", "13", "14", "15", "16", "17", "18", "19", "20", "21"]
-  import: {}            # association, segmentation, interpolation (shared by every source)
-  quality: {}           # the quality gate: which sequences are kept, and why the others are dropped
+  # A source may also name a SLAM executable to run first (ORB-SLAM2's mono_kitti contract: argv = vocabulary
+  # settings sequence_dir, writes KeyFrameTrajectory.txt in its working folder), e.g.
+  #   run: {executable: /opt/ORB_SLAM2/Examples/Monocular/mono_kitti, vocabulary: /opt/ORB_SLAM2/Vocabulary/ORBvoc.txt,
+  #         settings: {"00": KITTI00-02.yaml, ...}, timeout_s: 7200}
+  # Its outputs are kept under <out>/<source>/raw/.
+  import:               # association, segmentation, interpolation (shared by every source)
+    stamp_tolerance_s: 0.01         # a timestamp belongs to the nearest times.txt frame within this (s)
+    max_gap_frames: 20              # split where consecutive poses are more than this many frames apart
+    jump_factor: 8.0                # split at a step > this x the local median step (a new map's origin)
+    scale_ratio: 4.0                # split where the step length changes abruptly by more than this factor
+    max_rotation_deg_per_frame: 15.0  # split where the camera turns faster than this
+    window: 5                       # keyframe steps on each side for the local medians
+    min_speed_fraction: 0.25        # steps below this x the median step are no evidence of a scale change
+  quality:              # the quality gate: which sequences are kept, and why the others are dropped
+    min_segment_frames: 21          # PPnet's window: 20 input poses + the target
+    min_coverage: 0.5               # fraction of a sequence's frames in kept segments
+    max_t_err_pct: 25.0             # per-segment 7-DoF t_err, where the dataset has ground truth (poses/NN.txt)
+    max_unmatched_fraction: 0.05    # timestamps that match no frame of times.txt
+    exclude: ["01", "08", "14", "21"]   # the paper omits these for their visually inaccurate ORB-SLAM2 results
+    allow_missing: false            # a listed sequence without its file is an error (true: a reported drop)
+    min_kept_sequences: 1
+    metrics_segment_lengths: [100, 200, 300, 400, 500, 600, 700, 800]   # report's t_err / r_err (m)
+    metrics_step_size: 10
 
 # ---- ppnet: the motion model -----------------------------------------------------------------------------------
 ppnet:
-  model: {}
-  train: {}
+  model: {seq_len: 20, hidden: 8, layers: 1}     # the authors' released shape (state dicts load as they are)
+  train:
+    epochs: 100
+    batch_size: 64
+    lr: 0.001
+    betas: [0.9, 0.999]
+    gamma: 0.1                  # eq. 2: weight of the log-variance term
+    k: 0.5                      # eq. 2: power of the residual term
+    val_every: 10               # validation = every 10th contiguous block of windows
+    val_block: 250              # windows per block
+    threshold: 0.825            # confidence 1000^(-1000 u) above which a prediction passes
+    eval_scales: [0.5, 2.0]     # test windows also scaled by these factors (relative to the training scale)
+    auto_systems: [monodepth2, scdepth]   # scale_range auto covers the steps these systems predict
+    figure_sequence: "09"
+    progress: true
+  # setup: where the training poses come from (ground_truth = dataset.root poses; else data/trajectories/<source>);
+  # sequences a source lacks (dropped by the quality gate) are skipped with a warning.
+  # scale_range: [lo, hi] or auto (= [0.5 min_s r_s, 2 max_s r_s], r_s = SSM-VO step / training-pose step).
   variants:
-    ground_truth: {}
-    paired: {}
-    unpaired: {}
-    unpaired_no_centralization: {}
-    unpaired_no_scale_aug: {}
+    ground_truth:
+      setup: [{source: ground_truth, sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08"]}]
+      centralize: true
+      scale_augmentation: true
+      scale_range: auto
+    paired:
+      setup: [{source: orbslam2_paired, sequences: ["00", "02", "03", "04", "05", "06", "07"]}]
+      centralize: true
+      scale_augmentation: true
+      scale_range: auto
+    unpaired:
+      setup: [{source: orbslam2_unpaired, sequences: ["11", "12", "13", "15", "16", "17", "18", "19", "20"]}]
+      centralize: true
+      scale_augmentation: true
+      scale_range: auto
+    unpaired_no_centralization:
+      setup: [{source: orbslam2_unpaired, sequences: ["11", "12", "13", "15", "16", "17", "18", "19", "20"]}]
+      centralize: false
+      scale_augmentation: true
+      scale_range: auto
+    unpaired_no_scale_aug:
+      setup: [{source: orbslam2_unpaired, sequences: ["11", "12", "13", "15", "16", "17", "18", "19", "20"]}]
+      centralize: true
+      scale_augmentation: false
+      scale_range: auto
 
 # ---- pretrain: the SSM-VO systems -------------------------------------------------------------------------------
 pretrain:
@@ -55,30 +112,61 @@ pretrain:
   scdepth: {}
 
 # ---- finetune: MotionHint phase 3, shared settings ----------------------------------------------------------------
-finetune: {}
+finetune:
+  # Every row of Tables I-III uses these settings, the same pre-trained model and the same seed, so rows differ
+  # only in their ablations block. The default is sized for the one-hour pipeline on 2 CPU cores (14 fine-tunes
+  # of about a minute each): a short run at a learning rate high enough to move a model pre-trained on this
+  # budget (the paper's 1e-7 suits 20 epochs on a converged published model; profiles/paper sets it).
+  epochs: 1
+  max_steps_per_epoch: 20         # optimizer steps per epoch (null: the whole training set)
+  batch_size: 4
+  lr: 2.0e-5
+  lr_milestones: []               # epochs at which lr *= lr_gamma
+  lr_gamma: 0.1
+  weight_decay: 0.0
+  grad_clip: 0.0
+  num_workers: 0
+  log_every: 1
+  checkpoint_every: 10            # steps between resume checkpoints (models/.resume/finetune-<row>/)
+  disp_image_every: 0
+  augment: true                   # flips + colour jitter (flipped motions are mirrored back in the Pose Manager)
+  cache: memory                   # decode the training frames once
+  fill: forward                   # Pose Manager fill: full forward pass with losses (authors) | pose (pose net only)
+  predict_batch: 8                # batch of the fill pass and of the test-sequence inference
+  mlra_samples: 40                # MLRA period in training samples (paper: 1250)
+  mlra_mode: once                 # once (paper) | periodic (lambda rule every period)
+  mlra_lambda: 1.0
+  mlra_initial: [0.5, 0.5]
 
 # ---- ablations: one block per fine-tuned row of Tables I-III (each a DVC stage finetune@<name>) ------------------
 ablations:
+  # keys: system, ppnet (variant), motion_loss (false = baseline), use_uncertainty (false: c = 1),
+  # use_threshold (false: keep every label, weighted by c), label_source (ppnet | ground_truth: w/o PPnet),
+  # mlra (false: w1 = w2 = 1), threshold on the confidence (0.825 ground truth / unpaired, 0.85 paired)
   monodepth2-baseline: {system: monodepth2, ppnet: unpaired, motion_loss: false}
-  monodepth2-ground_truth: {system: monodepth2, ppnet: ground_truth}
-  monodepth2-paired: {system: monodepth2, ppnet: paired}
-  monodepth2-unpaired: {system: monodepth2, ppnet: unpaired}
-  monodepth2-no_centralization: {system: monodepth2, ppnet: unpaired_no_centralization}
-  monodepth2-no_scale_aug: {system: monodepth2, ppnet: unpaired_no_scale_aug}
-  monodepth2-no_uncertainty: {system: monodepth2, ppnet: unpaired, use_uncertainty: false}
-  monodepth2-no_threshold: {system: monodepth2, ppnet: unpaired, use_threshold: false}
-  monodepth2-no_ppnet: {system: monodepth2, ppnet: unpaired, label_source: ground_truth}
-  monodepth2-no_mlra: {system: monodepth2, ppnet: unpaired, mlra: false}
+  monodepth2-ground_truth: {system: monodepth2, ppnet: ground_truth, threshold: 0.825}
+  monodepth2-paired: {system: monodepth2, ppnet: paired, threshold: 0.85}
+  monodepth2-unpaired: {system: monodepth2, ppnet: unpaired, threshold: 0.825}
+  monodepth2-no_centralization: {system: monodepth2, ppnet: unpaired_no_centralization, threshold: 0.825}
+  monodepth2-no_scale_aug: {system: monodepth2, ppnet: unpaired_no_scale_aug, threshold: 0.825}
+  monodepth2-no_uncertainty: {system: monodepth2, ppnet: unpaired, use_uncertainty: false, threshold: 0.825}
+  monodepth2-no_threshold: {system: monodepth2, ppnet: unpaired, use_threshold: false, threshold: 0.825}
+  monodepth2-no_ppnet: {system: monodepth2, ppnet: unpaired, label_source: ground_truth, threshold: 0.825}
+  monodepth2-no_mlra: {system: monodepth2, ppnet: unpaired, mlra: false, threshold: 0.825}
   scdepth-baseline: {system: scdepth, ppnet: unpaired, motion_loss: false}
-  scdepth-ground_truth: {system: scdepth, ppnet: ground_truth}
-  scdepth-paired: {system: scdepth, ppnet: paired}
-  scdepth-unpaired: {system: scdepth, ppnet: unpaired}
+  scdepth-ground_truth: {system: scdepth, ppnet: ground_truth, threshold: 0.825}
+  scdepth-paired: {system: scdepth, ppnet: paired, threshold: 0.85}
+  scdepth-unpaired: {system: scdepth, ppnet: unpaired, threshold: 0.825}
 
 # ---- evaluate: KITTI odometry metrics on the test sequences --------------------------------------------------------
 evaluate:
-  align: 7dof
-  segment_lengths: [100, 200, 300, 400, 500, 600, 700, 800]
-  step_size: 10
+  align: 7dof           # none | scale | 6dof | 7dof (Umeyama with scale, as the MotionHint and SC-Depth authors)
+  segment_lengths: [100, 200, 300, 400, 500, 600, 700, 800]   # metres of ground-truth path (KITTI's lengths)
+  step_size: 10         # stride of segment start frames
+  depth:                # where the model wrote depth/NN.npz and the dataset has depth (Eigen / MonoDepth2 metrics)
+    min_depth: 0.001
+    max_depth: 80.0
+    median_scaling: true
 
 # ---- report: the paper's tables and figures --------------------------------------------------------------------------
 report:

@@ -74,11 +74,15 @@ def smoke(tmp_path_factory):
     with mlflow_server(work) as url:
         r = sh([sys.executable, "-m", "dvc", "repro"], proj, env=_env({"MLFLOW_TRACKING_URI": url}))
         runs = stage_runs(url)
-    return proj, r, runs
+    # a snapshot of the results of the first run, before later tests change the workspace
+    snap = tmp_path_factory.mktemp("snapshot")
+    shutil.copytree(proj / "metrics", snap / "metrics")
+    shutil.copytree(proj / "reports", snap / "reports")
+    return proj, r, runs, snap
 
 
 def test_every_table_and_figure_has_numbers(smoke):
-    proj, _, _ = smoke
+    proj, _, _, _ = smoke
     params = yaml.safe_load((proj / "params.yaml").read_text())
     for name, rows in params["report"]["tables"].items():
         md = (proj / "reports" / f"{name}.md").read_text()
@@ -96,7 +100,7 @@ def test_every_table_and_figure_has_numbers(smoke):
 
 
 def test_mlflow_has_a_run_for_every_stage(smoke):
-    proj, _, runs = smoke
+    proj, _, runs, _ = smoke
     names = set(stage_names(proj))
     logged = {r["tags"].get("motionhint.dvc_stage") for r in runs if r["tags"].get("motionhint.kind") == "stage"}
     assert names <= logged, f"stages without an MLflow run: {sorted(names - logged)}"
@@ -115,7 +119,7 @@ def test_mlflow_has_a_run_for_every_stage(smoke):
 
 
 def test_second_repro_runs_nothing_and_one_ablation_reruns_only_its_branch(smoke):
-    proj, _, _ = smoke
+    proj, _, _, _ = smoke
     r = sh([sys.executable, "-m", "dvc", "repro"], proj)
     assert "Running stage" not in r.stdout
     assert changed_stages(proj) == set()
@@ -135,7 +139,7 @@ def test_second_repro_runs_nothing_and_one_ablation_reruns_only_its_branch(smoke
 
 
 def test_exp_run_and_exp_show(smoke):
-    proj, _, _ = smoke
+    proj, _, _, _ = smoke
     sh(["git", "add", "-A"], proj)
     sh(["git", "commit", "-qm", "smoke results", "--allow-empty"], proj)
     sh([sys.executable, "-m", "dvc", "exp", "run", "-n", "thr09", "-S",
@@ -145,7 +149,7 @@ def test_exp_run_and_exp_show(smoke):
 
 
 def test_smoke_pipeline_is_bit_reproducible(smoke, tmp_path_factory):
-    proj, _, _ = smoke
+    _, _, _, proj = smoke
     again = make_copy(tmp_path_factory.mktemp("e2e-again") / "proj")
     sh([sys.executable, "-m", "dvc", "repro"], again, env=_env({"MOTIONHINT_TRACKING": "0"}))
     metrics = sorted(p.relative_to(again) for p in (again / "metrics").rglob("*.json"))

@@ -27,8 +27,11 @@ ANGLE_RANGES = {
 
 
 def rotvecs(rng: np.random.Generator, n: int, lo: float, hi: float) -> np.ndarray:
+    """Random axes; angles log-uniform in [lo, hi] near 0, log-uniform in distance from pi near pi."""
     if lo > 0 and hi / lo > 100:
         ang = np.exp(rng.uniform(np.log(lo), np.log(hi), n))
+    elif np.pi - hi > 0 and (np.pi - lo) / (np.pi - hi) > 100:
+        ang = np.pi - np.exp(rng.uniform(np.log(np.pi - hi), np.log(np.pi - lo), n))
     else:
         ang = rng.uniform(lo, hi, n)
     return random_axes(rng, n) * ang[:, None]
@@ -329,3 +332,15 @@ def test_float32_gradients_are_finite_at_tiny_angles() -> None:
     loss.backward()
     assert torch.isfinite(v.grad).all()
     np.testing.assert_allclose(_np(v.grad), 2 * _np(v), atol=1e-5)     # d/dv |f(v)|^2 with f = identity
+
+
+def test_log_map_gradients_stay_finite_in_mixed_batches() -> None:
+    """Each element takes one branch; the others must not leak NaN into the gradients."""
+    r = np.concatenate([np.zeros((1, 3)), [[1e-9, 0, 0]], [[0.5, -0.3, 0.2]], [[0, 0, np.pi - 1e-4]],
+                        random_axes(np.random.default_rng(18), 1) * np.pi])
+    R = g.axis_angle_to_matrix_torch(torch.tensor(r)).detach().requires_grad_()
+    g.matrix_to_axis_angle_torch(R).square().sum().backward()
+    assert torch.isfinite(R.grad).all()
+    junk = torch.randn(6, 3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(3)).requires_grad_()
+    g.matrix_to_axis_angle_torch(junk).sum().backward()
+    assert torch.isfinite(junk.grad).all()

@@ -334,3 +334,18 @@ def test_writer_formats(tmp_path: Path) -> None:
         assert text.splitlines()[0] == first and text.endswith("\n") and len(text.splitlines()) == 2
     write_trajectory(tmp_path / "k.txt", Trajectory(tr.poses), "kitti")
     assert (tmp_path / "k.txt").read_text().splitlines()[1] == "1.0 0.0 0.0 0.0 0.0 1.0 0.0 0.0 0.0 0.0 1.0 0.0"
+
+
+def test_euroc_ns_stamps_closer_than_float64_resolution(tmp_path: Path) -> None:
+    """1403636579763555584 and ...585 are the same float64; as integers they are distinct and ordered."""
+    p = tmp_path / "ns.txt"
+    p.write_text("1403636579763555584 0 0 0 0 0 0 1\n1403636579763555585 0 0 0 0 0 0 1\n")
+    tr = read_trajectory(p)
+    assert len(tr) == 2
+    p.write_text("1403636579763555585 0 0 0 0 0 0 1\n1403636579763555584 0 0 0 0 0 0 1\n")
+    with pytest.raises(FormatError, match="decreasing timestamp: 1403636579763555584 after 1403636579763555585") as e:
+        read_trajectory(p)
+    assert e.value.line == 2
+    # ORB-SLAM3 style fixed-point stamps are read too
+    p.write_text("1403636579763555584.000000 0 0 0 0 0 0 1\n")
+    assert read_trajectory(p).stamps[0] == pytest.approx(1403636579.7635556, abs=1e-6)

@@ -59,8 +59,9 @@ __all__ = [
     "ALIGN_MODES", "DEFAULT_SEGMENT_LENGTHS", "DEPTH_KEYS", "DepthParams", "EvaluateParams",
     "SegmentErrors", "OdometryResult", "as_pose_array", "common_frames", "inv_affine", "rebase", "alignment",
     "apply_alignment", "trajectory_distances", "segment_errors", "summarize_segments", "ate", "rpe",
-    "rotation_error", "translation_error", "evaluate_odometry", "evaluate_pooled", "mean_of_sequences",
-    "length_key", "depth_errors", "depth_metrics", "resize_depth",
+    "rotation_error", "translation_error", "evaluate_odometry", "evaluate_pooled", "pooled_summary", "mean_of_sequences",
+    "length_key", "depth_errors", "depth_image_metrics", "aggregate_depth_metrics", "depth_metrics",
+    "resize_depth",
 ]
 
 Align = Literal["none", "scale", "6dof", "7dof"]
@@ -507,11 +508,19 @@ def evaluate_pooled(pairs: Iterable[tuple[Any, Any]], align: str = "7dof",
     """
     lengths = tuple(float(L) for L in segment_lengths)
     results = [evaluate_odometry(g, p, align, lengths, step_size) for g, p in pairs]
+    return pooled_summary(results)
+
+
+def pooled_summary(results: Sequence[OdometryResult]) -> dict[str, Any]:
+    """The devkit's pooled average of already evaluated sequences (see :func:`evaluate_pooled`)."""
     if not results:
-        raise ValueError("evaluate_pooled: no sequences")
+        raise ValueError("pooled_summary: no sequences")
+    lengths = results[0].lengths
+    if any(r.lengths != lengths or r.align != results[0].align for r in results):
+        raise ValueError("pooled_summary: the sequences were evaluated with different lengths or alignments")
     out = summarize_segments(SegmentErrors.concatenate([r.segments for r in results]), lengths)
     out["n_sequences"] = len(results)
-    out["align"] = align
+    out["align"] = results[0].align
     return out
 
 
@@ -521,8 +530,8 @@ _MEAN_KEYS = ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg")
 def mean_of_sequences(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Plain mean over sequences of each headline metric (``None`` if any sequence lacks it).
 
-    This is how the MotionHint paper's tables combine nothing (they list sequences side by side); it is
-    given as a convenient single number per run, next to :func:`evaluate_pooled`'s devkit average.
+    The paper's tables list sequences side by side; this single number per run is a convenience, next
+    to the devkit's pooled average of :func:`evaluate_pooled`.
     """
     out: dict[str, Any] = {}
     for k in _MEAN_KEYS:
@@ -553,6 +562,53 @@ def depth_errors(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
     }
 
 
+def depth_image_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3, max_depth: float = 80.0,
+                        median_scaling: bool = True) -> dict[str, float] | None:
+    """The errors of one depth map ``[H, W]`` (see :func:`depth_metrics`); ``None`` without valid pixels.
+
+    With ``median_scaling`` the record also holds the image's ``scale_ratio``.
+    """
+    pred = np.asarray(pred, dtype=np.float64)
+    gt = np.asarray(gt, dtype=np.float64)
+    if pred.shape != gt.shape or pred.ndim != 2:
+        raise ValueError(f"depth_image_metrics: expected two [H, W] maps of one shape, got {list(pred.shape)} "
+                         f"and {list(gt.shape)}")
+    mask = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth)
+    if not mask.any():
+        return None
+    p = pred[mask]
+    g = gt[mask]
+    if not np.all(np.isfinite(p)):
+        raise MotionHintError("depth: the predicted depth is not finite")
+    ratio = None
+    if median_scaling:
+        mp = float(np.median(p))
+        if not mp > 0:
+            raise MotionHintError("depth: the median predicted depth is not positive")
+        ratio = float(np.median(g)) / mp
+        p = p * ratio
+    p = np.clip(p, min_depth, max_depth)
+    out = depth_errors(g, p)
+    if ratio is not None:
+        out["scale_ratio"] = ratio
+    return out
+
+
+def aggregate_depth_metrics(rows: Sequence[dict[str, float]]) -> dict[str, Any]:
+    """Mean of per-image records over images, ``n_images``, and (with ratios) ``scale_ratio_median`` and
+    ``scale_ratio_std`` (of the ratios divided by their median, as MonoDepth2 prints them)."""
+    if not rows:
+        raise MotionHintError("depth: no image has valid ground-truth depth")
+    out: dict[str, Any] = {k: float(np.mean([r[k] for r in rows])) for k in DEPTH_KEYS}
+    out["n_images"] = len(rows)
+    ratios = np.asarray([r["scale_ratio"] for r in rows if "scale_ratio" in r])
+    if len(ratios):
+        med = float(np.median(ratios))
+        out["scale_ratio_median"] = med
+        out["scale_ratio_std"] = float(np.std(ratios / med))
+    return out
+
+
 def depth_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3, max_depth: float = 80.0,
                   median_scaling: bool = True) -> dict[str, Any]:
     """Depth metrics of predictions ``[H, W]`` or ``[N, H, W]`` against ground truth of the same shape.
@@ -561,11 +617,11 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3, max
     ``(min_depth, max_depth)`` (so ``gt == 0`` marks no depth); with ``median_scaling`` the prediction is
     multiplied by ``median(gt) / median(pred)`` over the valid pixels; predictions are clamped to
     ``[min_depth, max_depth]``; the errors of :func:`depth_errors` are computed. The result is the mean
-    over images that have valid pixels, plus ``n_images`` and, with median scaling, the median and
-    standard deviation of the per-image ratios (``scale_ratio_median``, ``scale_ratio_std``).
+    over the images that have valid pixels, with ``n_images`` and, with median scaling, the median and
+    spread of the per-image ratios (``scale_ratio_median``, ``scale_ratio_std``).
     """
-    pred = np.asarray(pred, dtype=np.float64)
-    gt = np.asarray(gt, dtype=np.float64)
+    pred = np.asarray(pred)
+    gt = np.asarray(gt)
     if pred.shape != gt.shape:
         raise ValueError(f"depth_metrics: pred {list(pred.shape)} and gt {list(gt.shape)} differ in shape")
     if pred.ndim == 2:
@@ -573,33 +629,14 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3, max
     if pred.ndim != 3:
         raise ValueError(f"depth_metrics: expected [H, W] or [N, H, W], got {list(pred.shape)}")
     rows = []
-    ratios = []
     for k in range(len(pred)):
-        g = gt[k]
-        mask = np.isfinite(g) & (g > min_depth) & (g < max_depth)
-        if not mask.any():
-            continue
-        p = pred[k][mask]
-        g = g[mask]
-        if not np.all(np.isfinite(p)):
-            raise MotionHintError(f"depth_metrics: image {k}: the prediction is not finite")
-        if median_scaling:
-            mp = float(np.median(p))
-            if not mp > 0:
-                raise MotionHintError(f"depth_metrics: image {k}: the median predicted depth is not positive")
-            ratio = float(np.median(g)) / mp
-            ratios.append(ratio)
-            p = p * ratio
-        p = np.clip(p, min_depth, max_depth)
-        rows.append(depth_errors(g, p))
-    if not rows:
-        raise MotionHintError("depth_metrics: no image has valid ground-truth depth")
-    out: dict[str, Any] = {k: float(np.mean([r[k] for r in rows])) for k in DEPTH_KEYS}
-    out["n_images"] = len(rows)
-    if median_scaling:
-        out["scale_ratio_median"] = float(np.median(ratios))
-        out["scale_ratio_std"] = float(np.std(np.asarray(ratios) / np.median(ratios)))
-    return out
+        try:
+            r = depth_image_metrics(pred[k], gt[k], min_depth, max_depth, median_scaling)
+        except MotionHintError as e:
+            raise MotionHintError(f"image {k}: {e}") from None
+        if r is not None:
+            rows.append(r)
+    return aggregate_depth_metrics(rows)
 
 
 def resize_depth(depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

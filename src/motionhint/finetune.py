@@ -30,10 +30,10 @@ Conventions
   natural equivalent is to weight each pair's motion error by the share of the photometric loss that its
   direction carries, which is what its ``source_weights`` report.
 * **Samples without a label** (no valid 20-frame window, or a confidence at or below the threshold) get no
-  motion loss; their original loss still counts. ``L_motion`` is the batch mean of the per-sample motion losses
-  (0 for the unlabelled ones), the same averaging as ``L_origin``. (The authors' script drops unlabelled samples
-  from the whole update; keeping their original loss makes every row differ from the baseline only by the
-  motion term, which is what the tables compare.)
+  motion loss. ``finetune.unlabelled: keep`` keeps their original loss: ``L_origin`` is the system's batch loss
+  and ``L_motion`` the batch mean of the per-sample motion losses (0 for the unlabelled ones), so every row
+  differs from the baseline only by the motion term. ``skip`` follows the paper ("we skip this training
+  sample") and the authors' script: both terms are means over the labelled samples only.
 * **Window validity.** The label for target ``T`` needs the 19 motions of frames ``T-20 .. T-1`` (entries
   ``T-19 .. T-1``), all filled; entry 0 never exists (no motion into frame 0), so ``T >= 20``. The two pairs of
   a sample at frame ``f`` (targets ``f`` and ``f + 1``) are gated separately.
@@ -106,52 +106,83 @@ class AblationConfig:
 class FinetuneConfig:
     """``finetune:`` shared by every row (same optimiser, length, learning rate and seed for all of them).
 
-    The embedded default is sized so the 14 fine-tunes fit the one-hour pipeline on two CPU cores; the paper
-    profile sets the authors' values (lr 1e-7, batch 12, 20 epochs, x0.1 at epoch 15, MLRA after 1250 samples).
-    ``steps > 0`` caps the run at that many optimizer steps (0: ``epochs`` full passes). ``fill: forward``
-    fills the Pose Manager with a full forward pass of the pre-trained model over the training set, storing
-    each prediction with its photometric loss (the authors' procedure); ``fill: pose`` runs the pose network
-    only, storing the motions with loss +inf (cheaper; any training sample then overwrites them).
-    ``predict_batch``: batch size of the fill pass and of the test-sequence inference.
+    The training keys (``epochs`` .. ``disp_image_every``) are those of
+    :class:`motionhint.ssmvo.trainer.TrainConfig`; the seed is the top-level ``seed``. The embedded default is
+    sized so that the 14 fine-tunes fit the one-hour pipeline on two CPU cores (see params.yaml); the paper
+    profile sets the authors' values (lr 1e-7, batch 12, 20 epochs, x0.1 at epoch 15, MLRA after 1250
+    samples).
+
+    ``augment``: MonoDepth2's flips and colour jitter while fine-tuning; ``cache``: the dataset's frame cache
+    (false, true, 'memory'). ``fill: forward`` fills the Pose Manager with a full forward pass of the
+    pre-trained model over the training set, each prediction stored with its photometric loss (the authors'
+    procedure); ``fill: pose`` runs only the pose network on consecutive frames and stores the motions with
+    loss +inf (cheaper; any training sample then overwrites them). ``unlabelled``: what happens to a sample
+    without a motion label: ``keep`` its original loss (rows then differ from the baseline only by the motion
+    term) or ``skip`` it altogether (the paper: "If not, we skip this training sample"; the authors' script),
+    see :class:`MotionHint`. ``predict_batch``: batch size of the fill pass and of the test-sequence
+    inference. ``mlra_*``: MLRA's period in training samples, ``once`` (the
+    paper) or ``periodic`` (lambda rule every period), lambda, and the starting weights.
     """
 
     epochs: int = 1
-    steps: int = 0
-    lr: float = 1e-5
+    max_steps_per_epoch: int | None = None
     batch_size: int = 4
-    lr_decay_epochs: list[int] = field(default_factory=list)
-    lr_decay_gamma: float = 0.1
+    lr: float = 1e-5
+    lr_milestones: list[int] = field(default_factory=list)
+    lr_gamma: float = 0.1
     weight_decay: float = 0.0
-    augment: bool = True
+    grad_clip: float = 0.0
     num_workers: int = 0
+    log_every: int = 1
+    checkpoint_every: int = 0
+    disp_image_every: int = 0
+    augment: bool = True
     cache: Any = "memory"
+    fill: Literal["forward", "pose"] = "forward"
+    unlabelled: Literal["keep", "skip"] = "keep"
+    predict_batch: int = 8
     mlra_samples: int = 1250
     mlra_mode: Literal["once", "periodic"] = "once"
     mlra_lambda: float = 1.0
     mlra_initial: list[float] = field(default_factory=lambda: [0.5, 0.5])
-    fill: Literal["forward", "pose"] = "forward"
-    predict_batch: int = 8
-    log_every: int = 1
-    checkpoint_every: int = 0
 
     def validate(self, where: str) -> None:
-        require(self.epochs >= 0, f"{where}.epochs", "must be >= 0")
-        require(self.steps >= 0, f"{where}.steps", "must be >= 0")
-        require(self.epochs > 0 or self.steps > 0, f"{where}", "one of epochs, steps must be > 0")
-        require(self.lr > 0, f"{where}.lr", f"must be > 0, got {self.lr}")
+        require(self.epochs >= 1, f"{where}.epochs", "must be >= 1")
+        require(self.max_steps_per_epoch is None or self.max_steps_per_epoch >= 1,
+                f"{where}.max_steps_per_epoch", "must be >= 1 or null")
         require(self.batch_size >= 1, f"{where}.batch_size", "must be >= 1")
-        require(0 < self.lr_decay_gamma <= 1, f"{where}.lr_decay_gamma", "must be in (0, 1]")
-        require(all(e > 0 for e in self.lr_decay_epochs), f"{where}.lr_decay_epochs", "epochs must be > 0")
+        require(self.lr > 0, f"{where}.lr", f"must be > 0, got {self.lr}")
+        require(all(m >= 1 for m in self.lr_milestones), f"{where}.lr_milestones", "epochs must be >= 1")
+        require(list(self.lr_milestones) == sorted(set(self.lr_milestones)), f"{where}.lr_milestones",
+                "must be increasing")
+        require(0 < self.lr_gamma <= 1, f"{where}.lr_gamma", "must be in (0, 1]")
         require(self.weight_decay >= 0, f"{where}.weight_decay", "must be >= 0")
+        require(self.grad_clip >= 0, f"{where}.grad_clip", "must be >= 0")
         require(self.num_workers >= 0, f"{where}.num_workers", "must be >= 0")
+        require(self.log_every >= 1, f"{where}.log_every", "must be >= 1")
+        require(self.checkpoint_every >= 0, f"{where}.checkpoint_every", "must be >= 0")
+        require(self.disp_image_every >= 0, f"{where}.disp_image_every", "must be >= 0")
         require(self.cache in (False, True, "memory"), f"{where}.cache", "must be false, true or 'memory'")
+        require(self.predict_batch >= 1, f"{where}.predict_batch", "must be >= 1")
         require(self.mlra_samples >= 1, f"{where}.mlra_samples", "must be >= 1")
         require(self.mlra_lambda >= 0, f"{where}.mlra_lambda", "must be >= 0")
         require(len(self.mlra_initial) == 2 and all(w > 0 for w in self.mlra_initial),
                 f"{where}.mlra_initial", "must be two positive weights")
-        require(self.predict_batch >= 1, f"{where}.predict_batch", "must be >= 1")
-        require(self.log_every >= 1, f"{where}.log_every", "must be >= 1")
-        require(self.checkpoint_every >= 0, f"{where}.checkpoint_every", "must be >= 0")
+
+    def train_config(self, seed: int) -> Any:
+        """The shared trainer's :class:`~motionhint.ssmvo.trainer.TrainConfig` for these settings."""
+        from motionhint.ssmvo.trainer import TrainConfig
+
+        return TrainConfig(epochs=self.epochs, batch_size=self.batch_size, lr=self.lr,
+                           lr_milestones=list(self.lr_milestones), lr_gamma=self.lr_gamma,
+                           weight_decay=self.weight_decay, num_workers=self.num_workers,
+                           max_steps_per_epoch=self.max_steps_per_epoch, log_every=self.log_every,
+                           disp_image_every=self.disp_image_every, seed=int(seed), grad_clip=self.grad_clip,
+                           checkpoint_every=self.checkpoint_every)
+
+    def make_mlra(self, ablation: AblationConfig) -> MLRA:
+        return MLRA(samples=self.mlra_samples, mode=self.mlra_mode, lam=self.mlra_lambda,
+                    initial=self.mlra_initial, enabled=ablation.mlra and ablation.motion_loss)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -333,13 +364,13 @@ class PoseManager:
         return out, valid
 
     # -- the initial pass ------------------------------------------------------------------------------------------
-    def fill(self, system: Any, dataset: Any, batch_size: int, device: Any = "cpu", mode: str = "forward",
+    def fill(self, system: Any, dataset: Any, batch_size: int, device: Any = "cpu",
              num_workers: int = 0) -> dict[str, Any]:
         """One pass of the (pre-trained) system over ``dataset`` in eval mode without gradients.
 
-        ``mode="forward"``: the full forward pass of every sample, written with :meth:`update` (its photometric
-        loss decides, as during training). ``mode="pose"``: the pose network on consecutive frames of every
-        sequence (``System.predict_relative``), stored with loss +inf. Use an un-augmented dataset.
+        Every sample's full forward pass is written with :meth:`update`, so its photometric loss decides, as
+        during training (the authors' procedure). Use an un-augmented dataset.
+        :func:`fill_pose_manager` offers the cheaper pose-network-only pass.
         """
         import torch
         from torch.utils.data import DataLoader
@@ -351,29 +382,15 @@ class PoseManager:
         written = 0
         try:
             with torch.no_grad():
-                if mode == "forward":
-                    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
-                    for batch in loader:
-                        batch = _to_device(batch, device)
-                        out = system(batch)
-                        written += self.update(batch["sequence"], batch["frame"], out.rel_prev, out.rel_next,
-                                               out.sample_loss, batch.get("flip"), side=side)
-                elif mode == "pose":
-                    for si, number in enumerate(dataset.sequence_numbers):
-                        n = self.num_frames(number, side)
-                        motions = np.zeros((n - 1, 6), dtype=np.float32)
-                        for start in range(0, n - 1, batch_size):
-                            ks = range(start, min(start + batch_size, n - 1))
-                            a = torch.stack([_frame_tensor(dataset, si, k) for k in ks]).to(device)
-                            b = torch.stack([_frame_tensor(dataset, si, k + 1) for k in ks]).to(device)
-                            motions[start:start + len(ks)] = _as_numpy(system.predict_relative(a, b), np.float32)
-                        self.set_motions(number, motions, side=side)
-                        written += n - 1
-                else:
-                    raise ValueError(f"PoseManager.fill: unknown mode {mode!r}")
+                loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
+                for batch in loader:
+                    batch = _to_device(batch, device)
+                    out = system(batch)
+                    written += self.update(batch["sequence"], batch["frame"], out.rel_prev, out.rel_next,
+                                           out.sample_loss, batch.get("flip"), side=side)
         finally:
             system.train(was_training)
-        return {"mode": mode, "entries_written": int(written), "filled_fraction": self.filled_fraction(),
+        return {"mode": "forward", "entries_written": int(written), "filled_fraction": self.filled_fraction(),
                 "seconds": time.perf_counter() - t0}
 
     # -- state -----------------------------------------------------------------------------------------------------
@@ -401,13 +418,6 @@ class PoseManager:
             self._rel[key][...] = rel
             self._loss[key][...] = loss
             self._filled[key][...] = filled
-
-
-def _frame_tensor(dataset: Any, si: int, k: int) -> Any:
-    import torch
-
-    img = dataset.frame(si, k)
-    return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).to(torch.float32).div_(255.0)
 
 
 def _to_device(batch: Mapping[str, Any], device: Any) -> dict[str, Any]:
@@ -634,3 +644,332 @@ class MLRA:
         self.prev_means = None if state["prev_means"] is None else np.asarray(state["prev_means"], np.float64)
         self.prev_total = state["prev_total"]
         self.history = list(state["history"])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the fine-tuning objective: loss hook + step callback for the shared trainer
+# --------------------------------------------------------------------------------------------------------------
+
+LOG_KEYS = ("loss_origin", "loss_motion", "weighted_origin", "weighted_motion", "w_origin", "w_motion",
+            "labelled_share", "labelled_pairs", "valid_pairs", "mean_confidence", "motion_loss_share")
+
+
+class MotionHint:
+    """MotionHint's fine-tuning objective for :func:`motionhint.ssmvo.trainer.train`.
+
+    ``loss_hook(batch, output, step)`` returns ``w1 * L_origin + w2 * L_motion`` and its parts;
+    ``step_callback(batch, output, step)`` writes the batch's predictions into the Pose Manager. The object is
+    also the trainer's ``extra_state`` (Pose Manager, MLRA and the per-step history survive a resume).
+
+    ``ppnet``: the frozen PPnet (labels from ``label_source="ppnet"``), run in eval mode without gradients;
+    ``centralize``: whether that PPnet was trained on centred windows (``ppnet.json``). ``gt_poses``:
+    ``{sequence number: [N, 4, 4] ground-truth poses}`` for ``label_source="ground_truth"``.
+    With ``ablation.motion_loss`` off (the baseline) the hook returns ``output.loss`` unchanged and only logs.
+
+    ``unlabelled="keep"``: ``L_origin = output.loss`` over the whole batch and ``L_motion`` the batch mean of
+    the per-sample motion losses (0 for unlabelled samples); MLRA counts every sample. ``"skip"``: both terms
+    are means over the labelled samples only (``output.sample_losses``, the differentiable per-sample original
+    loss) and MLRA counts only those; a batch without any label contributes a zero loss (the shared trainer
+    still takes its optimizer step, where the authors' script skips it).
+    """
+
+    def __init__(self, ablation: AblationConfig, pose_manager: PoseManager | None, mlra: MLRA,
+                 ppnet: Any = None, centralize: bool = True, gt_poses: Mapping[int, np.ndarray] | None = None,
+                 side: int = 2, unlabelled: str = "keep"):
+        if unlabelled not in ("keep", "skip"):
+            raise ValueError(f"MotionHint: unlabelled must be 'keep' or 'skip', got {unlabelled!r}")
+        self.unlabelled = unlabelled
+        self.ablation = ablation
+        self.pm = pose_manager
+        self.mlra = mlra
+        self.ppnet = ppnet
+        self.centralize = bool(centralize)
+        self.side = int(side)
+        self.gt = {int(k): np.asarray(v, dtype=np.float64) for k, v in (gt_poses or {}).items()}
+        if ablation.motion_loss:
+            if pose_manager is None:
+                raise ValueError("MotionHint: the motion loss needs a Pose Manager")
+            if ablation.label_source == "ppnet" and ppnet is None:
+                raise ValueError("MotionHint: label_source 'ppnet' needs a PPnet model")
+            if ablation.label_source == "ground_truth":
+                missing = [k for (k, _side) in pose_manager.keys() if k not in self.gt]
+                if missing:
+                    raise ValueError(f"MotionHint: no ground truth for sequences {missing}")
+        if ppnet is not None:
+            ppnet.eval()
+            for p in ppnet.parameters():
+                p.requires_grad_(False)
+        self.history: dict[str, list[Any]] = {"step": [], **{k: [] for k in LOG_KEYS}}
+
+    # -- labels ----------------------------------------------------------------------------------------------------
+    def labels(self, seqs: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(label[B, 6], confidence[B], valid[B])`` for the motions ``target-1 -> target`` (unflipped frame).
+
+        Invalid rows have a zero label and confidence 0.
+        """
+        import torch
+
+        assert self.pm is not None
+        rel, valid = self.pm.windows(seqs, targets, side=self.side)
+        b = len(targets)
+        label = np.zeros((b, 6), dtype=np.float32)
+        conf = np.zeros(b, dtype=np.float32)
+        if not valid.any():
+            return label, conf, valid
+        idx = np.flatnonzero(valid)
+        if self.ablation.label_source == "ppnet":
+            from motionhint.ppnet import confidence, pseudo_label
+
+            p = next(self.ppnet.parameters())
+            with torch.no_grad():
+                lab, u = pseudo_label(self.ppnet, torch.from_numpy(rel[idx]).to(p.device, p.dtype),
+                                      centralize=self.centralize)
+                c = confidence(u) if self.ablation.use_uncertainty else torch.ones_like(u)
+            label[idx] = lab.float().cpu().numpy()
+            conf[idx] = c.float().cpu().numpy()
+        else:
+            tgt = np.stack([gt_target_in_centre(self.gt[int(s)], [int(t)])[0]
+                            for s, t in zip(seqs[idx], targets[idx])])
+            label[idx] = ground_truth_labels(rel[idx], tgt).astype(np.float32)
+            conf[idx] = 1.0
+        return label, conf, valid
+
+    # -- the trainer's hooks -----------------------------------------------------------------------------------------
+    def loss_hook(self, batch: Mapping[str, Any], output: Any, step: int) -> tuple[Any, dict[str, float]]:
+        import torch
+
+        origin = output.loss
+        b = int(output.rel_prev.shape[0])
+        nan = float("nan")
+        if not self.ablation.motion_loss:
+            logs = {"loss_origin": float(origin.detach()), "loss_motion": 0.0,
+                    "weighted_origin": float(origin.detach()), "weighted_motion": 0.0, "w_origin": 1.0,
+                    "w_motion": 0.0, "labelled_share": 0.0, "labelled_pairs": 0.0, "valid_pairs": 0.0,
+                    "mean_confidence": nan, "motion_loss_share": 0.0}
+            self._record(step, logs)
+            return origin, logs
+
+        seqs = _as_numpy(batch["sequence"], np.int64).reshape(-1)
+        frames = _as_numpy(batch["frame"], np.int64).reshape(-1)
+        flips = _as_numpy(batch["flip"], bool).reshape(-1) if "flip" in batch else np.zeros(b, bool)
+        # both pairs of every sample in one PPnet call: targets f (pair f-1 -> f) and f + 1 (pair f -> f+1)
+        label, conf, valid = self.labels(np.concatenate([seqs, seqs]), np.concatenate([frames, frames + 1]))
+        label = np.where(np.concatenate([flips, flips])[:, None], label * MIRROR, label)
+        dev = output.rel_prev.device
+        conf_t = torch.from_numpy(conf).to(dev)
+        valid_t = torch.from_numpy(valid).to(dev)
+        gate = label_gate(conf_t, valid_t, self.ablation.threshold, self.ablation.use_threshold)
+        label_t = torch.from_numpy(label).to(dev)
+        err_prev = pair_errors(label_t[:b], output.rel_prev, conf_t[:b], gate[:b])
+        err_next = pair_errors(label_t[b:], output.rel_next, conf_t[b:], gate[b:])
+        per_sample = combine_sources(err_prev, err_next, output.source_weights)
+        has_label = gate[:b] | gate[b:]
+        n_lab = int(has_label.sum())
+        if self.unlabelled == "keep":
+            motion = per_sample.mean()
+            counted = b
+        elif n_lab == b:
+            motion = per_sample.mean()
+            counted = b
+        else:
+            sample_losses = getattr(output, "sample_losses", None)
+            if sample_losses is None:
+                raise ValueError("MotionHint: unlabelled 'skip' needs SystemOutput.sample_losses")
+            keep = has_label.to(per_sample.dtype)
+            denom = float(max(n_lab, 1))
+            origin = (sample_losses * keep).sum() / denom
+            motion = (per_sample * keep).sum() / denom
+            counted = n_lab
+        w = self.mlra.weights
+        total = float(w[0]) * origin + float(w[1]) * motion
+
+        lo, lm = float(origin.detach()), float(motion.detach())
+        labelled = has_label.float().mean()
+        wo, wm = float(w[0]) * lo, float(w[1]) * lm
+        logs = {"loss_origin": lo, "loss_motion": lm, "weighted_origin": wo, "weighted_motion": wm,
+                "w_origin": float(w[0]), "w_motion": float(w[1]), "labelled_share": float(labelled),
+                "labelled_pairs": float(gate.sum()), "valid_pairs": float(valid.sum()),
+                "mean_confidence": float(conf[valid].mean()) if valid.any() else nan,
+                "motion_loss_share": wm / (wo + wm) if (wo + wm) > 0 else 0.0}
+        self._record(step, logs)
+        if self.ablation.mlra and counted > 0:
+            self.mlra.observe([lo, lm], counted)
+        return total, logs
+
+    def step_callback(self, batch: Mapping[str, Any], output: Any, step: int) -> None:
+        if not self.ablation.motion_loss or self.pm is None:
+            return
+        self.pm.update(batch["sequence"], batch["frame"], output.rel_prev, output.rel_next, output.sample_loss,
+                       batch.get("flip"), side=self.side)
+
+    def _record(self, step: int, logs: Mapping[str, float]) -> None:
+        self.history["step"].append(int(step))
+        for k in LOG_KEYS:
+            v = float(logs[k])
+            self.history[k].append(v if math.isfinite(v) else None)
+
+    # -- summaries ---------------------------------------------------------------------------------------------------
+    def summary(self) -> dict[str, Any]:
+        def mean(key: str) -> float | None:
+            vals = [v for v in self.history[key] if v is not None]
+            return float(np.mean(vals)) if vals else None
+
+        return {"steps": len(self.history["step"]), "labelled_share": mean("labelled_share"),
+                "mean_confidence": mean("mean_confidence"), "loss_origin": mean("loss_origin"),
+                "loss_motion": mean("loss_motion"), "motion_loss_share": mean("motion_loss_share"),
+                "mlra_weights": [float(v) for v in self.mlra.weights], "mlra_updates": self.mlra.updates,
+                "mlra_events": list(self.mlra.history),
+                "pose_manager_filled": None if self.pm is None else self.pm.filled_fraction()}
+
+    # -- extra_state for the trainer's checkpoint --------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        import torch
+
+        pm = {} if self.pm is None else {k: torch.from_numpy(v) for k, v in self.pm.state_dict().items()}
+        return {"pose_manager": pm, "mlra": self.mlra.state_dict(),
+                "history": {k: list(v) for k, v in self.history.items()}}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if self.pm is not None and state.get("pose_manager"):
+            self.pm.load_state_dict({k: _as_numpy(v) for k, v in state["pose_manager"].items()})
+        self.mlra.load_state_dict(state["mlra"])
+        self.history = {k: list(v) for k, v in state["history"].items()}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# one fine-tune, from loaded objects (the stage adds the file edges)
+# --------------------------------------------------------------------------------------------------------------
+
+@dataclass
+class FinetuneResult:
+    history: dict[str, Any]          # per-step curves of the objective (MotionHint.history) + MLRA events
+    summary: dict[str, Any]          # means, final MLRA weights, fill statistics, timings
+    train_history: dict[str, Any]    # what the shared trainer returned
+
+
+def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: FinetuneConfig, seed: int, *,
+                 ppnet: Any = None, centralize: bool = True, gt_poses: Mapping[int, np.ndarray] | None = None,
+                 out_dir: str | Path | None = None, resume_dir: str | Path | None = None, device: Any = "cpu",
+                 tracker: Any = None, progress: bool = True) -> FinetuneResult:
+    """Fine-tune a loaded (pre-trained) ``system`` on ``dataset`` as row ``ablation`` prescribes.
+
+    The Pose Manager is filled by one pass of the system before training (not for the baseline), then the
+    shared trainer runs with :class:`MotionHint` as loss hook, step callback and resumable extra state.
+    ``out_dir`` receives what the trainer writes (the native checkpoint and ``train_history.json``).
+    """
+    import copy
+
+    import torch
+
+    from motionhint.runtime import seed_everything
+    from motionhint.ssmvo.trainer import train
+
+    device = torch.device(device) if not isinstance(device, torch.device) else device
+    t0 = time.perf_counter()
+    side = int(getattr(dataset, "side", 2))
+    pm = PoseManager.for_dataset(dataset) if ablation.motion_loss else None
+    fill_stats: dict[str, Any] | None = None
+    system.to(device)
+    if pm is not None:
+        seed_everything(seed)
+        plain = copy.copy(dataset)            # the same frames (and frame cache), without augmentation
+        plain.augment = False
+        fill_stats = fill_pose_manager(pm, system, plain, cfg.predict_batch, device, cfg.fill)
+    if ppnet is not None:
+        ppnet.to(device)
+    mh = MotionHint(ablation, pm, cfg.make_mlra(ablation),
+                    ppnet=ppnet if ablation.label_source == "ppnet" else None, centralize=centralize,
+                    gt_poses=gt_poses, side=side, unlabelled=cfg.unlabelled)
+    t1 = time.perf_counter()
+    train_history = train(system, dataset, cfg.train_config(seed), out_dir=out_dir, resume_dir=resume_dir,
+                          device=device, tracker=tracker, loss_hook=mh.loss_hook, step_callback=mh.step_callback,
+                          progress=progress, extra_state=mh)
+    t2 = time.perf_counter()
+    history = {k: list(v) for k, v in mh.history.items()}
+    history["mlra_events"] = list(mh.mlra.history)
+    summary = mh.summary()
+    summary.update(fill=fill_stats, fill_seconds=t1 - t0, train_seconds=t2 - t1,
+                   global_step=int(train_history.get("global_step", 0)),
+                   samples_per_step=cfg.batch_size, unlabelled=cfg.unlabelled)
+    return FinetuneResult(history=history, summary=summary, train_history=train_history)
+
+
+def fill_pose_manager(pm: PoseManager, system: Any, dataset: Any, batch_size: int, device: Any,
+                      mode: str = "forward") -> dict[str, Any]:
+    """:meth:`PoseManager.fill`; ``mode="pose"`` reads the frames through :mod:`motionhint.ssmvo.inference`."""
+    if mode == "forward":
+        return pm.fill(system, dataset, batch_size, device)
+    if mode != "pose":
+        raise ValueError(f"fill_pose_manager: unknown mode {mode!r}")
+    from motionhint.kitti import KittiOdometry
+    from motionhint.ssmvo.inference import predict_relative_pairs
+
+    t0 = time.perf_counter()
+    kitti = KittiOdometry(dataset.root)
+    side = int(getattr(dataset, "side", 2))
+    written = 0
+    for name, number in zip(dataset.sequences, dataset.sequence_numbers):
+        seq = kitti.sequence(name, validate=False)
+        n = pm.num_frames(number, side)
+        rel = predict_relative_pairs(system, seq, range(n - 1), dataset.height, dataset.width, batch_size,
+                                     device, side=side)
+        pm.set_motions(number, rel, side=side)
+        written += n - 1
+    return {"mode": mode, "entries_written": written, "filled_fraction": pm.filled_fraction(),
+            "seconds": time.perf_counter() - t0}
+
+
+def write_predictions(system: Any, dataset_root: str | Path, sequences: Sequence[str], out_dir: str | Path,
+                      height: int, width: int, batch_size: int, device: Any) -> dict[str, Any]:
+    """``<out_dir>/trajectories/NN.txt`` (KITTI, every frame) and ``<out_dir>/depth/NN.npz`` (``depth``
+    float16 ``[N, H, W]``, ``frames``) of each test sequence; returns the frame counts and median steps."""
+    from motionhint.fileio import atomic_path
+    from motionhint.kitti import KittiOdometry
+    from motionhint.ssmvo.inference import median_step, predict_depth_sequence, predict_trajectory
+    from motionhint.trajectory import write_trajectory
+
+    kitti = KittiOdometry(dataset_root)
+    out = Path(out_dir)
+    info: dict[str, Any] = {}
+    for name in sequences:
+        seq = kitti.sequence(name)
+        traj = predict_trajectory(system, seq, height, width, batch_size, device)
+        write_trajectory(out / "trajectories" / f"{seq.name}.txt", traj, "kitti")
+        depth = predict_depth_sequence(system, seq, height, width, batch_size, device)
+        target = out / "depth" / f"{seq.name}.npz"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(target) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, depth=depth, frames=np.arange(len(depth), dtype=np.int64))
+        info[seq.name] = {"frames": len(traj), "median_step": median_step(traj)}
+    return info
+
+
+def ground_truth_poses(dataset_root: str | Path, sequences: Sequence[str]) -> dict[int, np.ndarray]:
+    """``{sequence number: [N, 4, 4]}`` ground truth of the training sequences (the "w/o PPnet" labels)."""
+    from motionhint.kitti import KittiOdometry
+
+    kitti = KittiOdometry(dataset_root)
+    out = {}
+    for name in sequences:
+        traj = kitti.ground_truth(name)
+        if traj is None:
+            raise DatasetError(f"label_source 'ground_truth' needs the ground truth of training sequence {name}",
+                               kitti.pose_path(name))
+        out[int(name)] = traj.poses
+    return out
+
+
+def folder_digest(path: str | Path) -> str:
+    """A short hash of every file's name and bytes under ``path`` (a model folder), in sorted order."""
+    import hashlib
+
+    h = hashlib.sha256()
+    root = Path(path)
+    for p in sorted(q for q in root.rglob("*") if q.is_file()):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(b"\0")
+        with open(p, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()[:12]

@@ -384,21 +384,22 @@ def matrix_to_axis_angle_torch(R: "torch.Tensor") -> "torch.Tensor":
     th = torch.atan2(torch.where(small | zero, torch.zeros_like(s), s), c)
     factor = torch.where(small, 1.0 + s2 / 6.0 + 3.0 * s2 * s2 / 40.0, th / s)
     r = w * factor[..., None]
+    # near-pi branch, computed for every element (no host synchronisation) and selected with where();
+    # its inputs are clamped so that the unselected elements stay finite in the forward and backward pass
     near_pi = c < _NEAR_PI_COS
-    if bool(near_pi.any()):
-        cp = torch.clamp(c, -1.0, _NEAR_PI_COS)             # only used where near_pi
-        eye = torch.eye(3, dtype=R.dtype, device=R.device)
-        S = 0.5 * (R + R.transpose(-1, -2))
-        aa = (S - cp[..., None, None] * eye) / (1.0 - cp)[..., None, None]
-        diag = torch.diagonal(aa, dim1=-2, dim2=-1)
-        i = torch.argmax(diag, dim=-1)
-        col = torch.gather(aa, -1, i[..., None, None].expand(aa.shape[:-1] + (1,)))[..., 0]
-        dii = torch.gather(diag, -1, i[..., None])[..., 0]
-        axis = col / torch.sqrt(torch.clamp(dii, min=1e-30))[..., None]
-        axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True)
-        sign = torch.where((axis * w).sum(-1) < 0, -torch.ones_like(c), torch.ones_like(c))
-        r_pi = axis * (sign * th)[..., None]                  # th = atan2(s, c) wherever c < 0
-        r = torch.where(near_pi[..., None], r_pi, r)
+    cp = torch.clamp(c, -1.0, _NEAR_PI_COS)
+    eye = torch.eye(3, dtype=R.dtype, device=R.device)
+    S = 0.5 * (R + R.transpose(-1, -2))
+    aa = (S - cp[..., None, None] * eye) / (1.0 - cp)[..., None, None]      # a a^T where near pi
+    diag = torch.diagonal(aa, dim1=-2, dim2=-1)
+    i = torch.argmax(diag, dim=-1)
+    col = torch.gather(aa, -1, i[..., None, None].expand(aa.shape[:-1] + (1,)))[..., 0]
+    dii = torch.gather(diag, -1, i[..., None])[..., 0]
+    axis = col / torch.sqrt(torch.clamp(dii, min=1e-30))[..., None]
+    axis = axis / torch.clamp(torch.linalg.vector_norm(axis, dim=-1, keepdim=True), min=1e-30)
+    sign = torch.where((axis * w).sum(-1) < 0, -torch.ones_like(c), torch.ones_like(c))
+    r_pi = axis * (sign * th)[..., None]                      # th = atan2(s, c) wherever c < 0
+    r = torch.where(near_pi[..., None], r_pi, r)
     return r
 
 

@@ -217,7 +217,12 @@ def trajectories_params(section: Any, where: str = "trajectories") -> Trajectori
     for name, value in sources.items():
         if not isinstance(name, str) or not name or "/" in name:
             raise ParamsError(f"{where}.sources: bad source name {name!r}", "params.yaml")
-        built[name] = from_dict(SourceParams, value, f"{where}.sources.{name}")
+        # ``run`` is built on its own so that its messages name the key at fault (a Union hides them)
+        run = value.get("run") if isinstance(value, dict) else None
+        rest = {k: v for k, v in value.items() if k != "run"} if isinstance(value, dict) else value
+        built[name] = from_dict(SourceParams, rest, f"{where}.sources.{name}")
+        if run is not None:
+            built[name].run = from_dict(RunParams, run, f"{where}.sources.{name}.run")
     return TrajectoriesParams(
         out=out, sources=built,
         import_=from_dict(ImportParams, section.get("import"), f"{where}.import"),
@@ -341,12 +346,18 @@ def _run_breaks(frames: np.ndarray, poses: np.ndarray, offset: int, p: ImportPar
     log_r = np.where(enough & same_sign, np.minimum(np.abs(log_w), np.abs(log_a)), 0.0)
     cand = log_r > math.log(p.scale_ratio)
     scale = np.zeros(m - 1, dtype=bool)
-    # non-maximum suppression: of each run of neighbouring candidates keep the strongest one
+    # Of each run of neighbouring candidates keep one: the step between the two maps is measured half in one
+    # map and half in the other, so it is the odd one out among its neighbours; score = strength + oddness.
     idx = np.flatnonzero(cand)
     if len(idx):
+        tiny = 1e-12 * max(float(np.max(v)), 1e-300)
+        lv = np.log(np.maximum(v, tiny))
+        odd = np.zeros(m - 1)
+        if m > 3:
+            odd[1:-1] = np.abs(lv[1:-1] - 0.5 * (lv[:-2] + lv[2:]))
         groups = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
-        for g in groups:
-            scale[g[np.argmax(log_r[g])]] = True
+        for grp in groups:
+            scale[grp[np.argmax(log_r[grp] + odd[grp])]] = True
     # a jump or a rotation break already explains a scale change next to it
     for i in np.flatnonzero(scale):
         lo, hi = max(0, i - p.window), min(m - 1, i + p.window + 1)

@@ -138,19 +138,17 @@ def read_keyframes(path: str | Path, fmt: str, frame_times: np.ndarray | None,
 # errors against ground truth
 # ----------------------------------------------------------------------------------------------------------
 
-def _kitti_metrics() -> Callable[..., dict[str, Any]]:
-    from motionhint import evaluation
+def _kitti_metrics(gt: Trajectory, pred: Trajectory, quality: QualityParams) -> dict[str, Any]:
+    """The evaluation module's KITTI metrics (kitti-odom-eval semantics) after 7-DoF alignment."""
+    from motionhint.evaluation import evaluate_odometry
 
-    fn = getattr(evaluation, "kitti_metrics", None)
-    if fn is None:  # pragma: no cover - depends on the evaluation module's API
-        raise MotionHintError("motionhint.evaluation has no kitti_metrics(gt, pred, ...)")
-    return fn
+    return evaluate_odometry(gt, pred, align="7dof", segment_lengths=tuple(quality.metrics_segment_lengths),
+                             step_size=quality.metrics_step_size).summary()
 
 
 def segment_errors(result: importer.ImportResult, gt: Trajectory, quality: QualityParams) -> dict[str, Any]:
     """t_err, r_err and ATE of every kept segment, each aligned on its own (7-DoF), and their length-weighted
     means (weights: ground-truth path length of each segment)."""
-    metrics = _kitti_metrics()
     if gt.frames is None:
         gt = Trajectory(gt.poses, np.arange(len(gt), dtype=np.int64))
     gt_index = {int(f): i for i, f in enumerate(gt.frames.tolist())}
@@ -169,16 +167,18 @@ def segment_errors(result: importer.ImportResult, gt: Trajectory, quality: Quali
         p = result.poses[sel][have]
         entry["length_m"] = importer.segment_path_length(g)
         try:
-            m = metrics(Trajectory(g.copy(), frames.copy()), Trajectory(p.copy(), frames.copy()), align="7dof",
-                        segment_lengths=tuple(quality.metrics_segment_lengths), step_size=quality.metrics_step_size)
+            m = _kitti_metrics(Trajectory(g.copy(), frames.copy()), Trajectory(p.copy(), frames.copy()), quality)
         except MotionHintError as e:
             entry["skipped"] = e.reason
             per.append(entry)
             continue
-        for key in ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg", "scale"):
+        for key in ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg", "scale", "n_segments"):
             if key in m:
                 v = m[key]
-                entry[key] = None if v is None or not np.isfinite(float(v)) else float(v)
+                if key == "n_segments":
+                    entry[key] = int(v)
+                else:
+                    entry[key] = None if v is None or not np.isfinite(float(v)) else float(v)
         per.append(entry)
     out: dict[str, Any] = {"align": "7dof per segment", "per_segment": per}
     out.update(importer.combine_segment_metrics([s for s in per if "skipped" not in s]))

@@ -559,19 +559,29 @@ def median_step(segments: Sequence[Segment]) -> float:
 # ==============================================================================================================
 
 def _ground_truth_segments(dataset_root: Path, sequences: Sequence[str], skipped: list[str]) -> list[Segment]:
-    from motionhint.kitti import KittiOdometry
+    """Ground-truth poses of ``sequences``: ``KittiOdometry(root).ground_truth(NN)``.
 
-    kitti = KittiOdometry(dataset_root)
+    A root with ``poses/`` but no ``sequences/`` (poses only, e.g. the KITTI ground-truth download) is
+    enough for PPnet: its ``poses/NN.txt`` are read directly.
+    """
+    from motionhint.kitti import KittiOdometry
+    from motionhint.trajectory import read_trajectory
+
+    poses_only = (dataset_root / "poses").is_dir() and not (dataset_root / "sequences").is_dir()
+    kitti = None if poses_only else KittiOdometry(dataset_root)
     out = []
     for seq in sequences:
-        traj = kitti.ground_truth(seq)
+        if kitti is not None:
+            traj = kitti.ground_truth(seq)
+        else:
+            path = dataset_root / "poses" / f"{seq}.txt"
+            traj = read_trajectory(path, "kitti") if path.is_file() else None
         if traj is None:
-            msg = f"ground_truth/{seq}: no ground-truth poses under {dataset_root}; sequence skipped"
+            msg = f"{GROUND_TRUTH}/{seq}: no ground-truth poses under {dataset_root}; sequence skipped"
             warnings.warn(msg, stacklevel=3)
             skipped.append(msg)
             continue
-        poses = np.asarray(traj.poses, dtype=np.float64)
-        out.append(Segment(f"{GROUND_TRUTH}/{seq}", seq, poses, 0))
+        out.append(Segment(f"{GROUND_TRUTH}/{seq}", seq, np.asarray(traj.poses, dtype=np.float64), 0))
     return out
 
 
@@ -816,7 +826,7 @@ def train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tra
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
         model.eval()
         train_loss = total / n
         val_loss = _batched_loss(model, Xv, Yv, tp.gamma, tp.k)

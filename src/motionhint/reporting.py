@@ -207,3 +207,23 @@ def load_table_inputs(metrics_dir: Path, row_keys: Sequence[str]) -> dict[str, d
             raise FormatError("expected a 'sequences' mapping of per-sequence metrics", path)
         out[key] = seqs
     return out
+
+
+def reports_index(tables: dict[str, list[str]], figures: dict[str, str], data_note: str,
+                  profile: str, pipeline: str) -> str:
+    """The text of reports/README.md: what each file is and which data and profile produced it."""
+    lines = ["# Reports", "",
+             f"Produced by `dvc repro` ({pipeline}) with the **{profile}** profile on {data_note}.", "",
+             "Numbers on the embedded synthetic benchmark are not comparable with the paper's KITTI numbers; "
+             "each table shows both, and the relative ATE change against the baseline is what carries over.", "",
+             "## Tables", ""]
+    titles = {k: v.get("title", k) for k, v in paper_numbers()["tables"].items()}
+    for name, rows in tables.items():
+        lines.append(f"- [{titles.get(name, name)}]({name}.md) ([LaTeX]({name}.tex)): rows "
+                     + ", ".join(f"`{r}`" for r in rows))
+    lines += ["", "## Figures", ""]
+    for path, what in figures.items():
+        lines.append(f"- [{Path(path).name}]({path}): {what}")
+    lines += ["", "The per-stage metrics are in `metrics/` (`dvc metrics show`), the plot data in `plots/` "
+                  "(`dvc plots show`), and every run in MLflow (`make ui`)."]
+    return "\n".join(lines) + "\n"

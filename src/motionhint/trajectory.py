@@ -61,10 +61,10 @@ _SPLIT_COMMA = re.compile(r"[,\s]+")
 # Trajectory
 # --------------------------------------------------------------------------------------------------------------
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False, repr=False)
 class Trajectory:
     """Camera-to-world poses ``[N, 4, 4]`` float64, optional frame indices ``[N]`` int64 and timestamps
-    ``[N]`` float64 seconds. ``[N, 3, 4]`` poses are completed to 4x4."""
+    ``[N]`` float64 seconds. ``[N, 3, 4]`` poses are completed to 4x4. (No ``==``: compare the arrays.)"""
 
     poses: np.ndarray
     frames: np.ndarray | None = None
@@ -100,6 +100,14 @@ class Trajectory:
 
     def __len__(self) -> int:
         return int(self.poses.shape[0])
+
+    def __repr__(self) -> str:
+        parts = [f"{len(self)} poses"]
+        if self.frames is not None and len(self):
+            parts.append(f"frames {int(self.frames[0])}..{int(self.frames[-1])}")
+        if self.stamps is not None and len(self):
+            parts.append(f"stamps {self.stamps[0]:.6f}..{self.stamps[-1]:.6f} s")
+        return f"Trajectory({', '.join(parts)})"
 
     @property
     def positions(self) -> np.ndarray:
@@ -269,6 +277,14 @@ def _check_increasing(path: Path, values: np.ndarray, linenos: np.ndarray, what:
                           path, int(linenos[i]))
 
 
+def _ns_value(tok: str) -> int | float:
+    """A nanosecond timestamp token: an exact int where it is written as one, else a float."""
+    try:
+        return int(tok)
+    except ValueError:
+        return float(tok)
+
+
 def read_trajectory(path: str | Path, fmt: str = "auto", *, rotation_tol: float = ROTATION_TOL,
                     quat_norm_tol: float = QUAT_NORM_TOL) -> Trajectory:
     """Read a trajectory file (see the module docstring for the formats).
@@ -303,10 +319,17 @@ def read_trajectory(path: str | Path, fmt: str = "auto", *, rotation_tol: float 
         return Trajectory(geometry.to_homogeneous(P), frames=frames, stamps=None)
 
     # tum / euroc-ns
-    stamps = data[:, 0] * (1e-9 if fmt == "euroc-ns" else 1.0)
     if fmt == "euroc-ns":
-        _check_increasing(path, data[:, 0], linenos, "timestamp")
+        # nanosecond stamps beyond 2^53 are not exact in float64: compare them as integers where they are
+        ns = [_ns_value(_tokens(lines[k - 1], fmt)[0]) for k in linenos.tolist()]
+        for i in range(1, len(ns)):
+            if ns[i] <= ns[i - 1]:
+                kind = "duplicate" if ns[i] == ns[i - 1] else "decreasing"
+                raise FormatError(f"{kind} timestamp: {ns[i]} after {ns[i - 1]} (line {int(linenos[i - 1])}); "
+                                  "timestamps must increase strictly", path, int(linenos[i]))
+        stamps = np.array([float(v) * 1e-9 if isinstance(v, float) else v / 10 ** 9 for v in ns])
     else:
+        stamps = data[:, 0].copy()
         _check_increasing(path, stamps, linenos, "timestamp")
     q = data[:, 4:8]
     qn = np.linalg.norm(q, axis=1)

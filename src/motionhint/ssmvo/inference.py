@@ -18,7 +18,8 @@ from motionhint.ssmvo.data import load_image_resized
 from motionhint.trajectory import Trajectory
 
 __all__ = ["predict_trajectory", "predict_relative_pairs", "predict_depth_sequence", "median_step",
-           "iter_frames"]
+           "median_step_of_motions", "iter_frames", "step_scale",
+           "sequence_depth_metrics"]
 
 
 def _device(device: Any) -> torch.device:
@@ -89,25 +90,16 @@ def predict_relative_pairs(system: Any, sequence: Any, starts: Iterable[int], he
 
     with _EvalMode(system):
         for ids, imgs in iter_frames(sequence, needed, height, width, side=side, chunk=max(2, batch_size)):
-            t = _to_tensor(imgs, device)
-            for f, img in zip(ids, t):
+            for f, img in zip(ids, _to_tensor(imgs, device)):
                 cache[f] = img
                 if f - 1 in pos:
                     pending.append(f - 1)
                 if len(pending) >= batch_size:
                     flush(pending)
-                    for s in pending:          # frames no pending pair needs any more
-                        if s not in pos or s + 1 not in pos:
-                            cache.pop(s, None)
                     pending = []
-            # drop what no future pair needs
-            for f in list(cache):
-                if f + 1 in pos and (f + 1) not in cache:
-                    continue   # pair (f, f+1) still to come
-                if f in pos and f + 1 not in cache:
-                    continue
-                if not any(p in (f, f - 1) for p in pending):
-                    cache.pop(f)
+                    # keep only frames that start a pair whose second frame is still to come
+                    for g in [g for g in cache if not (g in pos and g + 1 > f)]:
+                        del cache[g]
         if pending:
             flush(pending)
     if not np.all(np.isfinite(out)):
@@ -155,8 +147,7 @@ def predict_depth_sequence(system: Any, sequence: Any, height: int, width: int, 
 
 
 def median_step(traj: Any) -> float:
-    """Median translation norm of the steps of a trajectory (or of ``[N, 4, 4]`` poses, or of ``[M, 6]`` /
-    ``[M, 4, 4]`` motions passed as ``rel=``-style arrays via :func:`median_step_of_motions`)."""
+    """Median translation norm of the steps ``inv(G_{k-1}) @ G_k`` of a Trajectory (or of poses ``[N, 4, 4]``)."""
     poses = traj.poses if isinstance(traj, Trajectory) else np.asarray(traj, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) < 2:
         raise ValueError("median_step: need a trajectory of at least 2 poses [N, 4, 4]")
@@ -176,3 +167,68 @@ def median_step_of_motions(rel: Any) -> float:
     if len(t) == 0:
         raise ValueError("median_step_of_motions: no motions")
     return float(np.median(np.linalg.norm(t, axis=-1)))
+
+
+def step_scale(system: Any, kitti: Any, sequences: Sequence[str], height: int, width: int, stride: int = 1,
+               batch_size: int = 16, device: Any = "auto", side: int = 2) -> dict[str, Any]:
+    """The scale of the predicted steps on ``sequences``: the median translation norm of the motions
+    ``k -> k + 1`` for ``k = 0, stride, 2 stride, ...`` of every sequence (pooled), and the same on the
+    ground truth where ``kitti.ground_truth(name)`` has one (``None`` when no listed sequence has any)."""
+    if stride < 1:
+        raise ValueError("step_scale: stride must be >= 1")
+    pred_all, gt_all = [], []
+    per_pred: dict[str, float] = {}
+    per_gt: dict[str, float] = {}
+    for name in sequences:
+        seq = kitti.sequence(name)
+        n = int(seq.num_frames)
+        if n < 2:
+            continue
+        starts = np.arange(0, n - 1, stride)
+        rel = predict_relative_pairs(system, seq, starts, height, width, batch_size, device, side)
+        norms = np.linalg.norm(rel[:, :3], axis=-1)
+        per_pred[str(name)] = float(np.median(norms))
+        pred_all.append(norms)
+        gt = kitti.ground_truth(name)
+        if gt is not None:
+            g = geometry.absolute_to_relative(gt.poses)[starts]
+            gn = np.linalg.norm(g[:, :3, 3], axis=-1)
+            per_gt[str(name)] = float(np.median(gn))
+            gt_all.append(gn)
+    if not pred_all:
+        raise ValueError("step_scale: no sequence with at least 2 frames")
+    out: dict[str, Any] = {
+        "median_step_m": float(np.median(np.concatenate(pred_all))),
+        "median_step_per_sequence": per_pred,
+        "gt_median_step_m": float(np.median(np.concatenate(gt_all))) if gt_all else None,
+        "gt_median_step_per_sequence": per_gt,
+        "step_stride": int(stride),
+        "steps_used": int(sum(len(p) for p in pred_all)),
+    }
+    if out["gt_median_step_m"]:
+        out["step_scale_ratio"] = out["median_step_m"] / out["gt_median_step_m"]
+    return out
+
+
+def sequence_depth_metrics(pred: np.ndarray, sequence: Any, frames: Sequence[int] | None = None,
+                           **kwargs: Any) -> dict[str, Any] | None:
+    """Depth metrics (:func:`motionhint.evaluation.depth_metrics`, median scaling by default) of predictions
+    ``[N, h, w]`` against the sequence's ground-truth depth (predictions resized to its size), or None when the
+    sequence has no depth."""
+    from motionhint.evaluation import depth_metrics, resize_depth
+
+    frames = list(range(len(pred))) if frames is None else [int(f) for f in frames]
+    if len(frames) != len(pred):
+        raise ValueError("sequence_depth_metrics: one frame index per prediction needed")
+    if not frames or sequence.depth_path(frames[0]) is None:
+        return None
+    gts, preds = [], []
+    for k, f in enumerate(frames):
+        gt = sequence.load_depth(f)
+        if gt is None:
+            continue
+        gts.append(gt)
+        preds.append(resize_depth(pred[k].astype(np.float32), gt.shape))
+    if not gts:
+        return None
+    return depth_metrics(np.stack(preds), np.stack(gts), **kwargs)

@@ -18,7 +18,7 @@ from motionhint.geometry import axis_angle_to_matrix_torch
 
 __all__ = [
     "Conv3x3", "ConvBlock", "upsample_nearest", "disp_to_depth", "pixel_grid", "backproject", "project",
-    "sample", "transformation_from_parameters", "euler_to_matrix", "pose_vec_euler_to_matrix",
+    "sample", "inverse_warp", "transformation_from_parameters", "euler_to_matrix", "pose_vec_euler_to_matrix",
     "ssim_map", "gradient_x", "gradient_y", "edge_aware_smoothness", "mean_normalise", "resize_area",
     "normalise_image", "IMAGE_MEAN", "IMAGE_STD",
 ]
@@ -144,6 +144,28 @@ def project(points: torch.Tensor, K: torch.Tensor, T: torch.Tensor, height: int,
 def sample(img: torch.Tensor, grid: torch.Tensor, padding_mode: str = "border") -> torch.Tensor:
     """Bilinear sampling of ``img`` at ``grid`` (``align_corners=True``, matching :func:`project`)."""
     return F.grid_sample(img, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
+
+
+def inverse_warp(src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: torch.Tensor, K_inv: torch.Tensor,
+                 padding_mode: str = "border", min_z: float | None = None,
+                 extra: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Warp a source image into the target view.
+
+    ``depth (B, 1, H, W)`` is the target's depth, ``T (B, 4, 4)`` maps target-frame points into the source
+    frame. Returns ``(warped (B, C, H, W), valid (B, 1, H, W) float, z (B, 1, H, W), warped_extra)``:
+    ``valid`` marks pixels whose sampling point lies inside the source image, ``z`` is the depth of the
+    target's points in the source frame, and ``extra`` (e.g. the source's own depth map) is sampled at the
+    same points. With ``padding_mode="zeros"`` points outside are moved far outside, so that they read
+    exactly zero instead of a blend with the zero border (as SC-Depth does).
+    """
+    b, _, h, w = depth.shape
+    grid, z = project(backproject(depth, K_inv), K, T, h, w, min_z=min_z)
+    inside = (grid.abs() <= 1).all(-1)                                              # (B, H, W)
+    if padding_mode == "zeros":
+        grid = torch.where((grid.abs() > 1).any(-1, keepdim=True), torch.full_like(grid, 2.0), grid)
+    warped = sample(src, grid, padding_mode)
+    warped_extra = None if extra is None else sample(extra, grid, padding_mode)
+    return warped, inside.unsqueeze(1).to(depth.dtype), z, warped_extra
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -44,19 +44,20 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Literal, Union
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Sampler
 
-from motionhint.config import params_hash, require, to_dict
+from motionhint.config import from_dict, params_hash, require, to_dict
 from motionhint.errors import CheckpointError, DatasetError, MotionHintError
 from motionhint.fileio import atomic_path, write_json
 
 __all__ = ["TrainConfig", "train", "TrainingInterrupted", "DistInfo", "dist_info", "is_main_process",
            "EpochBatchSampler", "lr_at", "step_seed", "CHECKPOINT_NAME", "HISTORY_NAME", "to_device",
-           "disparity_image"]
+           "disparity_image", "PretrainCommon", "PretrainSystemParams", "PretrainSettings",
+           "load_pretrain_settings"]
 
 CHECKPOINT_NAME = "last.pt"
 HISTORY_NAME = "train_history.json"
@@ -105,6 +106,78 @@ class TrainingInterrupted(MotionHintError):
     """Training stopped on SIGTERM after saving its state; running again resumes."""
 
     exit_code = 128 + int(signal.SIGTERM)
+
+
+@dataclass
+class PretrainCommon:
+    """``pretrain.common``: what both systems share (the fine-tuner reads it too)."""
+
+    height: int = 96
+    width: int = 320
+    augment: bool = True
+    cache: Union[bool, Literal["memory"]] = "memory"   # false | true (per worker) | memory (built once)
+    inference_batch_size: int = 16
+    step_stride: int = 1           # median_step_m uses the motions k -> k + 1 for k = 0, stride, 2 stride, ...
+    train: dict[str, Any] = field(default_factory=dict)   # TrainConfig keys
+
+    def validate(self, where: str) -> None:
+        require(self.height >= 32 and self.height % 32 == 0, f"{where}.height", "must be a multiple of 32")
+        require(self.width >= 32 and self.width % 32 == 0, f"{where}.width", "must be a multiple of 32")
+        require(self.inference_batch_size >= 1, f"{where}.inference_batch_size", "must be >= 1")
+        require(self.step_stride >= 1, f"{where}.step_stride", "must be >= 1")
+        from_dict(TrainConfig, self.train, f"{where}.train")
+
+
+@dataclass
+class PretrainSystemParams:
+    """``pretrain.<system>``: the model configuration, training overrides, an optional starting checkpoint."""
+
+    init_from: str = ""            # a published checkpoint folder (MonoDepth2 / SC-Depth format); "" = scratch
+    model: dict[str, Any] = field(default_factory=dict)   # SystemConfig keys (height/width: pretrain.common)
+    train: dict[str, Any] = field(default_factory=dict)   # TrainConfig keys, over pretrain.common.train
+
+
+@dataclass
+class PretrainSettings:
+    """Everything a stage needs about one system, resolved from params.yaml."""
+
+    system: str
+    height: int
+    width: int
+    augment: bool
+    cache: Any
+    inference_batch_size: int
+    step_stride: int
+    init_from: str
+    model: Any                     # motionhint.ssmvo.systems.SystemConfig
+    train: TrainConfig
+
+
+def load_pretrain_settings(params: dict[str, Any], system: str) -> PretrainSettings:
+    """Resolve ``pretrain.common`` + ``pretrain.<system>`` (strictly) for ``system``.
+
+    The training seed defaults to the top-level ``seed``; the model's height and width are
+    ``pretrain.common``'s (setting them under ``model`` is an error).
+    """
+    from motionhint.config import get_section
+    from motionhint.errors import ParamsError
+    from motionhint.ssmvo.systems import SYSTEMS, SystemConfig
+
+    if system not in SYSTEMS:
+        raise ParamsError(f"unknown system '{system}' (known: {', '.join(sorted(SYSTEMS))})", "params.yaml")
+    common = from_dict(PretrainCommon, get_section(params, "pretrain.common"), "pretrain.common")
+    own = from_dict(PretrainSystemParams, get_section(params, f"pretrain.{system}"), f"pretrain.{system}")
+    for key in ("height", "width"):
+        if key in own.model:
+            raise ParamsError(f"pretrain.{system}.model.{key}: set pretrain.common.{key} instead", "params.yaml")
+    model = from_dict(SystemConfig, {**own.model, "height": common.height, "width": common.width},
+                      f"pretrain.{system}.model")
+    seed = params.get("seed", 0)
+    train_cfg = from_dict(TrainConfig, {"seed": seed, **common.train, **own.train}, f"pretrain.{system}.train")
+    return PretrainSettings(system=system, height=common.height, width=common.width, augment=common.augment,
+                            cache=common.cache, inference_batch_size=common.inference_batch_size,
+                            step_stride=common.step_stride, init_from=own.init_from, model=model,
+                            train=train_cfg)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -1,0 +1,91 @@
+"""Run the pipeline from scratch, stage by stage, and record wall time and peak memory per stage.
+
+    python bench/pipeline_profile.py [--profile default|smoke] [--keep]
+
+Works in a fresh copy of the project (a temporary git + DVC repository), so the workspace is untouched; writes
+reports/pipeline_profile.json here and prints the figures as one JSON object on its last line.
+Peak memory is the maximum resident set size of the stage's process tree (os.wait4's ru_maxrss).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--profile", default="default", help="profile to run (default: the committed params.yaml)")
+    ap.add_argument("--keep", action="store_true", help="keep the temporary project copy")
+    ap.add_argument("--out", default=str(ROOT / "reports" / "pipeline_profile.json"))
+    args = ap.parse_args()
+
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
+    env.pop("DVC_ROOT", None)
+    tmp = Path(tempfile.mkdtemp(prefix="motionhint-profile-"))
+    proj = tmp / "proj"
+    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
+                           text=True, check=True).stdout.split("\n")
+    for f in filter(None, files):
+        if (ROOT / f).is_file():
+            (proj / f).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / f, proj / f)
+    run = lambda *c: subprocess.run(list(c), cwd=proj, env=env, check=True, capture_output=True, text=True)
+    run("git", "init", "-q")
+    if args.profile != "default":
+        run(sys.executable, "-m", "motionhint", "profile", args.profile)
+    run("git", "add", "-A")
+    run("git", "-c", "user.name=bench", "-c", "user.email=bench@localhost", "commit", "-qm", "profile")
+    run(sys.executable, "-m", "motionhint", "tracking-init")
+    names = [s for s in run(sys.executable, "-m", "dvc", "stage", "list", "--names-only").stdout.split() if s]
+
+    stages = []
+    t_all = time.perf_counter()
+    for name in names:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "dvc", "repro", "--single-item", name], cwd=proj, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        out = proc.stdout.read()
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        wall = time.perf_counter() - t0
+        rec = {"stage": name, "wall_s": round(wall, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
+               "rc": proc.returncode}
+        stages.append(rec)
+        print(json.dumps(rec), file=sys.stderr, flush=True)
+        if proc.returncode != 0:
+            print(out[-4000:], file=sys.stderr)
+            break
+    total = time.perf_counter() - t_all
+    result = {"profile": args.profile, "total_wall_s": round(total, 1),
+              "total_wall_min": round(total / 60, 2),
+              "peak_rss_mb": max((s["peak_rss_mb"] for s in stages), default=0.0),
+              "ok": all(s["rc"] == 0 for s in stages) and len(stages) == len(names),
+              "stages": stages, "cpu_count": os.cpu_count()}
+    for t in ("table1", "table2", "table3"):
+        p = proj / "reports" / f"{t}.md"
+        if p.exists():
+            result[f"{t}_md"] = p.read_text()
+    out_path = Path(args.out)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    out_path.write_text(json.dumps(result, indent=2) + "\n")
+    if not args.keep:
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        print(f"project copy kept at {proj}", file=sys.stderr)
+    summary = {k: v for k, v in result.items() if not k.endswith("_md")}
+    print(json.dumps(summary))
+    return 0 if result["ok"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

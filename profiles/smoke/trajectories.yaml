@@ -1,0 +1,10 @@
+# Smoke profile: the synthetic sequences are 60-140 frames long (tens of metres), so the report's t_err / r_err
+# use short segments (KITTI's 100-800 m would leave them null), and the gate is looser: a late map
+# initialisation costs a larger share of a short sequence, and t_err over a few metres says little about a
+# trajectory's usefulness, so it is reported but does not drop anything. Segments keep PPnet's 21 frames.
+trajectories:
+  quality:
+    min_coverage: 0.3
+    max_t_err_pct: null
+    metrics_segment_lengths: [2, 5, 10, 20]
+    metrics_step_size: 2

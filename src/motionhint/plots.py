@@ -1,0 +1,120 @@
+"""Figures: plain functions that build matplotlib figures, and :func:`save_figure` to write them.
+
+Figures are ``matplotlib.figure.Figure`` objects made without pyplot (no global figure state, no GUI
+backend; safe in stage scripts and tests).
+
+Trajectories are drawn with matplotlib directly rather than with ``evo.tools.plot.traj``: for a 2-D x-z
+view that function is one ``ax.plot`` call, while importing ``evo.tools.plot`` costs 2-4 s on the reference
+machine (seaborn, pandas), switches the matplotlib backend, restyles matplotlib globally through seaborn
+and writes ``~/.evo/settings.json`` on first use -- side effects a stage should not have.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["new_figure", "save_figure", "trajectory_figure", "segment_error_figure"]
+
+GT_COLOR = "#222222"
+PRED_COLOR = "#d62728"
+
+
+def new_figure(width: float = 6.0, height: float = 6.0, dpi: int = 100) -> Any:
+    """An empty figure with an Agg canvas (no pyplot)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=dpi, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def save_figure(fig: Any, path: str | Path, dpi: int | None = None) -> Path:
+    """Write ``fig`` atomically; the format follows the suffix of ``path`` (png, pdf, svg)."""
+    from motionhint.fileio import atomic_path
+
+    path = Path(path)
+    fmt = path.suffix.lstrip(".").lower() or "png"
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format=fmt, dpi=dpi, metadata={"Software": None} if fmt == "png" else None)
+    return path
+
+
+def _as_positions(x: Any) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 3 and a.shape[1:] in ((4, 4), (3, 4)):
+        return a[:, :3, 3]
+    if a.ndim == 2 and a.shape[1] == 3:
+        return a
+    raise ValueError(f"expected poses [N, 4, 4] or positions [N, 3], got {list(a.shape)}")
+
+
+def trajectory_figure(gt: Any, pred: Any, title: str = "", labels: tuple[str, str] = ("ground truth", "prediction"),
+                      extra: Mapping[str, Any] | None = None, size: float = 6.0) -> Any:
+    """Bird's-eye view (x right, z forward; KITTI camera axes) of aligned trajectories.
+
+    ``gt`` and ``pred`` are poses ``[N, 4, 4]`` or positions ``[N, 3]`` in the same (aligned) frame;
+    ``extra`` maps more labels to trajectories drawn in the same axes. Start points are marked.
+    """
+    fig = new_figure(size, size)
+    ax = fig.add_subplot(111)
+    series = [(labels[0], gt, GT_COLOR, "--"), (labels[1], pred, PRED_COLOR, "-")]
+    palette = ["#1f77b4", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#ff7f0e"]
+    for i, (name, traj) in enumerate((extra or {}).items()):
+        series.append((name, traj, palette[i % len(palette)], "-"))
+    for name, traj, color, style in series:
+        xyz = _as_positions(traj)
+        if len(xyz) == 0:
+            continue
+        ax.plot(xyz[:, 0], xyz[:, 2], style, color=color, label=name, linewidth=1.5)
+        ax.plot(xyz[0, 0], xyz[0, 2], "o", color=color, markersize=4)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title)
+    return fig
+
+
+def segment_error_figure(per_length: Mapping[str, Mapping[str, Any]] | Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]],
+                         title: str = "") -> Any:
+    """Translation (%) and rotation (deg/100 m) errors against segment length.
+
+    ``per_length`` is the ``per_length`` record of one evaluation (``{"100": {"t_err_pct": .., ...}}``) or a
+    list of ``(label, per_length)`` to compare several runs; lengths without segments are left out.
+    """
+    runs = [("", per_length)] if isinstance(per_length, Mapping) else list(per_length)
+    fig = new_figure(9.0, 3.6)
+    ax_t, ax_r = fig.subplots(1, 2)
+    for label, rec in runs:
+        pts = sorted((float(k), v) for k, v in rec.items()
+                     if _finite(v.get("t_err_pct")) and _finite(v.get("r_err_deg_per_100m")))
+        if not pts:
+            continue
+        L = [k for k, _ in pts]
+        t = [v["t_err_pct"] for _, v in pts]
+        r = [v["r_err_deg_per_100m"] for _, v in pts]
+        ax_t.plot(L, t, "s-", label=label or None)
+        ax_r.plot(L, r, "s-", label=label or None)
+    ax_t.set_xlabel("path length (m)")
+    ax_t.set_ylabel("translation error (%)")
+    ax_r.set_xlabel("path length (m)")
+    ax_r.set_ylabel("rotation error (deg/100 m)")
+    for ax in (ax_t, ax_r):
+        ax.grid(True, alpha=0.3)
+        ax.set_ylim(bottom=0)
+        if any(label for label, _ in runs):
+            ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)

@@ -1,0 +1,53 @@
+"""DVC stage import_trajectories@<source>: SLAM outputs -> per-frame, segmented, quality-gated trajectories.
+
+Reads params ``trajectories`` (the named source, ``import`` and ``quality``), imports every listed sequence
+(running the SLAM executable first where the source names one) and writes ``<out>/<source>/`` atomically:
+``NN.txt`` (frame index + 3x4, every frame of the kept segments) for kept sequences, ``segments.json`` and
+``report.json`` (figures, errors, kept / dropped with the reason for every sequence). Logs to MLflow.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from motionhint.config import load_params
+from motionhint.errors import MotionHintError
+from motionhint.importer import trajectories_params
+from motionhint.importer_cli import import_source, source_metrics
+from motionhint.tracking import stage_run
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--source", required=True, help="source name under params trajectories.sources")
+    ap.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
+    args = ap.parse_args(argv)
+    try:
+        params = load_params(args.params)
+        if "trajectories" not in params:
+            raise MotionHintError("missing section 'trajectories'", args.params)
+        tp = trajectories_params(params["trajectories"])
+        src = tp.source(args.source)
+        section = {"out": tp.out, "source": tp.as_dict()["sources"][args.source],
+                   "import": tp.as_dict()["import"], "quality": tp.as_dict()["quality"]}
+        with stage_run("import_trajectories", params=section, tags={"source": args.source},
+                       all_params=params) as run:
+            report = import_source(tp, args.source)
+            run.log_metrics(source_metrics(report))
+            if report["dropped"]:
+                run.log_params({"dropped": report["dropped"]})
+                run.set_tags({"motionhint.dropped": ", ".join(sorted(report["dropped"]))})
+            run.log_artifact(Path(tp.out) / args.source / "report.json", "import_trajectories")
+            run.log_artifact(Path(tp.out) / args.source / "segments.json", "import_trajectories")
+        print(f"{args.source}: kept {len(report['kept'])} of {len(src.sequences)} sequences "
+              f"({', '.join(report['kept']) or 'none'}); wrote {Path(tp.out) / args.source}")
+    except MotionHintError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,94 @@
+"""DVC stage ppnet@<variant>: train PPnet (the motion model) for one setup and score it against constant velocity.
+
+Reads params.yaml (seed, dataset.root, dataset.test_sequences, ppnet.model, ppnet.train, ppnet.variants.<variant>),
+the training poses (ground truth from dataset.root or data/trajectories/<source>/) and, for scale_range: auto,
+metrics/pretrain/<system>.json. Writes models/ppnet/<variant>/ (ppnet.pth, ppnet.json),
+metrics/ppnet/<variant>.json and reports/figures/ppnet_<variant>.png, each atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from motionhint.config import flatten, get_section, load_params, to_dict
+from motionhint.errors import MotionHintError, ParamsError
+
+
+def _dataset(params: dict) -> tuple[str, list[str]]:
+    ds = params.get("dataset")
+    if not isinstance(ds, dict):
+        raise ParamsError("dataset: missing section", "params.yaml")
+    root, tests = ds.get("root"), ds.get("test_sequences", ["09", "10"])
+    if not isinstance(root, str) or not root:
+        raise ParamsError(f"dataset.root: expected a path, got {root!r}", "params.yaml")
+    if not isinstance(tests, list) or not tests or not all(isinstance(s, str) for s in tests):
+        raise ParamsError(f"dataset.test_sequences: expected a list of sequence names, got {tests!r}", "params.yaml")
+    return root, tests
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", required=True, help="variant name under params ppnet.variants")
+    ap.add_argument("--params", default="params.yaml", help="params file (default params.yaml)")
+    ap.add_argument("--trajectories", default="data/trajectories", help="imported trajectories folder")
+    ap.add_argument("--pretrain-metrics", default="metrics/pretrain", help="folder of <system>.json pretrain metrics")
+    ap.add_argument("--models", default="models/ppnet", help="output folder of the models")
+    ap.add_argument("--metrics", default="metrics/ppnet", help="output folder of the metrics")
+    ap.add_argument("--figures", default="reports/figures", help="output folder of the figures")
+    args = ap.parse_args(argv)
+    try:
+        from motionhint import ppnet
+        from motionhint.fileio import atomic_dir, atomic_path, write_json
+        from motionhint.runtime import seed_everything
+        from motionhint.tracking import stage_run
+
+        params = load_params(args.params)
+        section = ppnet.parse_ppnet_params(get_section(params, "ppnet"))
+        if args.variant not in section.variants:
+            raise ParamsError(f"ppnet.variants: no variant '{args.variant}' "
+                              f"(known: {', '.join(sorted(section.variants))})", args.params)
+        seed = params.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ParamsError(f"seed: expected an integer, got {seed!r}", args.params)
+        root, tests = _dataset(params)
+        seed_everything(seed)
+        logged = {"model": to_dict(section.model), "train": to_dict(section.train),
+                  "variant": to_dict(section.variants[args.variant])}
+        with stage_run("ppnet", params=logged, tags={"variant": args.variant}, all_params=params) as run:
+            run.log_params({"seed": seed, "dataset.root": root, "dataset.test_sequences": tests})
+            res = ppnet.run_variant(args.variant, section, seed, root, tests, args.trajectories,
+                                    args.pretrain_metrics,
+                                    on_epoch=lambda epoch, m: run.log_metrics(m, step=epoch))
+            model_dir = Path(args.models) / args.variant
+            with atomic_dir(model_dir) as tmp:
+                ppnet.save_ppnet(tmp, res.model, res.info)
+            metrics_path = Path(args.metrics) / f"{args.variant}.json"
+            write_json(metrics_path, res.metrics)
+            fig_path = Path(args.figures) / f"ppnet_{args.variant}.png"
+            with atomic_path(fig_path) as tmp:
+                res.figure.savefig(tmp, format="png")
+            run.log_params({"scale_range_used": res.info["scale_range_used"]})
+            numeric = {k: v for k, v in flatten(res.metrics).items()
+                       if isinstance(v, (int, float)) and not isinstance(v, bool)}
+            run.log_metrics({f"test.{k}": v for k, v in numeric.items()})
+            run.log_artifact(model_dir, "model")
+            run.log_artifact(metrics_path, "metrics")
+            run.log_figure(res.figure, fig_path.name)
+        m = res.metrics
+        print(f"ppnet@{args.variant}: {m['train_windows']} training windows, best epoch {m['best_epoch']}, "
+              f"scale range {m['scale_range_used']}")
+        print(f"  next pose on {', '.join(tests)} (x{m['reference_scale']:.4g}): PPnet {m['trans_err_m']:.4f} m "
+              f"{m['rot_err_deg']:.4f} deg | constant velocity {m['cv_trans_err_m']:.4f} m "
+              f"{m['cv_rot_err_deg']:.4f} deg | pass rate {m['pass_rate']:.3f}")
+        for w in res.skipped:
+            print(f"  skipped: {w}", file=sys.stderr)
+    except MotionHintError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
