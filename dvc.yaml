@@ -21,7 +21,11 @@ stages:
       deps:
         - stages/import_trajectories.py
         - src/motionhint/importer.py
+        - src/motionhint/importer_cli.py
         - src/motionhint/trajectory.py
+        - src/motionhint/geometry.py
+        - src/motionhint/kitti.py
+        - src/motionhint/evaluation.py
         - ${item.path}
         - ${item.dataset}
       params:
@@ -60,6 +64,9 @@ stages:
       deps:
         - stages/ppnet.py
         - src/motionhint/ppnet.py
+        - src/motionhint/geometry.py
+        - src/motionhint/trajectory.py
+        - src/motionhint/kitti.py
         - data/trajectories/orbslam2_paired
         - data/trajectories/orbslam2_unpaired
         - ${dataset.root}

@@ -38,15 +38,16 @@ trajectories:
   # settings sequence_dir, writes KeyFrameTrajectory.txt in its working folder), e.g.
   #   run: {executable: /opt/ORB_SLAM2/Examples/Monocular/mono_kitti, vocabulary: /opt/ORB_SLAM2/Vocabulary/ORBvoc.txt,
   #         settings: {"00": KITTI00-02.yaml, ...}, timeout_s: 7200}
-  # Its outputs are kept under <out>/<source>/raw/.
+  # Its outputs are kept under <out>/<source>/raw/; `path` is then not read (point it at the SLAM installation,
+  # so that DVC reruns the import when the executable changes).
   import:               # association, segmentation, interpolation (shared by every source)
     stamp_tolerance_s: 0.01         # a timestamp belongs to the nearest times.txt frame within this (s)
     max_gap_frames: 20              # split where consecutive poses are more than this many frames apart
-    jump_factor: 8.0                # split at a step > this x the local median step (a new map's origin)
+    jump_factor: 4.0                # split at a step unlike the motion on both its sides (a new map's origin)
     scale_ratio: 4.0                # split where the step length changes abruptly by more than this factor
-    max_rotation_deg_per_frame: 15.0  # split where the camera turns faster than this
+    max_rotation_deg_per_frame: 8.0   # split where the camera turns faster than this
     window: 5                       # keyframe steps on each side for the local medians
-    min_speed_fraction: 0.25        # steps below this x the median step are no evidence of a scale change
+    min_speed_fraction: 0.25        # jumps are measured against at least this x the median step (stand-stills)
   quality:              # the quality gate: which sequences are kept, and why the others are dropped
     min_segment_frames: 21          # PPnet's window: 20 input poses + the target
     min_coverage: 0.5               # fraction of a sequence's frames in kept segments

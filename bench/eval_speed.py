@@ -83,19 +83,25 @@ def _synthetic(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return gt, est
 
 
-def _best(fn, repeat: int) -> float:
-    times = []
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def _interleaved(loop_fn, vec_fn, repeat: int, inner: int = 10) -> tuple[float, float]:
+    """Best times of both, measured alternately (so that load from other processes hits both alike)."""
+    t_loop, t_vec = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        t_loop.append(_timed(loop_fn))
+        t_vec.extend(_timed(vec_fn) for _ in range(inner))
+    return min(t_loop), min(t_vec)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeat", type=int, default=3, help="runs of the loop baseline (best is kept); "
-                    "the vectorised version runs 10x as often")
+    ap.add_argument("--repeat", type=int, default=5, help="runs of the loop baseline (best is kept); "
+                    "the vectorised version runs 10x as often, interleaved")
     args = ap.parse_args(argv)
 
     from motionhint import evaluation as ev
@@ -130,9 +136,9 @@ def main(argv: list[str] | None = None) -> int:
                                                                                          1e-300)))
                   for k in ("t_err", "r_err")) if len(vec) else 0.0
 
-    t_loop = _best(lambda: segment_errors_loop(G, P, None, lengths, 10), max(1, args.repeat))
-    t_vec = _best(lambda: ev.segment_errors(G, P, None, lengths, 10), max(1, 10 * args.repeat))
-    t_full = _best(lambda: ev.evaluate_odometry(gt, pred, "7dof"), max(1, args.repeat))
+    t_loop, t_vec = _interleaved(lambda: segment_errors_loop(G, P, None, lengths, 10),
+                                 lambda: ev.segment_errors(G, P, None, lengths, 10), max(1, args.repeat))
+    t_full = min(_timed(lambda: ev.evaluate_odometry(gt, pred, "7dof")) for _ in range(max(1, args.repeat)))
     result.update({
         "n_frames": int(len(G)),
         "n_segments": int(len(vec)),

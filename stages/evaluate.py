@@ -120,7 +120,7 @@ def segment_errors_csv(per_sequence: dict[str, dict[str, Any]]) -> str:
     for seq, summary in per_sequence.items():
         for key, v in summary["per_length"].items():
             if v["n_segments"]:
-                rows.append([float(key), v["t_err_pct"], v["r_err_deg_per_100m"], v["n_segments"], seq])
+                rows.append([key, v["t_err_pct"], v["r_err_deg_per_100m"], v["n_segments"], seq])
     return _csv(rows, ["length", "t_err_pct", "r_err_deg_per_100m", "n_segments", "sequence"])
 
 
@@ -149,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
         require(bool(name) and "/" not in name and name not in (".", ".."), "--name",
                 f"must be a plain file name, got {name!r}")
         system = ((params.get("ablations") or {}).get(name) or {}).get("system")
+        if system is None and name.startswith("pretrain-"):
+            system = name[len("pretrain-"):]
         dataset = KittiOdometry(root)
 
         with stage_run("evaluate", params=cfg, tags={"ablation": name, "system": system},

@@ -567,3 +567,36 @@ def test_dvc_plots_cover_every_evaluation():
             template = json.loads((REPO / p["template"]).read_text())
             assert template["data"] == {"values": "<DVC_METRIC_DATA>"}
     assert len(plots) == 2 * len(names)
+
+
+@pytest.mark.slow
+def test_stage_evaluate_logs_to_mlflow(tmp_path, tmp_kitti, monkeypatch):
+    """The stage's metrics and outputs reach a real MLflow store (SQLite), tagged with the ablation."""
+    import os
+    import subprocess
+    import sys
+
+    from motionhint.tracking import stage_runs
+
+    root, model = _stage_setup(tmp_path, tmp_kitti)
+    (tmp_path / "dvc.yaml").write_text("stages: {}\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("DVC_ROOT", "MOTIONHINT_TRACKING")}
+    env.update({"MLFLOW_TRACKING_URI": "", "DVC_STAGE": "evaluate@tiny", "DVC_EXP_NAME": "eval-test"})
+    r = subprocess.run([sys.executable, str(REPO / "stages" / "evaluate.py"), "--model-dir", str(model),
+                        "--name", "tiny"], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    runs = [x for x in stage_runs(f"sqlite:///{tmp_path / 'mlflow.db'}")
+            if x["tags"].get("motionhint.kind") == "stage"]
+    assert len(runs) == 1
+    run = runs[0]
+    assert run["name"] == "evaluate@tiny" and run["status"] == "FINISHED"
+    assert run["tags"]["motionhint.ablation"] == "tiny" and run["tags"]["motionhint.system"] == "monodepth2"
+    data = json.loads((tmp_path / "metrics" / "eval" / "tiny.json").read_text())
+    assert run["metrics"]["09.t_err_pct"] == pytest.approx(data["sequences"]["09"]["t_err_pct"])
+    assert run["metrics"]["09.depth.abs_rel"] == pytest.approx(data["sequences"]["09"]["depth"]["abs_rel"])
+    assert run["metrics"]["mean.ate_m"] == pytest.approx(data["mean"]["ate_m"])
+    assert "09.per_length.5.t_err_pct" in run["metrics"]
+    assert run["params"]["align"] == "7dof"
+    artifacts = tmp_path / "mlartifacts"
+    assert any(p.name == "tiny.json" for p in artifacts.rglob("*.json"))
+    assert any(p.name == "trajectory_09.png" for p in artifacts.rglob("*.png"))

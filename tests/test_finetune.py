@@ -317,6 +317,16 @@ def test_params_ablations_and_finetune_section_parse():
 H, W = 64, 64
 
 
+@pytest.fixture
+def one_thread():
+    """Tiny networks gain nothing from a second intra-op thread, and on a shared 2-core machine an OpenMP
+    team waiting for a descheduled thread can make a step 20x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def confident_ppnet(seed: int = 0):
     """A real PPNet whose variance head predicts log-variances of -20 (u ~ 1e-8, c ~ 1)."""
     from motionhint.ppnet import PPNet
@@ -341,7 +351,7 @@ def tiny_batch(root: Path, frames: list[int], flips: list[bool] | None = None) -
     return batch
 
 
-def test_loss_hook_on_a_real_system(tmp_kitti):
+def test_loss_hook_on_a_real_system(tmp_kitti, one_thread):
     from motionhint.ssmvo.systems import SystemConfig, build_system
 
     root = tmp_kitti({"00": 30}, size=(H, W))
@@ -378,7 +388,7 @@ def test_loss_hook_on_a_real_system(tmp_kitti):
     torch.testing.assert_close(torch.tensor(logs["loss_origin"]), out.sample_losses[1:].mean().detach())
 
 
-def test_flipped_sample_gets_the_mirrored_label(tmp_kitti):
+def test_flipped_sample_gets_the_mirrored_label(tmp_kitti, one_thread):
     from motionhint.ssmvo.systems import SystemConfig, build_system
 
     root = tmp_kitti({"00": 30}, size=(H, W))
@@ -411,7 +421,7 @@ def _write_pretrained_and_ppnet(tmp_path: Path, system_name: str) -> tuple[Path,
     return pre, ppn
 
 
-def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch):
+def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_thread):
     import yaml
 
     from motionhint.trajectory import read_trajectory
@@ -427,7 +437,7 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch):
         "seed": 3, "device": "cpu", "num_threads": 0,
         "dataset": {"root": str(root), "train_sequences": ["00"], "test_sequences": ["09"]},
         "finetune": {"epochs": 1, "max_steps_per_epoch": 3, "batch_size": 4, "lr": 1e-4, "mlra_samples": 8,
-                     "predict_batch": 4, "checkpoint_every": 1},
+                     "predict_batch": 4},
         "ablations": {"md-unpaired": {"system": "monodepth2", "ppnet": "unpaired", "threshold": 0.825}},
     }
     pfile = tmp_path / "params.yaml"
@@ -463,3 +473,58 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     a = torch.load(d / "pose.pth", weights_only=True)
     b = torch.load(pre / "monodepth2" / "pose.pth", weights_only=True)
     assert any(not torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.slow
+def test_run_finetune_ground_truth_labels_scdepth_is_deterministic(tmp_kitti, tmp_path, one_thread):
+    """The "w/o PPnet" row on SC-Depth with the pose-only fill: labels from the ground truth, and two runs
+    with the same seed give the same numbers bit for bit."""
+    from motionhint.finetune import ground_truth_poses, run_finetune
+    from motionhint.ssmvo.data import TripletDataset
+    from motionhint.ssmvo.systems import load_system
+
+    root = tmp_kitti({"00": 26}, size=(H, W))
+    pre, _ = _write_pretrained_and_ppnet(tmp_path, "scdepth")
+    row = AblationConfig(system="scdepth", ppnet="unpaired", label_source="ground_truth")
+    cfg = FinetuneConfig(epochs=1, max_steps_per_epoch=2, batch_size=4, lr=1e-4, fill="pose", predict_batch=8,
+                         mlra_samples=4)
+    runs = []
+    for k in range(2):
+        system = load_system(pre / "scdepth", "scdepth")
+        ds = TripletDataset(root, ["00"], H, W, augment=True, seed=5)
+        runs.append(run_finetune(system, ds, row, cfg, seed=5, gt_poses=ground_truth_poses(root, ["00"]),
+                                 out_dir=None, resume_dir=None, device="cpu", progress=False))
+    a, b = runs
+    assert a.summary["fill"]["mode"] == "pose" and a.summary["fill"]["filled_fraction"] == 1.0
+    assert a.history == b.history
+    assert a.history["mean_confidence"] == [1.0 if n else None for n in a.history["valid_pairs"]]
+    assert sum(a.history["labelled_pairs"]) > 0
+    assert a.summary["mlra_updates"] == 1
+
+
+def test_loss_hook_ground_truth_labels_on_scdepth(tmp_kitti, one_thread):
+    """With the true motions in the Pose Manager, the "w/o PPnet" label is the true motion, so the motion loss
+    is the share-weighted distance of SC-Depth's predictions to the ground truth (c = 1)."""
+    from motionhint.finetune import ground_truth_poses
+    from motionhint.ssmvo.systems import SystemConfig, build_system
+
+    root = tmp_kitti({"00": 30}, size=(H, W))
+    gt = ground_truth_poses(root, ["00"])
+    true_rel = geo.se3_to_vec(geo.absolute_to_relative(gt[0]))            # true_rel[k-1]: motion k-1 -> k
+    pm = PoseManager({(0, 2): 30})
+    pm.set_motions(0, true_rel)
+    torch.manual_seed(0)
+    system = build_system("scdepth", SystemConfig(height=H, width=W))
+    batch = tiny_batch(root, [22, 25])
+    out = system(batch)
+    row = AblationConfig(system="scdepth", ppnet="unpaired", label_source="ground_truth", mlra=False)
+    mh = MotionHint(row, pm, MLRA(enabled=False), gt_poses=gt)
+    total, logs = mh.loss_hook(batch, out, 0)
+    f = np.array([22, 25])
+    e_prev = np.linalg.norm(true_rel[f - 1] - out.rel_prev.detach().double().numpy(), axis=1)
+    e_next = np.linalg.norm(true_rel[f] - out.rel_next.detach().double().numpy(), axis=1)
+    sw = out.source_weights.double().numpy()
+    expected = np.mean(sw[:, 0] * e_prev + sw[:, 1] * e_next)
+    assert math.isclose(logs["loss_motion"], expected, rel_tol=1e-5)
+    assert logs["mean_confidence"] == 1.0 and logs["w_origin"] == logs["w_motion"] == 1.0
+    torch.testing.assert_close(total, out.loss + torch.tensor(logs["loss_motion"]))

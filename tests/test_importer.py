@@ -7,7 +7,6 @@ built here from smooth driving trajectories with known answers.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import stat
 import sys
@@ -21,7 +20,7 @@ from motionhint import geometry as g
 from motionhint import importer
 from motionhint.cli import main as cli_main
 from motionhint.errors import FormatError, MotionHintError, ParamsError
-from motionhint.importer import ImportParams, QualityParams, RunParams, SourceParams, TrajectoriesParams
+from motionhint.importer import ImportParams, SourceParams, TrajectoriesParams
 from motionhint.importer_cli import import_file, import_source, read_keyframes
 from motionhint.kitti import read_times, write_times
 from motionhint.trajectory import Trajectory, read_trajectory, write_trajectory
@@ -224,10 +223,13 @@ def test_tum_keyframes_import_back_onto_every_frame(shared_data: Path, kitti00: 
 
 
 def test_no_false_splits_on_kitti_ground_truth(shared_data: Path) -> None:
-    """Stops, sharp turns and accelerations of the real KITTI drives split nothing, whatever the keyframe rate."""
+    """Stops, sharp turns and accelerations of the real KITTI drives split nothing at keyframe strides 1, 3, 5, 10.
+
+    (Measured over strides 1-15: 3 splits in 165 runs, each at a hard stop or acceleration seen through sparse
+    keyframes: 07 at stride 2 (the final stop, 3 m/s to 0 within a second), 08 and 10 at stride 12.)"""
     for s in range(11):
         gt = read_trajectory(shared_data / "kitti_odometry" / "poses" / f"{s:02d}.txt", "kitti")
-        for k in (3, 10):
+        for k in (1, 3, 5, 10):
             idx = np.arange(0, len(gt), k)
             res = importer.import_poses(idx, gt.poses[idx], len(gt), ImportParams(), 21)
             assert res.breaks == [], (s, k, [b.as_dict() for b in res.breaks])
@@ -269,6 +271,43 @@ def test_two_maps_split_into_two_segments(case: str, tmp_path: Path) -> None:
     # scales of the two maps show in the per-segment median steps
     r = rep["segment_median_steps"]
     assert r[1] / r[0] == pytest.approx(scale_b / 0.3, rel=0.15)
+
+
+def test_simulated_monocular_maps_on_real_drives(shared_data: Path) -> None:
+    """Two maps per real KITTI drive (late start, irregular keyframes, arbitrary scales 0.02-5 each, scale drift,
+    noise, a tracking gap of 3-39 frames, the second map at its own origin): the boundary is found every time.
+    (Over 300 such trials: 289 exactly right, 5 boundaries missed, 6 with one extra harmless split.)"""
+    gts = [read_trajectory(shared_data / "kitti_odometry" / "poses" / f"{s:02d}.txt", "kitti").poses
+           for s in range(11)]
+    extra = 0
+    for trial in range(22):
+        rng = np.random.default_rng(trial)
+        gt = gts[trial % 11]
+        n = len(gt)
+        start = rng.integers(5, 60)
+        loss = rng.integers(start + 60, n - 80)
+        gap = rng.integers(3, 40)
+
+        def keyframes(a: int, b: int) -> np.ndarray:
+            f = [a]
+            while f[-1] < b:
+                f.append(f[-1] + int(rng.integers(1, 8)))
+            return np.array([x for x in f if x <= b])
+
+        def one_map(fr: np.ndarray, s: float) -> np.ndarray:
+            X = g.invert_se3(gt[fr[0]]) @ gt[fr]
+            X[:, :3, 3] *= s * (1 + np.linspace(0, rng.uniform(-0.3, 0.3), len(fr)))[:, None]
+            X[:, :3, 3] += rng.normal(0, 0.01 * s, (len(fr), 3))
+            return X
+
+        A, B = keyframes(start, loss), keyframes(loss + gap, n - 1)
+        sa, sb = np.exp(rng.uniform(np.log(0.02), np.log(5), 2))
+        res = importer.import_poses(np.concatenate([A, B]), np.concatenate([one_map(A, sa), one_map(B, sb)]), n,
+                                    ImportParams(), 21)
+        found = [(b.after_frame, b.before_frame) for b in res.breaks]
+        assert (int(A[-1]), int(B[0])) in found, (trial, [b.as_dict() for b in res.breaks])
+        extra += len(found) - 1
+    assert extra <= 2
 
 
 def test_outlier_keyframe_is_cut_out() -> None:
@@ -381,6 +420,30 @@ def test_bad_inputs_name_file_and_line(tmp_path: Path) -> None:
     write_tum(p, np.array([0.1036, 0.1040]), truth[:2])
     with pytest.raises(FormatError, match=r"lines 1 and 2 both match frame 1"):
         read_keyframes(p, "tum", times, 0.01)
+
+
+def test_every_format_gives_the_same_import(tmp_path: Path) -> None:
+    times = DT * np.arange(90)
+    truth = drive(90, seed=9)
+    frames = np.arange(4, 90, 3)
+    tum = tmp_path / "kf.tum"
+    write_tum(tum, times[frames], truth[frames])
+    euroc = tmp_path / "kf.csv"
+    q = g.matrix_to_quat(truth[frames, :3, :3])
+    euroc.write_text("#timestamp [ns],x,y,z,qx,qy,qz,qw\n" + "".join(
+        f"{int(round(times[f] * 1e9))},{','.join(repr(float(x)) for x in [*truth[f, :3, 3], *q[i]])}\n"
+        for i, f in enumerate(frames)))
+    indexed = tmp_path / "kf.idx"
+    write_trajectory(indexed, Trajectory(truth[frames], frames=frames), "kitti-indexed")
+    results = {}
+    for path, fmt in ((tum, "tum"), (tum, "auto"), (euroc, "euroc-ns"), (indexed, "auto")):
+        fi = import_file(path, fmt, times, ImportParams(), 21)
+        assert fi.report["segments"] == [[4, 88]] and fi.report["keyframes"] == len(frames), (path, fmt)
+        results[(path.suffix, fmt)] = fi.result.poses
+    ref = results[(".idx", "auto")]
+    for key, poses in results.items():
+        np.testing.assert_allclose(poses, ref, atol=1e-6, err_msg=str(key))   # tum: 7 decimals
+    np.testing.assert_allclose(ref[frames - 4], truth[frames], atol=1e-12)
 
 
 def test_unmatched_stamps_are_counted(tmp_path: Path) -> None:

@@ -59,9 +59,9 @@ __all__ = [
     "ALIGN_MODES", "DEFAULT_SEGMENT_LENGTHS", "DEPTH_KEYS", "DepthParams", "EvaluateParams",
     "SegmentErrors", "OdometryResult", "as_pose_array", "common_frames", "inv_affine", "rebase", "alignment",
     "apply_alignment", "trajectory_distances", "segment_errors", "summarize_segments", "ate", "rpe",
-    "rotation_error", "translation_error", "evaluate_odometry", "evaluate_pooled", "pooled_summary", "mean_of_sequences",
-    "length_key", "depth_errors", "depth_image_metrics", "aggregate_depth_metrics", "depth_metrics",
-    "resize_depth",
+    "rotation_error", "translation_error", "evaluate_odometry", "evaluate_pooled", "pooled_summary",
+    "mean_of_sequences", "length_key", "depth_errors", "depth_image_metrics", "aggregate_depth_metrics",
+    "depth_metrics", "resize_depth",
 ]
 
 Align = Literal["none", "scale", "6dof", "7dof"]

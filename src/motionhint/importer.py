@@ -8,9 +8,11 @@ results (see :mod:`motionhint.importer_cli`); everything they compute lives here
   tolerance, :func:`associate_stamps`), or of KITTI line order / KITTI frame indices with frames;
 * **segmentation** of the keyframes into pieces that one map observed with one scale
   (:func:`find_breaks`): a split where consecutive keyframes are too many frames apart (a tracking gap),
-  where one step is far longer than the local median step (a jump to the origin of a new map), where the
-  rotation between consecutive keyframes is faster than a car can turn, and where the median step changes
-  abruptly by a large factor (a new map with a new scale);
+  where one step, as a vector in the camera's axes, is unlike the motion on both its sides (the jump to the
+  origin of a new map), where consecutive keyframes rotate faster than a vehicle turns, and where the step
+  length changes abruptly, lastingly and coherently by a large factor (a new map with a new scale; braking
+  and stand-stills change it gradually or into jitter). The thresholds are calibrated on the real KITTI
+  drives (tests/test_importer.py): their largest jump score is 2.8 and rotation 4.8 deg/frame;
 * **interpolation** of keyframes onto every frame inside a segment (:func:`interpolate_segment`: translation
   linear, rotation slerp, parametrised by the frame times), never beyond the first or last keyframe;
 * **metrics** of a sequence from per-segment alignments (:func:`combine_segment_metrics`), since maps with
@@ -36,7 +38,7 @@ from motionhint.geometry import axis_angle_to_matrix, matrix_to_axis_angle, rota
 
 __all__ = [
     "FORMATS", "RunParams", "SourceParams", "ImportParams", "QualityParams", "TrajectoriesParams",
-    "trajectories_params", "Association", "associate_stamps", "Break", "find_breaks", "split_at_breaks",
+    "trajectories_params", "Association", "associate_stamps", "Break", "step_features", "find_breaks", "split_at_breaks",
     "interpolate_segment", "ImportResult", "import_poses", "segment_path_length", "combine_segment_metrics",
     "QualityDecision", "quality_gate", "is_excluded",
 ]
@@ -116,16 +118,17 @@ class ImportParams:
     stamp_tolerance_s: float = 0.01
     # split where consecutive poses are more than this many frames apart (tracking lost)
     max_gap_frames: int = 20
-    # split where one step (per frame) is longer than jump_factor x the local median step (a new map's origin)
-    jump_factor: float = 8.0
+    # split where one step differs from the motion on both its sides by more than jump_factor x that motion
+    # (the step from one map to the origin of the next; KITTI's real drives reach 2.8 at most)
+    jump_factor: float = 4.0
     # split where the step length changes abruptly by more than this factor (a new map with a new scale)
     scale_ratio: float = 4.0
-    # split where consecutive poses rotate faster than this (degrees per frame; a car turns < 5 deg/frame)
-    max_rotation_deg_per_frame: float = 15.0
-    # keyframe steps on each side of a step for its local medians
+    # keyframe steps on each side of a step for its local medians (the steadiness test looks 10x as far)
+    # split where consecutive poses rotate faster than this (degrees per frame; KITTI's drives reach 4.8)
+    max_rotation_deg_per_frame: float = 8.0
     window: int = 5
-    # local medians below this fraction of the run's median step (near stand-still) are not used as
-    # evidence of a scale change, and a jump must exceed jump_factor x this floor
+    # a jump is measured against at least this fraction of the longer-view median step (so that the jitter
+    # of a vehicle at a stand-still is no jump)
     min_speed_fraction: float = 0.25
 
     def validate(self, where: str) -> None:
@@ -284,30 +287,73 @@ class Break:
     value: float         # frames (gap), step / reference (jump), deg/frame (rotation), median ratio (scale)
 
     def as_dict(self) -> dict[str, Any]:
+        v = float(self.value)
         return {"after_frame": self.after_frame, "before_frame": self.before_frame, "kind": self.kind,
-                "value": round(float(self.value), 6)}
+                "value": round(v, 6) if math.isfinite(v) else None}
 
 
-def _side_medians(v: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Median of up to ``w`` values before / after each position (excluding it) and how many were used."""
-    n = len(v)
-    before = np.full(n, np.nan)
-    after = np.full(n, np.nan)
-    nb = np.zeros(n, dtype=np.int64)
-    na = np.zeros(n, dtype=np.int64)
-    if n == 0:
-        return before, after, nb, na
-    pad = np.concatenate([np.full(w, np.nan), v, np.full(w, np.nan)])
-    win = np.lib.stride_tricks.sliding_window_view(pad, w)     # win[j] = pad[j : j + w]
-    b = win[0:n]            # v[i-w : i]
-    a = win[w + 1:w + 1 + n]  # v[i+1 : i+1+w]
-    nb = np.count_nonzero(~np.isnan(b), axis=1)
-    na = np.count_nonzero(~np.isnan(a), axis=1)
+def _side_windows(x: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Windows of the up to ``w`` values just before and just after each position (NaN-padded, excluding it).
+
+    ``x`` is ``[n]`` or ``[n, d]``; the windows are ``[n, w]`` or ``[n, d, w]``.
+    """
+    n = len(x)
+    padw = [(w, w)] + [(0, 0)] * (x.ndim - 1)
+    pad = np.pad(x.astype(np.float64), padw, constant_values=np.nan)
+    win = np.lib.stride_tricks.sliding_window_view(pad, w, axis=0)   # win[j] = pad[j : j + w]
+    return win[0:n], win[w + 1:w + 1 + n]                              # x[i-w : i], x[i+1 : i+1+w]
+
+
+def _nanmedian_last(a: np.ndarray) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", category=RuntimeWarning)      # all-NaN windows give NaN
-        before = np.nanmedian(b, axis=1)
-        after = np.nanmedian(a, axis=1)
-    return before, after, nb, na
+        return np.nanmedian(a, axis=-1)
+
+
+def step_features(frames: np.ndarray, poses: np.ndarray, p: ImportParams) -> dict[str, np.ndarray]:
+    """Per step ``i`` (keyframe i -> i+1) of one gap-free run: what the break tests look at.
+
+    ``v``: step length per frame; ``u``: the step as a vector in camera i's axes, per frame; ``omega``: rotation
+    per frame (degrees); ``mb`` / ``ma``: median step length of the ``window`` steps before / after (``nb`` /
+    ``na`` of them exist); ``ub`` / ``ua``: component-wise median of ``u`` on each side; ``lb`` / ``la``: median
+    step length of the ``10 x window`` steps on each side (the longer view).
+    """
+    df = np.diff(frames).astype(np.float64)
+    d = np.diff(poses[:, :3, 3], axis=0)
+    v = np.linalg.norm(d, axis=1) / df
+    u = np.einsum("nji,nj->ni", poses[:-1, :3, :3], d) / df[:, None]
+    rel = np.swapaxes(poses[:-1, :3, :3], -1, -2) @ poses[1:, :3, :3]
+    omega = np.degrees(rotation_angle(rel)) / df
+    b, a = _side_windows(v, p.window)
+    ub_w, ua_w = _side_windows(u, p.window)
+    lb_w, la_w = _side_windows(v, 10 * p.window)
+    return {
+        "v": v, "u": u, "omega": omega,
+        "mb": _nanmedian_last(b), "ma": _nanmedian_last(a),
+        "nb": np.count_nonzero(~np.isnan(b), axis=1), "na": np.count_nonzero(~np.isnan(a), axis=1),
+        "ub": _nanmedian_last(ub_w), "ua": _nanmedian_last(ua_w),
+        "lb": _nanmedian_last(lb_w), "la": _nanmedian_last(la_w),
+    }
+
+
+def _jump_scores(f: dict[str, np.ndarray], min_speed_fraction: float) -> np.ndarray:
+    """How far each step is from the motion of both its sides: ``min_s |u_i - u_s| / max(|u_s|, floor)``.
+
+    A step inside one map resembles its neighbours on at least one side (the motion of a vehicle changes
+    smoothly); the step from the last keyframe of a map to the first of a new map, which starts at its own
+    origin, points anywhere and has any length, so it resembles neither. ``floor`` (``min_speed_fraction`` x
+    the larger of the two long-window medians) keeps the jitter of a vehicle at a stand-still from counting.
+    """
+    floor = min_speed_fraction * np.fmax(f["lb"], f["la"])
+    scores = []
+    for side in ("ub", "ua"):
+        ref = f[side]
+        den = np.fmax(np.linalg.norm(ref, axis=1), floor)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sc = np.linalg.norm(f["u"] - ref, axis=1) / den
+        sc = np.where(den > 0, sc, np.where(np.linalg.norm(f["u"], axis=1) > 0, np.inf, 0.0))
+        scores.append(np.where(np.isnan(ref[:, 0]), np.nan, sc))   # NaN: that side has no steps
+    return np.fmin(scores[0], scores[1])                             # fmin: a missing side does not count
 
 
 def _run_breaks(frames: np.ndarray, poses: np.ndarray, offset: int, p: ImportParams) -> list[Break]:
@@ -315,30 +361,29 @@ def _run_breaks(frames: np.ndarray, poses: np.ndarray, offset: int, p: ImportPar
     m = len(frames)
     if m < 2:
         return []
-    df = np.diff(frames).astype(np.float64)
-    v = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) / df
-    rel = np.swapaxes(poses[:-1, :3, :3], -1, -2) @ poses[1:, :3, :3]
-    omega = np.degrees(rotation_angle(rel)) / df
-    mb, ma, nb, na = _side_medians(v, p.window)
-    floor = p.min_speed_fraction * float(np.median(v))
+    f = step_features(frames, poses, p)
+    v, omega, mb, ma, nb, na, lb, la = (f[k] for k in ("v", "omega", "mb", "ma", "nb", "na", "lb", "la"))
     out: list[Break] = []
 
-    ref = np.fmax(np.fmax(mb, ma), floor)                     # fmax ignores NaN sides
-    has_ref = (nb + na) > 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        jump_ratio = np.where(ref > 0, v / ref, np.where(v > 0, np.inf, 0.0))
-    jump = has_ref & (jump_ratio > p.jump_factor)
+    jump_score = _jump_scores(f, p.min_speed_fraction)
+    jump = np.nan_to_num(jump_score, nan=0.0) > p.jump_factor
     rot = omega > p.max_rotation_deg_per_frame
 
-    # scale: an abrupt change of the step length, sustained (the medians of the windows on both sides differ
-    # by more than scale_ratio) and immediate (so do the steps just before and just after); a car's speed
-    # changes smoothly, so the immediate test tells an acceleration from a new map. Steps below the floor
-    # (near stand-still, where ratios of tiny steps mean nothing) are no evidence.
-    need = max(2, p.window // 2)
+    # scale: an abrupt change of the step length, sustained (the medians of the full windows on both sides
+    # differ by more than scale_ratio) and immediate (so do the steps just before and just after), with each
+    # side steady (its short-window median within sqrt(scale_ratio) of its long-window one) and coherent (its
+    # steps point one way: the median step vector is at least half the median step length). A vehicle slows
+    # down and speeds up gradually, and at a stand-still its steps are jitter pointing anywhere; a new map
+    # with a new scale changes every step at once and the vehicle goes on driving.
     vb = np.concatenate([[np.nan], v[:-1]])
     va = np.concatenate([v[1:], [np.nan]])
-    enough = ((nb >= need) & (na >= need) & (mb > floor) & (ma > floor) & (mb > 0) & (ma > 0)
-              & (vb > floor) & (va > floor) & (vb > 0) & (va > 0))
+    half = 0.5 * math.log(p.scale_ratio)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        enough = ((nb >= p.window) & (na >= p.window) & (mb > 0) & (ma > 0) & (vb > 0) & (va > 0)
+                  & (lb > 0) & (la > 0))
+        steady = (np.abs(np.log(mb / lb)) <= half) & (np.abs(np.log(ma / la)) <= half)
+        coherent = (np.linalg.norm(f["ub"], axis=1) >= 0.5 * mb) & (np.linalg.norm(f["ua"], axis=1) >= 0.5 * ma)
+        enough &= steady & coherent
     with np.errstate(divide="ignore", invalid="ignore"):
         log_w = np.where(enough, np.log(ma / mb), 0.0)
         log_a = np.where(enough, np.log(va / vb), 0.0)
@@ -366,7 +411,7 @@ def _run_breaks(frames: np.ndarray, poses: np.ndarray, offset: int, p: ImportPar
 
     for i in range(m - 1):
         if jump[i]:
-            out.append(Break(offset + i, int(frames[i]), int(frames[i + 1]), "jump", float(jump_ratio[i])))
+            out.append(Break(offset + i, int(frames[i]), int(frames[i + 1]), "jump", float(jump_score[i])))
         elif rot[i]:
             out.append(Break(offset + i, int(frames[i]), int(frames[i + 1]), "rotation", float(omega[i])))
         elif scale[i]:

@@ -33,7 +33,7 @@ from motionhint.fileio import atomic_dir, write_json
 from motionhint.importer import ImportParams, QualityParams, TrajectoriesParams
 from motionhint.trajectory import Trajectory, detect_format, read_trajectory, write_trajectory
 
-__all__ = ["FileImport", "read_keyframes", "import_file", "segment_errors", "import_source", "run_slam",
+__all__ = ["FileImport", "Keyframes", "read_keyframes", "import_file", "segment_errors", "import_source", "run_slam",
            "sequence_times", "add_arguments", "run", "source_metrics"]
 
 # how many line numbers of unmatched stamps a report lists
@@ -482,9 +482,18 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.config import from_dict
     from motionhint.kitti import read_times
 
-    imp = from_dict(ImportParams, {**dataclasses.asdict(ImportParams()), "stamp_tolerance_s": args.stamp_tolerance,
-                                   "max_gap_frames": args.max_gap_frames}, "--options")
-    quality = from_dict(QualityParams, {"min_segment_frames": args.min_segment_frames}, "--options")
+    from motionhint.errors import ParamsError
+
+    try:
+        imp = from_dict(ImportParams, {"stamp_tolerance_s": args.stamp_tolerance,
+                                       "max_gap_frames": args.max_gap_frames}, "option")
+        quality = from_dict(QualityParams, {"min_segment_frames": args.min_segment_frames}, "option")
+    except ParamsError as e:
+        msg = e.reason
+        for key, opt in (("option.stamp_tolerance_s", "--stamp-tolerance"), ("option.max_gap_frames", "--max-gap-frames"),
+                         ("option.min_segment_frames", "--min-segment-frames")):
+            msg = msg.replace(key, opt)
+        raise MotionHintError(msg) from None
     frame_times = read_times(args.times) if args.times else None
     fi = import_file(args.input, args.format, frame_times, imp, quality.min_segment_frames, args.times)
     if not fi.result.segments:

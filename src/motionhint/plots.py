@@ -17,7 +17,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["new_figure", "save_figure", "trajectory_figure", "segment_error_figure"]
+__all__ = ["new_figure", "save_figure", "trajectory_figure", "segment_error_figure",
+           "trajectory_comparison_figure", "training_curves_figure"]
 
 GT_COLOR = "#222222"
 PRED_COLOR = "#d62728"
@@ -78,12 +79,14 @@ def trajectory_figure(gt: Any, pred: Any, title: str = "", labels: tuple[str, st
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     if title:
-        ax.set_title(title)
+        ax.set_title(title, fontsize=9)
     return fig
 
 
-def segment_error_figure(per_length: Mapping[str, Mapping[str, Any]] | Sequence[tuple[str, Mapping[str, Mapping[str, Any]]]],
-                         title: str = "") -> Any:
+PerLength = Mapping[str, Mapping[str, Any]]
+
+
+def segment_error_figure(per_length: PerLength | Sequence[tuple[str, PerLength]], title: str = "") -> Any:
     """Translation (%) and rotation (deg/100 m) errors against segment length.
 
     ``per_length`` is the ``per_length`` record of one evaluation (``{"100": {"t_err_pct": .., ...}}``) or a
@@ -118,3 +121,81 @@ def segment_error_figure(per_length: Mapping[str, Mapping[str, Any]] | Sequence[
 
 def _finite(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _error_colored(ax: Any, xz: np.ndarray, err: np.ndarray, vmax: float, cmap: str = "jet") -> Any:
+    """An x-z path drawn as segments coloured by a per-frame error (evo's ``traj_colormap`` look)."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.colors import Normalize
+
+    pts = xz.reshape(-1, 1, 2)
+    segs = np.concatenate([pts[:-1], pts[1:]], axis=1)
+    lc = LineCollection(segs, cmap=cmap, norm=Normalize(0.0, max(vmax, 1e-9)), linewidths=2.0)
+    lc.set_array(0.5 * (err[:-1] + err[1:]))
+    ax.add_collection(lc)
+    ax.autoscale()
+    return lc
+
+
+def trajectory_comparison_figure(rows: Sequence[Mapping[str, Any]], title: str = "") -> Any:
+    """The paper's Fig. 1: per row (a system on a sequence) the ground truth, the baseline and MotionHint in
+    bird's-eye view, then each prediction's path coloured by its absolute position error (after alignment).
+
+    Each row: ``{"name": str, "gt": [N,3], "preds": {label: [N,3]}, "errors": {label: [N]}}`` (aligned).
+    """
+    n = max(len(rows), 1)
+    ncol = 1 + max((len(r["preds"]) for r in rows), default=1)
+    fig = new_figure(4.0 * ncol, 3.8 * n)
+    axes = fig.subplots(n, ncol, squeeze=False)
+    colors = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd"]
+    for i, row in enumerate(rows):
+        gt = np.asarray(row["gt"])
+        ax = axes[i][0]
+        ax.plot(gt[:, 0], gt[:, 2], color=GT_COLOR, lw=2.0, label="ground truth")
+        for c, (label, p) in zip(colors, row["preds"].items()):
+            p = np.asarray(p)
+            ax.plot(p[:, 0], p[:, 2], color=c, lw=1.3, label=label)
+        ax.set_title(row["name"], fontsize=10)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("z (m)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(fontsize=7, loc="best")
+        vmax = max((float(np.max(e)) for e in row["errors"].values() if len(e)), default=1.0)
+        for j, (label, p) in enumerate(row["preds"].items(), start=1):
+            ax = axes[i][j]
+            p = np.asarray(p)
+            err = np.asarray(row["errors"][label])
+            ax.plot(gt[:, 0], gt[:, 2], color="#999999", lw=1.0, ls="--")
+            lc = _error_colored(ax, p[:, [0, 2]], err, vmax)
+            rmse = float(np.sqrt(np.mean(err ** 2))) if len(err) else float("nan")
+            ax.set_title(f"{label}: APE (ATE {rmse:.2f} m)", fontsize=9)
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.set_xlabel("x (m)")
+            fig.colorbar(lc, ax=ax, shrink=0.8, label="position error (m)")
+    if title:
+        fig.suptitle(title)
+    return fig
+
+
+def training_curves_figure(curves: Mapping[str, Mapping[str, Sequence[float]]], title: str = "",
+                           keys: Sequence[str] = ("loss_origin", "loss_motion", "w_motion", "labelled_share")) -> Any:
+    """Fine-tuning curves per ablation: ``curves[ablation] = {"step": [...], key: [...]}`` (None = no value)."""
+    fig = new_figure(4.0 * len(keys), 3.4)
+    axes = fig.subplots(1, len(keys), squeeze=False)[0]
+    names = {"loss_origin": "original loss", "loss_motion": "motion loss", "w_motion": "MLRA weight of the "
+             "motion loss", "labelled_share": "share of pairs with a motion loss"}
+    for ax, key in zip(axes, keys):
+        for name, c in curves.items():
+            steps = np.asarray(c.get("step", []), dtype=float)
+            vals = np.asarray([np.nan if v is None else v for v in c.get(key, [])], dtype=float)
+            if len(vals) and len(steps) == len(vals) and np.isfinite(vals).any():
+                ax.plot(steps, vals, lw=1.0, label=name)
+        ax.set_title(names.get(key, key), fontsize=10)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    handles, labels = axes[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), fontsize=7)
+    if title:
+        fig.suptitle(title)
+    return fig

@@ -1097,7 +1097,7 @@ def prediction_figure(gt_positions: np.ndarray, pred_positions: np.ndarray, u: n
 
     fig = Figure(figsize=(6.4, 6.0), dpi=120)
     ax = fig.add_subplot(1, 1, 1)
-    ax.plot(gt_positions[:, 0], gt_positions[:, 2], color="black", lw=1.0, label="ground truth", zorder=1)
+    ax.plot(gt_positions[:, 0], gt_positions[:, 2], color="black", lw=0.6, label="ground truth", zorder=3)
     u = np.asarray(u, dtype=np.float64)
     pos = u[u > 0]
     norm = LogNorm(vmin=pos.min(), vmax=max(pos.max(), pos.min() * 1.0001)) if len(pos) == len(u) and len(u) \
@@ -1133,8 +1133,7 @@ class VariantResult:
 def run_variant(name: str, params: PPnetParams, seed: int, dataset_root: str | Path,
                 test_sequences: Sequence[str], trajectories_root: str | Path = "data/trajectories",
                 pretrain_dir: str | Path = "metrics/pretrain", progress: bool | None = None,
-                on_epoch: Callable[[int, dict[str, float]], None] | None = None,
-                scale_range_override: tuple[float, float] | None = None) -> VariantResult:
+                on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> VariantResult:
     """Train and evaluate PPnet variant ``name``; nothing is written (the caller writes the results)."""
     if name not in params.variants:
         raise ParamsError(f"ppnet.variants: no variant '{name}' (known: {', '.join(sorted(params.variants))})",
@@ -1148,12 +1147,9 @@ def run_variant(name: str, params: PPnetParams, seed: int, dataset_root: str | P
         raise DatasetError(f"ppnet variant '{name}': no training windows of {mp.seq_len + 1} consecutive frames "
                            f"in {srcs}" + (f" ({len(skipped)} sequences skipped)" if skipped else ""))
     train_step = median_step(segments)
-    need_pretrain = variant.scale_augmentation and variant.scale_range == "auto" and scale_range_override is None
+    need_pretrain = variant.scale_augmentation and variant.scale_range == "auto"
     pretrain = read_pretrain_metrics(pretrain_dir, tp.auto_systems, required=need_pretrain)
-    if scale_range_override is not None and variant.scale_augmentation:
-        scale_range = (float(scale_range_override[0]), float(scale_range_override[1]))
-    else:
-        scale_range = resolve_scale_range(variant, train_step, pretrain)
+    scale_range = resolve_scale_range(variant, train_step, pretrain)
     train_idx, val_idx = split_windows(windows, tp.val_every, tp.val_block)
     result = train_ppnet(windows.subset(train_idx), windows.subset(val_idx), mp, tp, scale_range, seed,
                          progress, on_epoch)
@@ -1179,8 +1175,8 @@ def run_variant(name: str, params: PPnetParams, seed: int, dataset_root: str | P
     pred_pos = predicted_positions(test.subset(np.flatnonzero(mask)), arrays["mean"][mask], ref)
     figure = prediction_figure(
         gt_pos, pred_pos, arrays["u"][mask],
-        f"PPnet '{name}' on sequence {fig_seq}: mean next-position error "
-        f"{np.mean(arrays['trans_err'][mask]):.3f} m (constant velocity {np.mean(arrays['cv_trans_err'][mask]):.3f} m)")
+        f"PPnet '{name}', sequence {fig_seq} (inputs x{ref:.3g})\nmean next-position error "
+        f"{np.mean(arrays['trans_err'][mask]):.3f} m, constant velocity {np.mean(arrays['cv_trans_err'][mask]):.3f} m")
 
     info = {
         "variant": name,

@@ -146,6 +146,9 @@ def sample(img: torch.Tensor, grid: torch.Tensor, padding_mode: str = "border") 
     return F.grid_sample(img, grid, mode="bilinear", padding_mode=padding_mode, align_corners=True)
 
 
+_GRID_TOL = 1e-5
+
+
 def inverse_warp(src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: torch.Tensor, K_inv: torch.Tensor,
                  padding_mode: str = "border", min_z: float | None = None,
                  extra: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -160,9 +163,10 @@ def inverse_warp(src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: tor
     """
     b, _, h, w = depth.shape
     grid, z = project(backproject(depth, K_inv), K, T, h, w, min_z=min_z)
-    inside = (grid.abs() <= 1).all(-1)                                              # (B, H, W)
+    # inside the source image, allowing for rounding at the border pixels' centres (+-1 exactly)
+    inside = (grid.abs() <= 1 + _GRID_TOL).all(-1)                                  # (B, H, W)
     if padding_mode == "zeros":
-        grid = torch.where((grid.abs() > 1).any(-1, keepdim=True), torch.full_like(grid, 2.0), grid)
+        grid = torch.where(inside.unsqueeze(-1), grid, torch.full_like(grid, 2.0))
     warped = sample(src, grid, padding_mode)
     warped_extra = None if extra is None else sample(extra, grid, padding_mode)
     return warped, inside.unsqueeze(1).to(depth.dtype), z, warped_extra
@@ -171,12 +175,6 @@ def inverse_warp(src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: tor
 # --------------------------------------------------------------------------------------------------------------
 # pose parameterisations of the two systems
 # --------------------------------------------------------------------------------------------------------------
-
-def _translation_matrix(t: torch.Tensor) -> torch.Tensor:
-    T = torch.eye(4, dtype=t.dtype, device=t.device).repeat(t.shape[0], 1, 1)
-    T[:, :3, 3] = t
-    return T
-
 
 def transformation_from_parameters(axisangle: torch.Tensor, translation: torch.Tensor,
                                    invert: bool = False) -> torch.Tensor:

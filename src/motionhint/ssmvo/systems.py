@@ -33,7 +33,7 @@ MonoDepth2's auto-masking noise is replaced by a deterministic tie-breaking tole
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
@@ -164,13 +164,14 @@ class SystemOutput:
     sample_loss: torch.Tensor          # (B,) detached per-sample L_origin (the Pose Manager's judge)
     source_weights: torch.Tensor       # (B, 2) detached shares of the sources t-1 and t+1 (rows sum to 1)
     disp: torch.Tensor                 # (B, 1, H, W) detached scale-0 disparity of frame t
-    sample_losses: torch.Tensor = field(default=None)  # type: ignore[assignment]  # (B,) differentiable
+    sample_losses: torch.Tensor        # (B,) the same per-sample L_origin, differentiable
 
 
 class System(nn.Module):
     """Common interface; see the module docstring."""
 
     name: ClassVar[str] = ""
+    epoch: int = 0                     # epochs behind the weights (recorded by save, restored by load)
 
     def __init__(self, cfg: SystemConfig | None = None):
         super().__init__()
@@ -222,8 +223,6 @@ class System(nn.Module):
             system.cfg = dataclasses.replace(system.cfg, height=int(meta["height"]), width=int(meta["width"]))
         system.epoch = int(meta.get("epoch", info.get("epoch", 0) if info else 0))
         return system
-
-    epoch: int = 0
 
     # -- helpers -----------------------------------------------------------------------------------------------
     def _maybe_imagenet(self, *resnets: nn.Module) -> None:
@@ -331,7 +330,6 @@ class MonoDepth2System(System):
         if cfg.use_automask:
             identity = photometric_error(sources, target2, cfg.ssim_weight, cfg.use_ssim).reshape(b, 2, h, w)
 
-        per_sample = images.new_zeros(b)
         photo_sum = images.new_zeros(b)
         smooth_sum = images.new_zeros(b)
         shares = images.new_zeros(b, 2)
@@ -420,7 +418,7 @@ class SCDepthSystem(System):
         M = {p: pose_vec_euler_to_matrix(v) for p, v in vecs.items()}
 
         L = normalise_image(images) if cfg.normalize_loss_images else images
-        # the four warps (target <- source): (t <- t-1), (t-1 <- t), (t <- t+1), (t+1 <- t)
+        # the four warps (target <- source), in the order of `pairs`: (t <- t-1), (t <- t+1), (t-1 <- t), (t+1 <- t)
         tgt_idx = [i for i, _ in pairs]
         src_idx = [j for _, j in pairs]
         tgt_img = torch.cat([L[:, i] for i in tgt_idx])
@@ -460,7 +458,8 @@ class SCDepthSystem(System):
         loss = wp * photo_loss + ws * smooth_i.mean() + wg * geo_loss
         per_sample = wp * photo_i + ws * smooth_i + wg * geo_i
         with torch.no_grad():
-            per_source = torch.stack([counts[0] + counts[1], counts[2] + counts[3]], 1)
+            # pairs 0 and 2 relate t and t-1, pairs 1 and 3 relate t and t+1
+            per_source = torch.stack([counts[0] + counts[2], counts[1] + counts[3]], 1)
             total = per_source.sum(1, keepdim=True)
             weights = torch.where(total > 0, per_source / total.clamp(min=1.0), torch.full_like(per_source, 0.5))
             valid_fraction = counts.sum() / (4 * b * h * w * len(cfg.scales))
