@@ -94,6 +94,7 @@ stages:
       deps:
         - stages/finetune.py
         - src/motionhint/finetune.py
+        - src/motionhint/ppnet.py
         - src/motionhint/ssmvo
         - models/pretrain/${item.system}
         - models/ppnet/${item.ppnet}

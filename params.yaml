@@ -17,6 +17,25 @@ dataset:
 # ---- synthesize: the embedded synthetic KITTI benchmark --------------------------------------------------------
 synthesize:
   out: data/synthetic
+  preview: reports/figures/synthetic_preview.png
+  sequences: 22            # 00..21 (KITTI's frame counts and character: urban, highway, residential, ...)
+  height: 96               # rendered size; the training stages resize
+  width: 320
+  size_multiple: 32        # height and width must be multiples of this (2 allows KITTI's 370x1226)
+  frame_scale: 0.1         # frames = KITTI's count x frame_scale, clipped to [min_frames, max_frames]
+  min_frames: 150
+  max_frames: 420
+  frames: 0                # > 0: every sequence gets exactly this many frames
+  min_length_m: {"09": 400.0, "10": 400.0}   # drive on (up to 2x the frames) until the path is this long
+  stereo: false            # also render image_3 (0.54 m to the right)
+  depth: true              # depth_2/NNNNNN.png, uint16 millimetres
+  png_compression: 1
+  vehicle: {}              # kinematic bicycle model, controller, suspension (motionhint.synthetic.motion)
+  world: {}                # densities of the procedural world (motionhint.synthetic.world)
+  render: {}               # ray casting and texture settings (motionhint.synthetic.render)
+  orbslam2:                # the error model of the simulated monocular ORB-SLAM2 keyframe trajectories
+    bad_sequences: ["01", "08", "14", "21"]   # high drift, like the runs the paper dropped
+    bad_factor: 10.0
 
 # ---- import_trajectories: SLAM outputs -> per-frame trajectories ------------------------------------------------
 trajectories:
@@ -63,7 +82,7 @@ trajectories:
 ppnet:
   model: {seq_len: 20, hidden: 8, layers: 1}     # the authors' released shape (state dicts load as they are)
   train:
-    epochs: 100
+    epochs: 300                 # PPnet keeps improving for a long time; an epoch of ~2k windows takes ~0.1 s
     batch_size: 64
     lr: 0.001
     betas: [0.9, 0.999]
@@ -115,26 +134,31 @@ pretrain:
 # ---- finetune: MotionHint phase 3, shared settings ----------------------------------------------------------------
 finetune:
   # Every row of Tables I-III uses these settings, the same pre-trained model and the same seed, so rows differ
-  # only in their ablations block. The default is sized for the one-hour pipeline on 2 CPU cores (14 fine-tunes
-  # of about a minute each): a short run at a learning rate high enough to move a model pre-trained on this
-  # budget (the paper's 1e-7 suits 20 epochs on a converged published model; profiles/paper sets it).
+  # only in their ablations block. The default is sized for the one-hour pipeline on 2 CPU cores: 14 fine-tunes
+  # of about a minute each (Pose Manager fill, 20 steps, test-sequence inference). The paper's lr 1e-7 suits
+  # 20 epochs (~33k steps) on a converged published model; with 20 steps it would leave the model unchanged
+  # and every row equal to the baseline. lr 5e-5 (half the pre-training rate) lets 20 Adam steps move the
+  # networks measurably (lr x steps = 1e-3, a third of the paper's 3.3e-3) while refining rather than
+  # re-training the pre-trained model. profiles/paper/finetune.yaml restores the authors' settings.
   epochs: 1
   max_steps_per_epoch: 20         # optimizer steps per epoch (null: the whole training set)
   batch_size: 4
-  lr: 2.0e-5
+  lr: 5.0e-5
   lr_milestones: []               # epochs at which lr *= lr_gamma
   lr_gamma: 0.1
   weight_decay: 0.0
   grad_clip: 0.0
   num_workers: 0
   log_every: 1
-  checkpoint_every: 10            # steps between resume checkpoints (models/.resume/finetune-<row>/)
+  checkpoint_every: 0             # steps between resume checkpoints (0: end of epoch; models/.resume/finetune-*/)
   disp_image_every: 0
   augment: true                   # flips + colour jitter (flipped motions are mirrored back in the Pose Manager)
-  cache: memory                   # decode the training frames once
-  fill: forward                   # Pose Manager fill: full forward pass with losses (authors) | pose (pose net only)
-  predict_batch: 8                # batch of the fill pass and of the test-sequence inference
-  mlra_samples: 40                # MLRA period in training samples (paper: 1250)
+  cache: true                     # decode a frame when a sample first needs it (20 steps touch few frames)
+  fill: pose                      # Pose Manager fill: pose (pose network over every frame pair, cheap) |
+                                  # forward (full forward pass, entries carry their loss: the authors', slower)
+  unlabelled: keep                # samples without a label keep their original loss | skip (the paper)
+  predict_batch: 16               # batch of the fill pass and of the test-sequence inference
+  mlra_samples: 20                # MLRA period in training samples: after 5 of the 20 steps (paper: 1250)
   mlra_mode: once                 # once (paper) | periodic (lambda rule every period)
   mlra_lambda: 1.0
   mlra_initial: [0.5, 0.5]

@@ -366,7 +366,7 @@ def test_loss_hook_on_a_real_system(tmp_kitti, one_thread):
     mh = MotionHint(row, pm, MLRA(samples=1000), ppnet=confident_ppnet())
     total, logs = mh.loss_hook(batch, out, 0)
     assert logs["valid_pairs"] == 6 and logs["labelled_pairs"] == 6
-    assert logs["labelled_share"] == 0.75
+    assert logs["labelled_share"] == 0.75 and logs["labelled_pair_share"] == 0.75
     assert logs["mean_confidence"] > 0.999 and logs["loss_motion"] > 0
     torch.testing.assert_close(total, 0.5 * out.loss + 0.5 * torch.tensor(logs["loss_motion"]))
     total.backward()
@@ -528,3 +528,23 @@ def test_loss_hook_ground_truth_labels_on_scdepth(tmp_kitti, one_thread):
     assert math.isclose(logs["loss_motion"], expected, rel_tol=1e-5)
     assert logs["mean_confidence"] == 1.0 and logs["w_origin"] == logs["w_motion"] == 1.0
     torch.testing.assert_close(total, out.loss + torch.tensor(logs["loss_motion"]))
+
+
+def test_extra_state_survives_a_weights_only_checkpoint(tmp_path):
+    """MotionHint is the trainer's extra_state: its state must load with torch.load(weights_only=True)."""
+    pm = PoseManager({(0, 2): 30, (2, 2): 25})
+    pm.set_motions(0, random_motions(29), np.linspace(0.1, 0.2, 29))
+    mlra = MLRA(samples=4)
+    mlra.observe([0.2, 0.0], 4)                                      # a skipped update (a string in history)
+    mlra.observe([0.2, 0.01], 4)
+    mh = MotionHint(AblationConfig(system="monodepth2", ppnet="unpaired"), pm, mlra, ppnet=confident_ppnet())
+    mh._record(0, {k: (float("nan") if k == "mean_confidence" else 1.0) for k in mh.history if k != "step"})
+    torch.save({"extra": mh.state_dict()}, tmp_path / "last.pt")
+    state = torch.load(tmp_path / "last.pt", weights_only=True)["extra"]
+    other = MotionHint(AblationConfig(system="monodepth2", ppnet="unpaired"), PoseManager({(0, 2): 30, (2, 2): 25}),
+                       MLRA(samples=4), ppnet=confident_ppnet())
+    other.load_state_dict(state)
+    np.testing.assert_array_equal(other.pm.motions(0), pm.motions(0))
+    np.testing.assert_array_equal(other.pm.filled(2), pm.filled(2))
+    assert np.array_equal(other.mlra.weights, mlra.weights) and other.mlra.history == mlra.history
+    assert other.history == mh.history and other.history["mean_confidence"] == [None]

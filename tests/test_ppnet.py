@@ -16,7 +16,7 @@ import torch
 
 from motionhint import geometry as geo
 from motionhint import ppnet
-from motionhint.errors import CheckpointError, DatasetError, FormatError, MotionHintError, ParamsError
+from motionhint.errors import CheckpointError, DatasetError, FormatError, ParamsError
 from motionhint.trajectory import Trajectory, write_trajectory
 
 REPO = Path(__file__).resolve().parents[1]
@@ -219,6 +219,19 @@ def test_pseudo_label_is_differentiable_and_checks_length():
         ppnet.pseudo_label(model, torch.zeros(2, 18, 6))
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (phase 3 may run PPnet on the GPU)")
+def test_pseudo_label_on_cuda_matches_cpu():
+    torch.manual_seed(0)
+    model = ppnet.PPNet().eval()
+    rel = torch.tensor(_random_rel(12, seed=2) * 0.1, dtype=torch.float32)
+    with torch.no_grad():
+        cpu = ppnet.pseudo_label(model, rel)
+        gpu = ppnet.pseudo_label(model.cuda(), rel.cuda())
+    for a, b in zip(cpu, gpu):
+        assert b.device.type == "cuda"
+        torch.testing.assert_close(b.cpu(), a, rtol=1e-4, atol=1e-5)
+
+
 def test_confidence_in_log_space():
     assert ppnet.confidence(0.0) == 1.0
     assert ppnet.confidence(1e-4) == pytest.approx(1000 ** (-1000 * 1e-4), rel=1e-12)
@@ -278,7 +291,8 @@ def test_bad_segments_are_reported_with_the_file(tmp_path):
 
 def test_ground_truth_through_the_kitti_reader(tmp_kitti):
     root = tmp_kitti(sequences={"00": 30, "09": 25}, gt=("00", "09"))
-    segs, skipped = ppnet.load_segments([ppnet.SetupEntry("ground_truth", ["00", "09", "01"])], root)
+    with pytest.warns(UserWarning, match="ground_truth/01"):
+        segs, skipped = ppnet.load_segments([ppnet.SetupEntry("ground_truth", ["00", "09", "01"])], root)
     assert [s.name for s in segs] == ["ground_truth/00", "ground_truth/09"] and len(skipped) == 1
     assert len(ppnet.make_windows(segs, 20)) == 10 + 5
 

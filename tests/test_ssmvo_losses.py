@@ -320,3 +320,9 @@ def test_masked_means():
     torch.testing.assert_close(losses.masked_mean_per_sample(x, mask), torch.tensor([1.5, 5.5]))
     empty = torch.zeros_like(mask)
     torch.testing.assert_close(losses.masked_mean_per_sample(x, empty), torch.zeros(2))
+
+
+def test_box_mean_equals_average_pooling():
+    g = torch.Generator().manual_seed(8)
+    x = torch.rand(2, 3, 9, 11, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(layers.box_mean3(x), torch.nn.functional.avg_pool2d(x, 3, 1), atol=1e-12, rtol=0)

@@ -461,3 +461,14 @@ def test_scdepth_warps_with_the_released_pose_convention():
     assert float(good.terms["photometric"]) < 0.1 * float(bad.terms["photometric"])
     np.testing.assert_allclose(good.rel_prev[0].numpy(), [0.15, -0.03, 0, 0, 0, 0], atol=1e-6)
     np.testing.assert_allclose(good.rel_next[0].numpy(), [0.15, -0.03, 0, 0, 0, 0], atol=1e-6)
+
+
+def test_bad_batches_are_refused(systems):
+    system = systems["monodepth2"]
+    K = make_K(1)
+    with pytest.raises(ValueError, match=r"\(B, 3 frames, 3, H, W\)"):
+        system({"images": torch.rand(1, 3, H, W), "K": K})
+    with pytest.raises(ValueError, match="multiples of 32"):
+        system({"images": torch.rand(1, 3, 3, 48, W), "K": K})
+    with pytest.raises(ValueError, match="images_aug"):
+        system({"images": torch.rand(1, 3, 3, H, W), "images_aug": torch.rand(1, 3, 3, H, 2 * W), "K": K})

@@ -1,8 +1,9 @@
 """MotionHint phase 3: the Pose Manager, pseudo labels, the motion loss and MLRA.
 
-The fine-tuning loss is ``L = w1 * L_origin + w2 * L_motion`` (paper, "Combining Losses"). Everything here is
-numerics without file I/O; :mod:`stages.finetune` (and :func:`run_finetune`, which takes already-loaded
-objects) put it together with the shared SSM-VO trainer.
+The fine-tuning loss is ``L = w1 * L_origin + w2 * L_motion`` (paper, "Combining Losses"). The Pose Manager,
+the labels, the motion loss and MLRA are numerics without file I/O. :func:`run_finetune` puts them together with
+the shared SSM-VO trainer on already-loaded objects; :func:`write_predictions`, :func:`ground_truth_poses` and
+:func:`folder_digest` are the file edges that ``stages/finetune.py`` uses.
 
 Conventions
 -----------
@@ -26,9 +27,9 @@ Conventions
   result is averaged over pixels and scales like the photometric loss. The motion error of a source is one
   number per sample, so that pixel average equals exactly ``sum_s share_s * err_s`` with ``share_s`` the
   fraction of pixels that chose source ``s`` -- the systems' ``source_weights``. SC-Depth has no per-pixel
-  minimum: both directions' photometric losses are averaged, every pixel contributing to each direction; the
-  natural equivalent is to weight each pair's motion error by the share of the photometric loss that its
-  direction carries, which is what its ``source_weights`` report.
+  minimum: the photometric losses of both pairs (each warped both ways) are averaged over their valid pixels,
+  so every valid pixel of a pair carries that pair's motion; the natural equivalent is to weight each pair's
+  motion error by its share of the valid pixels, which is what SC-Depth's ``source_weights`` report.
 * **Samples without a label** (no valid 20-frame window, or a confidence at or below the threshold) get no
   motion loss. ``finetune.unlabelled: keep`` keeps their original loss: ``L_origin`` is the system's batch loss
   and ``L_motion`` the batch mean of the per-sample motion losses (0 for the unlabelled ones), so every row
@@ -41,27 +42,33 @@ Conventions
   ``(0.5, 0.5)``, so they stay a convex combination). Only the ratio ``w2 / w1`` shapes an Adam update (Adam is
   invariant to a common scale of the loss), so the normalisation only fixes the scale in which the losses are
   logged. MLRA's statistics are the mean batch losses over the last ``mlra_samples`` training samples.
+* **Pose Manager fill.** ``forward`` (the authors'): a full forward pass of the pre-trained system over the
+  un-augmented training set in eval mode, written with the same lower-loss rule as training. ``pose``: the
+  pose network over every consecutive pair, stored with loss +inf (any training sample then replaces it).
+* **PPnet runs on the CPU** whatever the training device: it is tiny, and the window chaining and LSTM would
+  cost more in kernel launches on a GPU than in arithmetic on the CPU.
+* **Multi-process training** is not supported by the fine-tuner: each process would keep its own Pose Manager.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal, Mapping, Sequence
+from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
 
 from motionhint.config import require
-from motionhint.errors import DatasetError, FormatError, MotionHintError
+from motionhint.errors import DatasetError, FormatError
 
 __all__ = [
     "AblationConfig", "FinetuneConfig", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
     "centred_last_pose", "ground_truth_labels", "gt_target_in_centre", "confidence_from_uncertainty",
     "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update",
-    "normalise_weights", "MotionHint", "FinetuneResult", "run_finetune",
+    "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
+    "write_predictions", "ground_truth_poses", "folder_digest",
 ]
 
 WINDOW = 20          # poses PPnet sees
@@ -482,13 +489,13 @@ def ground_truth_labels(rel_window: Any, target_in_centre: Any) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------------------
 
 def confidence_from_uncertainty(u: Any, use_uncertainty: bool = True) -> Any:
-    """``c = 1000 ** (-1000 u)`` (as ``exp(-1000 ln(1000) u)``), or 1 where uncertainties are not used."""
+    """``c = 1000 ** (-1000 u)`` (:func:`motionhint.ppnet.confidence`), or 1 where uncertainties are not used."""
     import torch
 
-    u = torch.as_tensor(u)
-    if not use_uncertainty:
-        return torch.ones_like(u, dtype=torch.float32)
-    return torch.exp(-1000.0 * math.log(1000.0) * u.to(torch.float32))
+    from motionhint.ppnet import confidence
+
+    u = torch.as_tensor(u, dtype=torch.float32)
+    return confidence(u) if use_uncertainty else torch.ones_like(u)
 
 
 def label_gate(confidence: Any, valid: Any, threshold: float, use_threshold: bool = True) -> Any:
@@ -650,8 +657,12 @@ class MLRA:
 # the fine-tuning objective: loss hook + step callback for the shared trainer
 # --------------------------------------------------------------------------------------------------------------
 
+# per-step logs: the two losses, their weighted values and weights, the share of samples with a motion loss
+# (at least one of their two pairs labelled), the share and count of labelled pairs, the pairs with a valid
+# 20-frame window, their mean confidence, and the motion term's share of the weighted total
 LOG_KEYS = ("loss_origin", "loss_motion", "weighted_origin", "weighted_motion", "w_origin", "w_motion",
-            "labelled_share", "labelled_pairs", "valid_pairs", "mean_confidence", "motion_loss_share")
+            "labelled_share", "labelled_pair_share", "labelled_pairs", "valid_pairs", "mean_confidence",
+            "motion_loss_share")
 
 
 class MotionHint:
@@ -718,13 +729,13 @@ class MotionHint:
             return label, conf, valid
         idx = np.flatnonzero(valid)
         if self.ablation.label_source == "ppnet":
-            from motionhint.ppnet import confidence, pseudo_label
+            from motionhint.ppnet import pseudo_label
 
             p = next(self.ppnet.parameters())
             with torch.no_grad():
                 lab, u = pseudo_label(self.ppnet, torch.from_numpy(rel[idx]).to(p.device, p.dtype),
                                       centralize=self.centralize)
-                c = confidence(u) if self.ablation.use_uncertainty else torch.ones_like(u)
+                c = confidence_from_uncertainty(u, self.ablation.use_uncertainty)
             label[idx] = lab.float().cpu().numpy()
             conf[idx] = c.float().cpu().numpy()
         else:
@@ -744,7 +755,8 @@ class MotionHint:
         if not self.ablation.motion_loss:
             logs = {"loss_origin": float(origin.detach()), "loss_motion": 0.0,
                     "weighted_origin": float(origin.detach()), "weighted_motion": 0.0, "w_origin": 1.0,
-                    "w_motion": 0.0, "labelled_share": 0.0, "labelled_pairs": 0.0, "valid_pairs": 0.0,
+                    "w_motion": 0.0, "labelled_share": 0.0, "labelled_pair_share": 0.0, "labelled_pairs": 0.0,
+                    "valid_pairs": 0.0,
                     "mean_confidence": nan, "motion_loss_share": 0.0}
             self._record(step, logs)
             return origin, logs
@@ -755,27 +767,26 @@ class MotionHint:
         # both pairs of every sample in one PPnet call: targets f (pair f-1 -> f) and f + 1 (pair f -> f+1)
         label, conf, valid = self.labels(np.concatenate([seqs, seqs]), np.concatenate([frames, frames + 1]))
         label = np.where(np.concatenate([flips, flips])[:, None], label * MIRROR, label)
-        dev = output.rel_prev.device
-        conf_t = torch.from_numpy(conf).to(dev)
-        valid_t = torch.from_numpy(valid).to(dev)
-        gate = label_gate(conf_t, valid_t, self.ablation.threshold, self.ablation.use_threshold)
-        label_t = torch.from_numpy(label).to(dev)
-        err_prev = pair_errors(label_t[:b], output.rel_prev, conf_t[:b], gate[:b])
-        err_next = pair_errors(label_t[b:], output.rel_next, conf_t[b:], gate[b:])
+        # the gate is decided on the CPU; one transfer carries labels, confidences and gates to the device
+        gate = label_gate(torch.from_numpy(conf), torch.from_numpy(valid), self.ablation.threshold,
+                          self.ablation.use_threshold).numpy()
+        pred = output.rel_prev
+        packed = torch.from_numpy(np.concatenate([label, conf[:, None], gate[:, None]], 1).astype(np.float32))
+        packed = packed.to(device=pred.device, dtype=pred.dtype)
+        label_t, conf_t, gate_t = packed[:, :6], packed[:, 6], packed[:, 7] > 0.5
+        err_prev = pair_errors(label_t[:b], output.rel_prev, conf_t[:b], gate_t[:b])
+        err_next = pair_errors(label_t[b:], output.rel_next, conf_t[b:], gate_t[b:])
         per_sample = combine_sources(err_prev, err_next, output.source_weights)
         has_label = gate[:b] | gate[b:]
         n_lab = int(has_label.sum())
-        if self.unlabelled == "keep":
-            motion = per_sample.mean()
-            counted = b
-        elif n_lab == b:
+        if self.unlabelled == "keep" or n_lab == b:
             motion = per_sample.mean()
             counted = b
         else:
             sample_losses = getattr(output, "sample_losses", None)
             if sample_losses is None:
                 raise ValueError("MotionHint: unlabelled 'skip' needs SystemOutput.sample_losses")
-            keep = has_label.to(per_sample.dtype)
+            keep = torch.from_numpy(has_label).to(device=per_sample.device, dtype=per_sample.dtype)
             denom = float(max(n_lab, 1))
             origin = (sample_losses * keep).sum() / denom
             motion = (per_sample * keep).sum() / denom
@@ -783,11 +794,11 @@ class MotionHint:
         w = self.mlra.weights
         total = float(w[0]) * origin + float(w[1]) * motion
 
-        lo, lm = float(origin.detach()), float(motion.detach())
-        labelled = has_label.float().mean()
+        lo, lm = (float(v) for v in torch.stack([origin.detach(), motion.detach()]).cpu())
         wo, wm = float(w[0]) * lo, float(w[1]) * lm
         logs = {"loss_origin": lo, "loss_motion": lm, "weighted_origin": wo, "weighted_motion": wm,
-                "w_origin": float(w[0]), "w_motion": float(w[1]), "labelled_share": float(labelled),
+                "w_origin": float(w[0]), "w_motion": float(w[1]), "labelled_share": n_lab / b,
+                "labelled_pair_share": float(gate.sum()) / (2 * b),
                 "labelled_pairs": float(gate.sum()), "valid_pairs": float(valid.sum()),
                 "mean_confidence": float(conf[valid].mean()) if valid.any() else nan,
                 "motion_loss_share": wm / (wo + wm) if (wo + wm) > 0 else 0.0}
@@ -799,7 +810,12 @@ class MotionHint:
     def step_callback(self, batch: Mapping[str, Any], output: Any, step: int) -> None:
         if not self.ablation.motion_loss or self.pm is None:
             return
-        self.pm.update(batch["sequence"], batch["frame"], output.rel_prev, output.rel_next, output.sample_loss,
+        import torch
+
+        b = output.rel_prev.shape[0]
+        both = torch.cat([output.rel_prev.detach(), output.rel_next.detach(),
+                          output.sample_loss.detach().reshape(b, 1).to(output.rel_prev.dtype)], 1).cpu().numpy()
+        self.pm.update(batch["sequence"], batch["frame"], both[:, :6], both[:, 6:12], both[:, 12],
                        batch.get("flip"), side=self.side)
 
     def _record(self, step: int, logs: Mapping[str, float]) -> None:
@@ -815,6 +831,7 @@ class MotionHint:
             return float(np.mean(vals)) if vals else None
 
         return {"steps": len(self.history["step"]), "labelled_share": mean("labelled_share"),
+                "labelled_pair_share": mean("labelled_pair_share"),
                 "mean_confidence": mean("mean_confidence"), "loss_origin": mean("loss_origin"),
                 "loss_motion": mean("loss_motion"), "motion_loss_share": mean("motion_loss_share"),
                 "mlra_weights": [float(v) for v in self.mlra.weights], "mlra_updates": self.mlra.updates,
@@ -876,7 +893,7 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
         plain.augment = False
         fill_stats = fill_pose_manager(pm, system, plain, cfg.predict_batch, device, cfg.fill)
     if ppnet is not None:
-        ppnet.to(device)
+        ppnet.cpu()          # tiny: on the CPU it costs less than the kernel launches it would need on a GPU
     mh = MotionHint(ablation, pm, cfg.make_mlra(ablation),
                     ppnet=ppnet if ablation.label_source == "ppnet" else None, centralize=centralize,
                     gt_poses=gt_poses, side=side, unlabelled=cfg.unlabelled)

@@ -45,9 +45,13 @@ Phase 3 helpers
     uncertainty ``u = sum_j exp(logvar_j)``; :func:`confidence` is ``1000 ** (-1000 u)``.
 
 Evaluation
-    :func:`evaluate_windows` scores next-pose predictions on ground-truth test windows against a
-    constant-velocity model (next motion = last motion). Evaluation scales are explained in
-    :func:`reference_scale`.
+    :func:`evaluate_windows` scores next-pose predictions on the ground-truth test windows (09, 10), expressed
+    like the training windows, against a constant-velocity model (next motion = last motion): mean next-pose
+    position error (``trans_err_m``, always in metres) and rotation error (``rot_err_deg``), Gaussian NLL, the
+    pass rate (confidence above the threshold), the Spearman correlation between ``u`` and the error, and the
+    mean error of the windows that pass and of those that do not. The top level is at the scale PPnet was
+    trained at (:func:`reference_scale`); ``scales`` repeats the figures at other input scales (``x0_5``,
+    ``x2`` relative to it, and at each SSM-VO system's own scale), which is where scale augmentation shows.
 
 Numerics are pure functions; file reading (:func:`load_segments`, :func:`read_pretrain_metrics`),
 checkpoints (:func:`save_ppnet`, :func:`load_ppnet`) and the figure (:func:`prediction_figure`) are at the edges.
@@ -66,13 +70,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Literal, Sequence
 
 import numpy as np
+import torch
+from torch import nn
 
 from motionhint import geometry as geo
 from motionhint.config import require
 from motionhint.errors import CheckpointError, DatasetError, FormatError, MotionHintError, ParamsError
-
-import torch
-from torch import nn
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.figure import Figure
@@ -84,7 +87,7 @@ __all__ = [
     "median_step", "load_segments", "read_pretrain_metrics", "auto_scale_range", "resolve_scale_range",
     "system_scales", "reference_scale", "TrainResult", "train_ppnet", "predict", "evaluate_windows",
     "evaluate_ppnet", "save_ppnet", "load_ppnet", "read_ppnet_info", "prediction_figure", "VariantResult",
-    "run_variant", "STATE_DICT_KEYS", "GROUND_TRUTH",
+    "run_variant", "state_dict_shapes", "constant_velocity", "predicted_positions", "STATE_DICT_KEYS", "GROUND_TRUTH",
 ]
 
 GROUND_TRUTH = "ground_truth"

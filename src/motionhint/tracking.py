@@ -158,6 +158,8 @@ class StageRun:
             return None
 
     def log_params(self, params: dict[str, Any]) -> None:
+        if not self.active:
+            return
         from mlflow.entities import Param
 
         flat = flatten(params)
@@ -166,6 +168,8 @@ class StageRun:
             self._call("log_batch", self.run_id, params=items[i:i + 100])
 
     def log_metrics(self, metrics: dict[str, Any], step: int | None = None) -> None:
+        if not self.active:
+            return
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)

@@ -19,7 +19,7 @@ from motionhint.geometry import axis_angle_to_matrix_torch
 __all__ = [
     "Conv3x3", "ConvBlock", "upsample_nearest", "disp_to_depth", "pixel_grid", "backproject", "project",
     "sample", "inverse_warp", "transformation_from_parameters", "euler_to_matrix", "pose_vec_euler_to_matrix",
-    "ssim_map", "gradient_x", "gradient_y", "edge_aware_smoothness", "mean_normalise", "resize_area",
+    "ssim_map", "box_mean3", "gradient_x", "gradient_y", "edge_aware_smoothness", "mean_normalise", "resize_area",
     "normalise_image", "IMAGE_MEAN", "IMAGE_STD",
 ]
 
@@ -223,6 +223,15 @@ _C1 = 0.01 ** 2
 _C2 = 0.03 ** 2
 
 
+def box_mean3(x: torch.Tensor) -> torch.Tensor:
+    """3x3 mean without padding (``avg_pool2d(x, 3, 1)``), as two separable sums of shifted slices.
+
+    Equal to the pooling up to rounding, and several times faster on the CPU, forward and backward.
+    """
+    h = x[..., :, :-2] + x[..., :, 1:-1] + x[..., :, 2:]
+    return (h[..., :-2, :] + h[..., 1:-1, :] + h[..., 2:, :]) * (1.0 / 9.0)
+
+
 def ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Per-pixel SSIM dissimilarity ``clamp((1 - SSIM) / 2, 0, 1)`` (3x3 mean, reflection padding).
 
@@ -230,11 +239,10 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
-    mu_x = F.avg_pool2d(x, 3, 1)
-    mu_y = F.avg_pool2d(y, 3, 1)
-    sigma_x = F.avg_pool2d(x * x, 3, 1) - mu_x * mu_x
-    sigma_y = F.avg_pool2d(y * y, 3, 1) - mu_y * mu_y
-    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    mu_x, mu_y = box_mean3(x), box_mean3(y)
+    sigma_x = box_mean3(x * x) - mu_x * mu_x
+    sigma_y = box_mean3(y * y) - mu_y * mu_y
+    sigma_xy = box_mean3(x * y) - mu_x * mu_y
     num = (2 * mu_x * mu_y + _C1) * (2 * sigma_xy + _C2)
     den = (mu_x * mu_x + mu_y * mu_y + _C1) * (sigma_x + sigma_y + _C2)
     return torch.clamp((1 - num / den) / 2, 0, 1)

@@ -26,6 +26,17 @@ compares these values. For MonoDepth2 ``loss == sample_losses.mean()`` exactly; 
 means over the batch (as SC-SfMLearner), so there the two agree only when every sample has as many valid
 pixels.
 
+Source weights (``SystemOutput.source_weights``, rows sum to 1), what the fine-tuner weights the two motion
+errors with: MonoDepth2 - per sample, the fraction of pixels (over all loss scales) whose per-pixel minimum
+came from source t-1 / t+1, an auto-masked pixel counting for the source whose un-warped image won (as
+MotionHint gives every pixel the motion error of its chosen source); SC-Depth - the share of valid pixels
+of the two warps between t and t-1 (both directions) against those between t and t+1 (0.5 each when no
+pixel is valid).
+
+Terms (``SystemOutput.terms``): ``photometric``, ``smoothness`` (and SC-Depth's ``geometry``) are the
+weighted terms, summing to ``loss``; ``automasked`` (MonoDepth2) is the fraction of auto-masked pixels,
+``valid_fraction`` (SC-Depth) the fraction of valid pixels over the four warps.
+
 MonoDepth2's auto-masking noise is replaced by a deterministic tie-breaking tolerance (see
 :mod:`motionhint.ssmvo.losses`).
 """
@@ -78,7 +89,7 @@ class SystemConfig:
 
     num_layers             ResNet depth (only 18).
     height, width          training resolution, recorded in the checkpoint (MonoDepth2's encoder.pth);
-                           multiples of 32.
+                           multiples of 32, at least 64 (the stride-32 features must be 2 pixels wide).
     scales                 decoder scales that enter the loss (null: MonoDepth2 [0, 1, 2, 3], SC-Depth [0]).
                            Every scale's disparity is upsampled to full resolution for the warp.
     min_depth, max_depth   MonoDepth2's ``disp_to_depth`` range (0.1, 100).
@@ -127,7 +138,7 @@ class SystemConfig:
         require(self.num_layers == 18, f"{where}.num_layers", f"only 18 is implemented, got {self.num_layers}")
         for k in ("height", "width"):
             v = getattr(self, k)
-            require(v > 0 and v % 32 == 0, f"{where}.{k}", f"must be a positive multiple of 32, got {v}")
+            require(v >= 64 and v % 32 == 0, f"{where}.{k}", f"must be a multiple of 32 and at least 64, got {v}")
         if self.scales is not None:
             require(len(self.scales) > 0, f"{where}.scales", "must not be empty")
             require(len(set(self.scales)) == len(self.scales), f"{where}.scales", "must not repeat a scale")
@@ -256,8 +267,8 @@ def _unpack(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor,
     if images.dim() != 5 or images.shape[1] != 3 or images.shape[2] != 3:
         raise ValueError(f"batch['images'] must be (B, 3 frames, 3, H, W), got {list(images.shape)}")
     h, w = images.shape[-2:]
-    if h % 32 or w % 32:
-        raise ValueError(f"image size {h}x{w}: height and width must be multiples of 32")
+    if h % 32 or w % 32 or h < 64 or w < 64:
+        raise ValueError(f"image size {h}x{w}: height and width must be multiples of 32 and at least 64")
     aug = batch.get("images_aug")
     if aug is None:
         aug = images

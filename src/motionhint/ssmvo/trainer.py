@@ -121,8 +121,10 @@ class PretrainCommon:
     train: dict[str, Any] = field(default_factory=dict)   # TrainConfig keys
 
     def validate(self, where: str) -> None:
-        require(self.height >= 32 and self.height % 32 == 0, f"{where}.height", "must be a multiple of 32")
-        require(self.width >= 32 and self.width % 32 == 0, f"{where}.width", "must be a multiple of 32")
+        for k in ("height", "width"):
+            v = getattr(self, k)
+            require(v >= 64 and v % 32 == 0, f"{where}.{k}", f"must be a multiple of 32 and at least 64 (the "
+                    f"encoders' stride-32 features need 2 pixels for their reflection padding), got {v}")
         require(self.inference_batch_size >= 1, f"{where}.inference_batch_size", "must be >= 1")
         require(self.step_stride >= 1, f"{where}.step_stride", "must be >= 1")
         from_dict(TrainConfig, self.train, f"{where}.train")
@@ -636,11 +638,22 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
     history["final"] = dict(history["epochs"][-1]) if history["epochs"] else {}
     system.eval()
     if info.distributed:
+        # every rank ends with rank 0's model: the batch-norm statistics of the last step are per rank
+        with torch.no_grad():
+            for buf in system.buffers():
+                dist.broadcast(buf, src=0)
+            sums = torch.stack([p.detach().double().sum() for p in system.parameters()])
+            lo, hi = sums.clone(), sums.clone()
+            dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+            dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+        history["ranks_agree"] = bool(torch.equal(lo, hi))
+        if not history["ranks_agree"]:
+            raise MotionHintError("the processes' weights diverged during distributed training")
         dist.barrier()
     if out_dir is not None and main:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        system.save(out)
+        system.save(out, epoch=len(history["epochs"]))
         write_json(out / HISTORY_NAME, _jsonable(history))
     if info.distributed:
         dist.barrier()

@@ -39,9 +39,10 @@ class RenderParams:
     box_layers: int = 6             # candidate boxes per column block
     cylinder_layers: int = 4        # candidate cylinders per column block
     column_block: int = 4           # image columns sharing one candidate list
+    column_chunks: int = 6          # the image width is cast in this many chunks (each with its own row range)
     min_pixels: float = 0.5         # solids narrower than this on screen are not drawn
     blur_sigma: float = 0.5         # optical blur, px (0: none)
-    texture_size: int = 512         # noise tile size (power of two)
+    texture_size: int = 1024        # noise tile size (power of two)
 
     def validate(self, where: str) -> None:
         from motionhint.config import require
@@ -52,6 +53,8 @@ class RenderParams:
         require(0 <= self.cylinder_layers <= 32, f"{where}.cylinder_layers",
                 f"must be in 0..32, got {self.cylinder_layers}")
         require(1 <= self.column_block <= 64, f"{where}.column_block", f"must be in 1..64, got {self.column_block}")
+        require(1 <= self.column_chunks <= 64, f"{where}.column_chunks",
+                f"must be in 1..64, got {self.column_chunks}")
         require(self.min_pixels >= 0, f"{where}.min_pixels", f"must be >= 0, got {self.min_pixels}")
         require(0 <= self.blur_sigma <= 3, f"{where}.blur_sigma", f"must be in [0, 3], got {self.blur_sigma}")
         n = self.texture_size
@@ -77,8 +80,12 @@ def noise_tile(n: int, seed: int, beta: float = 1.0) -> np.ndarray:
 
 
 class MipAtlas:
-    """A noise tile and its mip pyramid packed side by side (with one texel of wrap-around padding) for
-    trilinear sampling through ``cv2.remap``."""
+    """A noise tile and its mip pyramid packed side by side for trilinear sampling with one ``cv2.remap``.
+
+    Each level ``L`` is stored with a texel of wrap-around padding, in two channels: level ``L`` itself and
+    level ``L + 1`` magnified (bilinearly, periodically) to level ``L``'s grid; one bilinear lookup at
+    level ``L`` then gives both levels, blended by the fractional level of detail.
+    """
 
     PAD = 1
 
@@ -90,13 +97,15 @@ class MipAtlas:
             levels.append(0.25 * (t[0::2, 0::2] + t[1::2, 0::2] + t[0::2, 1::2] + t[1::2, 1::2]))
         p = self.PAD
         width = sum(lv.shape[0] + 2 * p for lv in levels)
-        atlas = np.zeros((n + 2 * p, width), dtype=np.float32)
+        atlas = np.zeros((n + 2 * p, width, 2), dtype=F32)
         offs, sizes = [], []
         x = 0
-        for lv in levels:
+        for k, lv in enumerate(levels):
             s = lv.shape[0]
-            padded = np.pad(lv, p, mode="wrap")
-            atlas[:s + 2 * p, x:x + s + 2 * p] = padded
+            nxt = levels[k + 1] if k + 1 < len(levels) else lv
+            up = self._magnify(nxt, s)
+            atlas[:s + 2 * p, x:x + s + 2 * p, 0] = np.pad(lv, p, mode="wrap")
+            atlas[:s + 2 * p, x:x + s + 2 * p, 1] = np.pad(up, p, mode="wrap")
             offs.append(x + p)
             sizes.append(s)
             x += s + 2 * p
@@ -107,29 +116,53 @@ class MipAtlas:
         self.sizes = np.array(sizes, dtype=F32)
         self.inv_scale = np.array([2.0 ** -k for k in range(len(levels))], dtype=F32)
 
-    def _level(self, u: np.ndarray, v: np.ndarray, lev: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def _magnify(t: np.ndarray, s: int) -> np.ndarray:
+        """Periodic bilinear magnification of the square ``t`` to ``s x s`` (texel centres aligned)."""
+        m = t.shape[0]
+        if m == s:
+            return t.copy()
+        pos = (np.arange(s) + 0.5) * (m / s) - 0.5
+        i0 = np.floor(pos).astype(np.int64)
+        w = pos - i0
+        i0 %= m
+        i1 = (i0 + 1) % m
+        rows = t[i0] * (1 - w)[:, None] + t[i1] * w[:, None]
+        return rows[:, i0] * (1 - w)[None, :] + rows[:, i1] * w[None, :]
+
+    def sample(self, u: np.ndarray, v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+        """Trilinear sample at texel coordinates ``(u, v)`` with a footprint of ``footprint`` texels."""
         import cv2
 
-        sc = self.inv_scale[lev]
-        size = self.sizes[lev]
-        off = self.off[lev]
+        lod = np.log2(np.maximum(footprint, F32(1.0)))
+        np.minimum(lod, F32(self.levels - 1.001), out=lod)
+        l0 = lod.astype(np.int32)
+        w = lod - l0
+        sc = self.inv_scale[l0]
+        size = self.sizes[l0]
         x = u * sc
         y = v * sc
         x -= np.floor(x / size) * size
         y -= np.floor(y / size) * size
-        x += off - 0.5
-        y += self.PAD - 0.5
-        return remap_flat(self.atlas, x, y, cv2.INTER_LINEAR, border=cv2.BORDER_REPLICATE)
+        x += self.off[l0] - F32(0.5)
+        y += F32(self.PAD - 0.5)
+        ab = remap_flat(self.atlas, x, y, cv2.INTER_LINEAR, border=cv2.BORDER_REPLICATE)
+        a = ab[:, 0]
+        return a + (ab[:, 1] - a) * w
 
-    def sample(self, u: np.ndarray, v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
-        """Trilinear sample at texel coordinates ``(u, v)`` with a footprint of ``footprint`` texels."""
-        lod = np.log2(np.maximum(footprint, F32(1.0)))
-        lod = np.minimum(lod, F32(self.levels - 1.001))
-        l0 = lod.astype(np.int64)
-        w = (lod - l0).astype(F32)
-        a = self._level(u, v, l0)
-        b = self._level(u, v, l0 + 1)
-        return a + (b - a) * w
+    def sample_level(self, u: np.ndarray, v: np.ndarray, level: int) -> np.ndarray:
+        """Bilinear sample of one mip level at level-0 texel coordinates."""
+        import cv2
+
+        sc = F32(2.0 ** -level)
+        size = F32(self.sizes[level])
+        x = u * sc
+        y = v * sc
+        x -= np.floor(x / size) * size
+        y -= np.floor(y / size) * size
+        x += self.off[level] - F32(0.5)
+        y += F32(self.PAD - 0.5)
+        return remap_flat(self.atlas, x, y, cv2.INTER_LINEAR, border=cv2.BORDER_REPLICATE)[:, 0]
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -174,6 +207,14 @@ def _periodic(x, period, on, fp):
     return cov + (avg - cov) * t
 
 
+def _dashed(lateral, s, period, on, fp):
+    """``lateral`` times the periodic pulse of ``s``, evaluated only where ``lateral`` is not zero."""
+    k = np.flatnonzero(lateral > 0)
+    if k.size:
+        lateral[k] *= _periodic(s[k], F32(period), F32(on), fp[k])
+    return lateral
+
+
 def _step(x, fp):
     """Box-filtered step: 0 for x << 0, 1 for x >> 0."""
     return np.clip(x / fp + 0.5, 0.0, 1.0)
@@ -183,17 +224,17 @@ def _step(x, fp):
 # the renderer
 # ---------------------------------------------------------------------------------------------------------------
 
-_MAT_TEX = {   # material -> (fine texel m, coarse texel m, fine contrast, coarse contrast)
-    W.MAT_FACADE: (0.02, 0.13, 0.16, 0.14),
-    W.MAT_HOUSE: (0.02, 0.11, 0.14, 0.12),
-    W.MAT_CAR: (0.012, 0.09, 0.05, 0.05),
-    W.MAT_CONCRETE: (0.015, 0.12, 0.18, 0.12),
-    W.MAT_METAL: (0.01, 0.08, 0.08, 0.08),
-    W.MAT_BARK: (0.006, 0.05, 0.35, 0.2),
-    W.MAT_FOLIAGE: (0.012, 0.09, 0.45, 0.3),
-    W.MAT_SIGN: (0.01, 0.08, 0.04, 0.04),
-    W.MAT_HEDGE: (0.014, 0.11, 0.42, 0.3),
-    W.MAT_WOOD: (0.01, 0.1, 0.25, 0.15),
+_MAT_TEX = {   # material -> (texel size m, unused, contrast of the noise)
+    W.MAT_FACADE: (0.02, 0.0, 0.24),
+    W.MAT_HOUSE: (0.02, 0.0, 0.2),
+    W.MAT_CAR: (0.012, 0.0, 0.07),
+    W.MAT_CONCRETE: (0.015, 0.0, 0.25),
+    W.MAT_METAL: (0.01, 0.0, 0.1),
+    W.MAT_BARK: (0.006, 0.0, 0.45),
+    W.MAT_FOLIAGE: (0.012, 0.0, 0.55),
+    W.MAT_SIGN: (0.01, 0.0, 0.05),
+    W.MAT_HEDGE: (0.014, 0.0, 0.55),
+    W.MAT_WOOD: (0.01, 0.0, 0.32),
 }
 
 SKY_ZENITH = np.array([0.33, 0.52, 0.82], dtype=F32)
@@ -238,11 +279,35 @@ class Renderer:
         }
         sun = np.asarray(scene.sun, dtype=np.float64)
         self.sun = sun / np.linalg.norm(sun)
-        # per-object texture offsets (decorrelate neighbouring objects)
-        self.b_off = (np.arange(len(self.b["x"])) * 7.31 % 97.0).astype(F32)
-        self.c_off = (np.arange(len(self.c["x"])) * 5.17 % 89.0).astype(F32)
         self.nb = (self.W + params.column_block - 1) // params.column_block
-        self.mat_tex = np.array([_MAT_TEX.get(m, (0.02, 0.1, 0.2, 0.1)) for m in range(12)], dtype=F32)
+        self.col_of = np.tile(np.arange(self.W), self.H)
+        nbx = len(self.b["x"])
+        self.box_rows = np.zeros((nbx, 16), dtype=F32)
+        if nbx:
+            self.box_rows[:, :8] = np.stack([self.b[k] for k in ("x", "y", "cos", "sin", "ha", "hb", "z0", "z1")], 1)
+            self.box_rows[:, 8:11] = self.b["colour"]
+            self.box_rows[:, 11:15] = self.b["params"]
+            self.box_rows[:, 15] = (np.arange(nbx) * 7.31) % 97.0
+        self.b_mat = self.b["mat"].astype(np.int64)
+        ncy = len(self.c["x"])
+        self.cyl_rows = np.zeros((ncy, 9), dtype=F32)
+        if ncy:
+            self.cyl_rows[:, :5] = np.stack([self.c[k] for k in ("x", "y", "r", "z0", "z1")], 1)
+            self.cyl_rows[:, 5:8] = self.c["colour"]
+            self.cyl_rows[:, 8] = (np.arange(ncy) * 5.17) % 89.0
+        self.c_mat = self.c["mat"].astype(np.int64)
+        self.box_cols = np.ascontiguousarray(self.box_rows.T)
+        self.cyl_cols = np.ascontiguousarray(self.cyl_rows.T)
+        self.road_rows = np.stack([self.road_tab["hw"], self.road_tab["lanes"], self.road_tab["lw"], self.road_tab["sw"],
+                                   np.where(self.road_tab["sw"] > 0, 0.18, 0.0), self.road_tab["verge"],
+                                   self.road_tab["center"], self.road_tab["cross"]], 1).astype(F32)
+        self.road_cols = np.ascontiguousarray(self.road_rows.T)
+        self.verge_col = VERGES
+        cw = max(64, -(-self.W // params.column_chunks))
+        self.chunks = [(c, min(c + cw, self.W)) for c in range(0, self.W, cw)]
+        self.mat_tex = np.array([_MAT_TEX.get(m, (0.02, 0.0, 0.2)) for m in range(12)], dtype=F32)
+        self.mat_itx = (1.0 / self.mat_tex[:, 0]).astype(F32)
+        self.mat_con = np.ascontiguousarray(self.mat_tex[:, 2])
 
     # --- candidate selection ----------------------------------------------------------------------------------
     def _cull_boxes(self, C, rh, fh):
@@ -267,7 +332,8 @@ class Renderer:
         cx = xc[:, None] + sg[None, :, 0] * ha[:, None] * ca[:, None] - sg[None, :, 1] * hb[:, None] * sa[:, None]
         cy = yc[:, None] + sg[None, :, 0] * ha[:, None] * sa[:, None] + sg[None, :, 1] * hb[:, None] * ca[:, None]
         lo, hi = self._tau_interval(cx, cy)
-        return idx, lo, hi, dist, (xc, yc, ca, sa, ha, hb)
+        ymin = np.maximum(cy.min(axis=1), 0.0)
+        return idx, lo, hi, dist, ymin, (xc, yc, ca, sa, ha, hb)
 
     def _tau_interval(self, px, py, eps: float = 0.05):
         """Angular interval (in tau) of convex polygons ``[N, k]`` clipped to ``y' > eps``."""
@@ -303,7 +369,8 @@ class Renderer:
         a0 = np.clip(ang - half, -1.5, 1.5)
         a1 = np.clip(ang + half, -1.5, 1.5)
         lo, hi = np.tan(a0), np.tan(a1)
-        return idx, lo, hi, dist, (xc, yc, r)
+        ymin = np.maximum(yc - r, 0.0)
+        return idx, lo, hi, dist, ymin, (xc, yc, r)
 
     def _select(self, lo, hi, dist, blk_lo, blk_hi, k_layers, min_width):
         """``[K, nb]`` candidate indices into the culled arrays (-1: none), nearest first."""
@@ -323,9 +390,112 @@ class Renderer:
         part = np.where(np.isfinite(kv), part, -1)
         return part.T          # [K, nb]
 
+    # --- ray casting against the candidates ----------------------------------------------------------------
+    def _rows(self, gmin, gmax, ymin, z0min, z1max, cz):
+        """Rows (top to bottom: decreasing slope g) whose rays can reach a candidate set, as [r0, r1)."""
+        ok = ~((gmin >= 0) & (cz + ymin * gmin > z1max))          # rays passing above everything
+        if ymin > 1e-6:
+            ok &= gmax >= -cz / ymin                               # rays reaching the ground before the nearest point
+        if z0min > cz:
+            ok &= gmax > 0                                         # floating solids above the camera need rising rays
+        nz = np.flatnonzero(ok)
+        if nz.size == 0:
+            return 0, 0
+        return int(nz[0]), int(nz[-1]) + 1
+
+    def _cast_slots(self, sel, prm, shared, slot_base, fn):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            self._cast_slots_(sel, prm, shared, slot_base, fn)
+
+    def _cast_slots_(self, sel, prm, shared, slot_base, fn):
+        tau, inv_g, best, slot, g_rows, cz = shared
+        for k in range(sel.shape[0]):
+            vk = sel[k] >= 0
+            if not vk.any():
+                continue
+            for (a, b), (gmin, gmax) in zip(self.chunks, g_rows):
+                vv = vk[a:b]
+                if not vv.any():
+                    continue
+                cols = np.flatnonzero(vv)
+                c0, c1 = a + int(cols[0]), a + int(cols[-1]) + 1
+                sk = sel[k, c0:c1]
+                good = sk >= 0
+                si = np.maximum(sk, 0)
+                sg = si[good]
+                r0, r1 = self._rows(gmin, gmax, float(prm["ymin"][sg].min()), float(prm["z0"][sg].min()) + cz,
+                                    float(prm["z1"][sg].max()) + cz, cz)
+                if r1 <= r0:
+                    continue
+                fn(prm, si, ~good, tau[r0:r1, c0:c1], inv_g[r0:r1, c0:c1], best[r0:r1, c0:c1],
+                   slot[r0:r1, c0:c1], np.int16(slot_base + k))
+
+    @staticmethod
+    def _box_slot(prm, si, bad, tk, igk, bk, sl, code):
+        cak = np.where(bad, 0.0, prm["ca"][si]).astype(F32)
+        sak = np.where(bad, 1.0, prm["sa"][si]).astype(F32)
+        a1 = np.where(bad, -2.0, prm["a1"][si]).astype(F32)
+        a2 = np.where(bad, -1.0, prm["a2"][si]).astype(F32)
+        b1 = prm["b1"][si].astype(F32)
+        b2 = prm["b2"][si].astype(F32)
+        zk0 = prm["z0"][si].astype(F32)
+        zk1 = prm["z1"][si].astype(F32)
+        inv = F32(1.0) / (tk * cak + sak)
+        l1 = a1 * inv
+        l2 = a2 * inv
+        lin = np.minimum(l1, l2)
+        lout = np.maximum(l1, l2)
+        inv = F32(1.0) / (cak - tk * sak)
+        np.multiply(b1, inv, out=l1)
+        np.multiply(b2, inv, out=l2)
+        np.maximum(lin, np.minimum(l1, l2), out=lin)
+        np.minimum(lout, np.maximum(l1, l2), out=lout)
+        np.multiply(zk0, igk, out=l1)
+        np.multiply(zk1, igk, out=l2)
+        np.maximum(lin, np.minimum(l1, l2), out=lin)
+        np.minimum(lout, np.maximum(l1, l2), out=lout)
+        hit = lin < lout
+        hit &= lin > 0
+        hit &= lin < bk
+        np.copyto(bk, lin, where=hit)
+        np.copyto(sl, code, where=hit)
+
+    @staticmethod
+    def _cyl_slot(prm, si, bad, tk, igk, bk, sl, code):
+        qx = np.where(bad, 0.0, prm["qx"][si]).astype(F32)
+        qy = np.where(bad, 0.0, prm["qy"][si]).astype(F32)
+        ck = np.where(bad, 1.0, prm["c"][si]).astype(F32)
+        zk0 = prm["z0"][si].astype(F32)
+        zk1 = prm["z1"][si].astype(F32)
+        A = tk * tk
+        A += F32(1.0)
+        Bq = tk * qx
+        Bq += qy
+        disc = Bq * Bq
+        disc -= A * ck
+        hit = disc > 0
+        np.maximum(disc, F32(0.0), out=disc)
+        sq = np.sqrt(disc)
+        iA = F32(1.0) / A
+        lin = (Bq - sq) * iA
+        lout = (Bq + sq) * iA
+        q1 = zk0 * igk
+        q2 = zk1 * igk
+        np.maximum(lin, np.minimum(q1, q2), out=lin)
+        np.minimum(lout, np.maximum(q1, q2), out=lout)
+        hit &= lin < lout
+        hit &= lin > 0
+        hit &= lin < bk
+        np.copyto(bk, lin, where=hit)
+        np.copyto(sl, code, where=hit)
+
     # --- one frame --------------------------------------------------------------------------------------------
-    def render(self, cam_to_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """RGB ``[H, W, 3]`` uint8 and depth ``[H, W]`` float32 metres (0 where the ray hits the sky)."""
+    def render(self, cam_to_map: np.ndarray, return_kind: bool = False):
+        """RGB ``[H, W, 3]`` uint8 and depth ``[H, W]`` float32 metres (0 where the ray hits the sky).
+
+        With ``return_kind`` also the surface hit by every pixel ``[H, W]`` int8: -1 sky, 0 ground,
+        1 box, 2 cylinder, and the index of the solid (``[H, W]`` int64, -1 for sky and ground).
+        """
         p = self.p
         T = np.asarray(cam_to_map, dtype=np.float64)
         R, C = T[:3, :3], T[:3, 3]
@@ -337,17 +507,20 @@ class Renderer:
         bb = R.T @ np.array([rh[0], rh[1], 0.0])
         cc = R[2, :]
         U, V = self.U, self.V
-        Df = (a[0] * U[None, :] + (a[1] * V + a[2])[:, None]).astype(F32)
+        Df = (a[0] * U).astype(F32)[None, :] + (a[1] * V + a[2]).astype(F32)[:, None]
         inv_f = F32(1.0) / Df
-        tau = (bb[0] * U[None, :] + (bb[1] * V + bb[2])[:, None]).astype(F32) * inv_f
-        g = (cc[0] * U[None, :] + (cc[1] * V + cc[2])[:, None]).astype(F32) * inv_f
-        g = np.where(g == 0, F32(1e-12), g)
+        tau = (bb[0] * U).astype(F32)[None, :] + (bb[1] * V + bb[2]).astype(F32)[:, None]
+        tau *= inv_f
+        g = (cc[0] * U).astype(F32)[None, :] + (cc[1] * V + cc[2]).astype(F32)[:, None]
+        g *= inv_f
+        g[g == 0] = F32(1e-12)
         inv_g = F32(1.0) / g
         cz = float(C[2])
         H, Wd = self.H, self.W
         ground = g < F32(-1e-7)
-        best = np.where(ground, F32(-cz) * inv_g, F32(np.inf)).astype(F32)
-        slot = np.where(ground, np.int16(0), np.int16(-1)).astype(np.int16)
+        best = inv_g * F32(-cz)
+        best[~ground] = F32(np.inf)
+        slot = ground.astype(np.int16) - np.int16(1)
 
         # column blocks and their tau ranges
         B = p.column_block
@@ -362,102 +535,35 @@ class Renderer:
         blk_lo = col_lo.reshape(nb, B).min(axis=1) - margin
         blk_hi = col_hi.reshape(nb, B).max(axis=1) + margin
 
+        # per chunk of columns, the extreme ray slopes of every row (g is monotonic along rows and columns)
+        chunks = self.chunks
+        g_rows = [(np.minimum(g[:, a], g[:, b - 1]), np.maximum(g[:, a], g[:, b - 1])) for a, b in chunks]
+        shared = (tau, inv_g, best, slot, g_rows, cz)
+
         Kb = p.box_layers
         box_cand = np.full((Kb, Wd), -1, dtype=np.int64)
         cb = self._cull_boxes(C, rh, fh)
         if cb is not None:
-            idx, lo, hi, dist, (xc, yc, ca, sa, ha, hb) = cb
+            idx, lo, hi, dist, ymin, (xc, yc, ca, sa, ha, hb) = cb
             sel = self._select(lo, hi, dist, blk_lo, blk_hi, Kb, p.min_pixels)
             sel = np.repeat(sel, B, axis=1)[:, :Wd]
-            valid = sel >= 0
-            s_ = np.where(valid, sel, 0)
-            box_cand[:sel.shape[0]] = np.where(valid, idx[s_], -1)
-            pa = xc * ca + yc * sa            # centre along axis a
-            pb = -xc * sa + yc * ca           # centre along axis b
-            z0 = self.b["z0"][idx] - cz
-            z1 = self.b["z1"][idx] - cz
-            for k in range(sel.shape[0]):
-                vk = valid[k]
-                if not vk.any():
-                    continue
-                cols = np.flatnonzero(vk)
-                c0, c1 = int(cols[0]), int(cols[-1]) + 1
-                sk = s_[k, c0:c1]
-                bad = ~vk[c0:c1]
-                cak = np.where(bad, 0.0, ca[sk]).astype(F32)
-                sak = np.where(bad, 1.0, sa[sk]).astype(F32)
-                a1 = np.where(bad, -2.0, pa[sk] - ha[sk]).astype(F32)
-                a2 = np.where(bad, -1.0, pa[sk] + ha[sk]).astype(F32)
-                b1 = np.where(bad, -2.0, pb[sk] - hb[sk]).astype(F32)
-                b2 = np.where(bad, -1.0, pb[sk] + hb[sk]).astype(F32)
-                zk0 = z0[sk].astype(F32)
-                zk1 = z1[sk].astype(F32)
-                tk = tau[:, c0:c1]
-                igk = inv_g[:, c0:c1]
-                inv = F32(1.0) / (tk * cak + sak)
-                l1 = a1 * inv
-                l2 = a2 * inv
-                lin = np.minimum(l1, l2)
-                lout = np.maximum(l1, l2)
-                inv = F32(1.0) / (cak - tk * sak)
-                m1 = b1 * inv
-                m2 = b2 * inv
-                np.maximum(lin, np.minimum(m1, m2), out=lin)
-                np.minimum(lout, np.maximum(m1, m2), out=lout)
-                q1 = zk0 * igk
-                q2 = zk1 * igk
-                np.maximum(lin, np.minimum(q1, q2), out=lin)
-                np.minimum(lout, np.maximum(q1, q2), out=lout)
-                bk = best[:, c0:c1]
-                hit = (lin < lout) & (lin > 0) & (lin < bk)
-                np.copyto(bk, lin, where=hit)
-                np.copyto(slot[:, c0:c1], np.int16(k + 1), where=hit)
+            box_cand[:sel.shape[0]] = np.where(sel >= 0, idx[np.maximum(sel, 0)], -1)
+            prm = {"ca": ca, "sa": sa, "a1": xc * ca + yc * sa - ha, "a2": xc * ca + yc * sa + ha,
+                   "b1": -xc * sa + yc * ca - hb, "b2": -xc * sa + yc * ca + hb,
+                   "z0": self.b["z0"][idx] - cz, "z1": self.b["z1"][idx] - cz, "ymin": ymin}
+            self._cast_slots(sel, prm, shared, 1, self._box_slot)
 
         Kc = p.cylinder_layers
         cyl_cand = np.full((max(Kc, 1), Wd), -1, dtype=np.int64)
         cc_ = self._cull_cylinders(C, rh, fh)
         if cc_ is not None and Kc > 0:
-            idx, lo, hi, dist, (xc, yc, r) = cc_
+            idx, lo, hi, dist, ymin, (xc, yc, r) = cc_
             sel = self._select(lo, hi, dist, blk_lo, blk_hi, Kc, p.min_pixels)
             sel = np.repeat(sel, B, axis=1)[:, :Wd]
-            valid = sel >= 0
-            s_ = np.where(valid, sel, 0)
-            cyl_cand[:sel.shape[0]] = np.where(valid, idx[s_], -1)
-            z0 = self.c["z0"][idx] - cz
-            z1 = self.c["z1"][idx] - cz
-            for k in range(sel.shape[0]):
-                vk = valid[k]
-                if not vk.any():
-                    continue
-                cols = np.flatnonzero(vk)
-                c0, c1 = int(cols[0]), int(cols[-1]) + 1
-                sk = s_[k, c0:c1]
-                bad = ~vk[c0:c1]
-                qx = xc[sk].astype(F32)
-                qy = yc[sk].astype(F32)
-                ck = np.where(bad, 1.0, xc[sk] ** 2 + yc[sk] ** 2 - r[sk] ** 2).astype(F32)
-                qx = np.where(bad, F32(0.0), qx)
-                qy = np.where(bad, F32(0.0), qy)
-                zk0 = z0[sk].astype(F32)
-                zk1 = z1[sk].astype(F32)
-                tk = tau[:, c0:c1]
-                igk = inv_g[:, c0:c1]
-                A = tk * tk + F32(1.0)
-                Bq = tk * qx + qy
-                disc = Bq * Bq - A * ck
-                ok = disc > 0
-                sq = np.sqrt(np.maximum(disc, F32(0.0)))
-                iA = F32(1.0) / A
-                lin = (Bq - sq) * iA
-                lout = (Bq + sq) * iA
-                q1 = zk0 * igk
-                q2 = zk1 * igk
-                np.maximum(lin, np.minimum(q1, q2), out=lin)
-                np.minimum(lout, np.maximum(q1, q2), out=lout)
-                bk = best[:, c0:c1]
-                hit = ok & (lin < lout) & (lin > 0) & (lin < bk)
-                np.copyto(bk, lin, where=hit)
-                np.copyto(slot[:, c0:c1], np.int16(Kb + 1 + k), where=hit)
+            cyl_cand[:sel.shape[0]] = np.where(sel >= 0, idx[np.maximum(sel, 0)], -1)
+            prm = {"qx": xc, "qy": yc, "c": xc * xc + yc * yc - r * r,
+                   "z0": self.c["z0"][idx] - cz, "z1": self.c["z1"][idx] - cz, "ymin": ymin}
+            self._cast_slots(sel, prm, shared, Kb + 1, self._cyl_slot)
 
         # --- shading ------------------------------------------------------------------------------------------
         img = np.empty((H * Wd, 3), dtype=F32)
@@ -467,8 +573,9 @@ class Renderer:
         tau_f = tau.reshape(-1)
         g_f = g.reshape(-1)
         invf_f = inv_f.reshape(-1)
-        col_of = np.tile(np.arange(Wd), H)
+        col_of = self.col_of
         frame = (C, rh, fh, cz)
+        self._stack = np.stack([lam_f, tau_f, g_f, invf_f])
 
         sky = np.flatnonzero(slot_f < 0)
         if sky.size:
@@ -485,176 +592,184 @@ class Renderer:
             cid = cyl_cand[slot_f[ci] - Kb - 1, col_of[ci]]
             img[ci], depth[ci] = self._cylinders(ci, cid, lam_f, tau_f, g_f, invf_f, frame)
 
-        img = img.reshape(H, Wd, 3)
-        if p.blur_sigma > 0:
-            import cv2
+        import cv2
 
-            img = cv2.GaussianBlur(img, (0, 0), p.blur_sigma, borderType=cv2.BORDER_REFLECT)
-        rgb = np.clip(img * F32(255.0) + F32(0.5), 0, 255).astype(np.uint8)
-        return rgb, depth.reshape(H, Wd)
+        rgb = cv2.convertScaleAbs(img.reshape(H, Wd, 3), alpha=255.0)
+        if p.blur_sigma > 0:
+            rgb = cv2.GaussianBlur(rgb, (0, 0), p.blur_sigma, borderType=cv2.BORDER_REFLECT)
+        if not return_kind:
+            return rgb, depth.reshape(H, Wd)
+        kind = np.where(slot_f < 0, -1, np.where(slot_f == 0, 0, np.where(slot_f <= Kb, 1, 2))).astype(np.int8)
+        solid = np.full(H * Wd, -1, dtype=np.int64)
+        if bi.size:
+            solid[bi] = bid
+        if ci.size:
+            solid[ci] = cid
+        return rgb, depth.reshape(H, Wd), kind.reshape(H, Wd), solid.reshape(H, Wd)
 
     # --- shading of each kind of surface ------------------------------------------------------------------------
     def _hits(self, ii, lam_f, tau_f, g_f, invf_f, frame):
         C, rh, fh, cz = frame
-        lam = lam_f[ii]
-        tu = tau_f[ii]
-        gg = g_f[ii]
-        dx = tu * F32(rh[0]) + F32(fh[0])
-        dy = tu * F32(rh[1]) + F32(fh[1])
-        X = F32(C[0]) + lam * dx
-        Y = F32(C[1]) + lam * dy
-        Z = F32(cz) + lam * gg
-        t = lam * invf_f[ii]
-        norm = np.sqrt(tu * tu + F32(1.0) + gg * gg)
-        dist = lam * norm
-        return lam, tu, gg, X, Y, Z, t, norm, dist
+        lam, tu, gg, ivf = np.take(self._stack, ii, axis=1)
+        dx = tu * F32(rh[0])
+        dx += F32(fh[0])
+        dy = tu * F32(rh[1])
+        dy += F32(fh[1])
+        X = lam * dx
+        X += F32(C[0])
+        Y = lam * dy
+        Y += F32(C[1])
+        Z = lam * gg
+        Z += F32(cz)
+        t = lam * ivf
+        norm = np.sqrt(tu * tu + gg * gg + F32(1.0))
+        return lam, gg, X, Y, Z, t, norm, dx, dy
 
-    def _haze(self, col, dist):
-        f = np.exp(-dist / F32(self.p.haze_distance))[:, None]
-        return col * f + HAZE[None, :] * (F32(1.0) - f)
+    def _finish(self, col, light, dist):
+        """``col * light`` with the haze of ``dist`` metres of air (``col [n, 3]``, ``light``, ``dist`` ``[n]``)."""
+        f = np.exp(dist * F32(-1.0 / self.p.haze_distance))
+        col *= (light * f)[:, None]
+        col += HAZE[None, :] * (F32(1.0) - f)[:, None]
+        return col
 
-    def _noise(self, u, v, fp, texel, angle_deg=0.0):
-        if angle_deg:
-            a = math.radians(angle_deg)
-            ca, sa = F32(math.cos(a)), F32(math.sin(a))
-            u, v = u * ca - v * sa, u * sa + v * ca
+    def _noise(self, u, v, fp, texel):
         inv = F32(1.0 / texel)
         return self.tex.sample(u * inv, v * inv, fp * inv)
 
     def _sky(self, tu, gg, fh):
         norm = np.sqrt(tu * tu + F32(1.0) + gg * gg)
-        el = np.clip(gg / norm, 0.0, 1.0)
+        el = np.sqrt(np.clip(gg / norm, 0.0, 1.0))
         # the horizontal direction of each ray in the map frame: a seamless cloud coordinate
         psi = math.atan2(fh[1], fh[0])
         az = F32(psi) - np.arctan(tu)
         n = self.tex_period
         u = az * F32(n * 3 / (2 * math.pi))
-        v = np.sqrt(el) * F32(n * 0.8)
-        fp = F32(3.0 * n / (2 * math.pi) / self.f_mean * 2.0) * np.ones_like(u)
-        cloud = self.tex.sample(u, v, fp)
-        w = np.sqrt(el)[:, None]
-        col = SKY_HORIZON[None, :] * (F32(1.0) - w) + SKY_ZENITH[None, :] * w
-        c = np.clip(cloud * F32(0.5) + F32(0.1), 0.0, 1.0)[:, None] * (F32(0.25) + F32(0.5) * w)
-        return col * (F32(1.0) - c) + F32(0.93) * c
+        v = el * F32(n * 0.8)
+        level = int(np.clip(round(math.log2(max(6.0 * n / (2 * math.pi) / self.f_mean, 1.0))), 0,
+                            self.tex.levels - 1))
+        cloud = self.tex.sample_level(u, v, level)
+        w = el[:, None]
+        col = SKY_HORIZON[None, :] + (SKY_ZENITH - SKY_HORIZON)[None, :] * w
+        c = (np.clip(cloud * F32(0.5) + F32(0.1), 0.0, 1.0) * (F32(0.25) + F32(0.5) * el))[:, None]
+        col += (F32(0.93) - col) * c
+        return col
 
     def _ground(self, ii, lam_f, tau_f, g_f, invf_f, frame):
         import cv2
 
-        lam, tu, gg, X, Y, Z, t, norm, dist = self._hits(ii, lam_f, tau_f, g_f, invf_f, frame)
-        cosi = np.abs(gg) / norm
-        fp = t / F32(self.f_mean) / np.sqrt(np.maximum(cosi, F32(0.02)))
+        lam, gg, X, Y, Z, t, norm, _, _ = self._hits(ii, lam_f, tau_f, g_f, invf_f, frame)
+        dist = lam * norm
+        fp = np.maximum(t * F32(1.0 / self.f_mean) / np.sqrt(np.maximum(np.abs(gg) / norm, F32(0.02))), F32(1e-3))
         fld = self.scene.field
-        mx = (X - F32(fld.origin[0])) / F32(fld.cell)
-        my = (Y - F32(fld.origin[1])) / F32(fld.cell)
+        mx = (X - F32(fld.origin[0])) * F32(1.0 / fld.cell)
+        my = (Y - F32(fld.origin[1])) * F32(1.0 / fld.cell)
         vals = remap_flat(fld.data, mx, my, cv2.INTER_LINEAR, (W.FAR, W.FAR, 0.0, W.FAR))
         rid = remap_flat(fld.road, mx, my, cv2.INTER_NEAREST, 0.0).astype(np.int64)
         fl, fd, fs, fj = vals[:, 0], vals[:, 1], vals[:, 2], vals[:, 3]
-        rt = self.road_tab
-        hw, lanes, lw, sw = rt["hw"][rid], rt["lanes"][rid], rt["lw"][rid], rt["sw"][rid]
-        center, verge, cross = rt["center"][rid], rt["verge"][rid], rt["cross"][rid]
-        fpc = np.maximum(fp, F32(1e-3))
-        # zones across the road
-        curb_w = np.where(sw > 0, F32(0.18), F32(0.0))
-        e1 = _step(hw - fd, fpc)
-        e2 = _step(hw + curb_w - fd, fpc)
-        e3 = _step(hw + sw - fd, fpc)
-        n1 = self._noise(X, Y, fpc, 0.02)
-        n2 = self._noise(X, Y, fpc, 0.17, 37.0)
-        tone = (F32(1.0) + F32(0.22) * n1) * (F32(1.0) + F32(0.18) * n2)
-        al = np.abs(fl)
-        # markings
-        jf = np.clip((fj - hw - F32(1.0)) * F32(0.5), 0.0, 1.0)
-        dash9 = _periodic(fs, 9.0, 3.0, fpc)
-        m = np.where(center == W.CENTER_DASHED, _pulse(al, F32(0.0), F32(0.06), fpc) * dash9, F32(0.0))
-        m = np.maximum(m, np.where(center == W.CENTER_DOUBLE, _pulse(al, F32(0.17), F32(0.06), fpc), F32(0.0)))
-        m = np.maximum(m, np.where(lanes > 1, _pulse(al, lw, F32(0.07), fpc) * _periodic(fs, 12.0, 4.0, fpc),
-                                   F32(0.0)))
-        m = np.maximum(m, np.where(center != W.CENTER_NONE, _pulse(al, lanes * lw + F32(0.12), F32(0.08), fpc),
-                                   F32(0.0)))
-        m *= jf
-        zebra = cross * _pulse(fj, hw + sw + F32(2.2), F32(1.5), fpc) * _periodic(fl, 1.0, 0.5, fpc) * \
-            _step(lanes * lw - al, fpc)
-        m = np.clip(np.maximum(m, zebra), 0.0, 1.0) * (F32(0.85) + F32(0.15) * n2)
-        asph = ASPHALT[None, :] * (tone * np.where(al > lanes * lw + F32(0.2), F32(0.93), F32(1.0)))[:, None]
-        asph = asph + (PAINT[None, :] - asph) * m[:, None]
-        curb = CURB[None, :] * (F32(1.0) + F32(0.1) * n1)[:, None]
-        joints = np.maximum(_periodic(fs, 0.6, 0.025, fpc), _periodic(fl, 0.6, 0.025, fpc))
-        pav = PAVING[None, :] * ((F32(1.0) + F32(0.15) * n1) * (F32(1.0) - F32(0.35) * joints)
-                                 * (F32(1.0) + F32(0.12) * n2))[:, None]
-        vcol = VERGES[verge]
-        g1 = self._noise(Y, X, fpc, 0.025, 11.0)
-        vtone = np.where(verge == W.VERGE_GRASS, (F32(1.0) + F32(0.38) * g1) * (F32(1.0) + F32(0.3) * n2),
-                         (F32(1.0) + F32(0.25) * g1) * (F32(1.0) + F32(0.15) * n2))
-        vjoint = np.where(verge == W.VERGE_PAVING,
-                          F32(1.0) - F32(0.3) * np.maximum(_periodic(X, 1.2, 0.03, fpc), _periodic(Y, 1.2, 0.03, fpc)),
-                          F32(1.0))
-        vcol = vcol * (vtone * vjoint)[:, None]
-        col = (asph * e1[:, None] + curb * (e2 - e1)[:, None] + pav * (e3 - e2)[:, None]
-               + vcol * (F32(1.0) - e3)[:, None])
-        shade = F32(AMBIENT + SUN * max(self.sun[2], 0.0))
-        col = self._haze(col * shade, dist)
+        hw, lanes, lw, sw, curb_w, verge, center, cross = np.take(self.road_cols, rid, axis=1)
+        # zones across the road: asphalt | curb | sidewalk | verge, box-filtered
+        e1 = _step(hw - fd, fp)
+        e2 = _step(hw + curb_w - fd, fp)
+        e3 = _step(hw + sw - fd, fp)
+        n1 = self._noise(X, Y, fp, 0.02)
+        tone = F32(1.0) + F32(0.3) * n1
+        grass = verge == W.VERGE_GRASS
+        col = self.verge_col[verge.astype(np.int64)] * (tone + grass * (F32(0.25) * n1))[:, None]
+        jf = np.ones_like(tone)
+        paving = np.flatnonzero((e3 > e1) | (verge == W.VERGE_PAVING) & (e3 < 1))
+        if paving.size:
+            j = paving
+            in_side = e3[j] > e1[j]
+            per = np.where(in_side, F32(0.6), F32(1.2))
+            fpj = fp[j]
+            a = np.where(in_side, fs[j], X[j])
+            b = np.where(in_side, fl[j], Y[j])
+            jf[j] = F32(1.0) - F32(0.35) * np.maximum(_periodic(a, per, F32(0.025), fpj),
+                                                      _periodic(b, per, F32(0.025), fpj))
+            col[j] *= np.where(grass[j], F32(1.0), jf[j])[:, None]
+        side = np.flatnonzero(e3 > e1)
+        if side.size:
+            j = side
+            tj = tone[j]
+            col[j] = (col[j] * (F32(1.0) - e3[j])[:, None] + PAVING[None, :] * (tj * jf[j] * (e3[j] - e2[j]))[:, None]
+                      + CURB[None, :] * (tj * (e2[j] - e1[j]))[:, None])
+        road = np.flatnonzero(e1 > 0)
+        if road.size:
+            j = road
+            fpj = fp[j]
+            al = np.abs(fl[j])
+            lw_j, lanes_j, hw_j = lw[j], lanes[j], hw[j]
+            fs_j, fj_j, c_j = fs[j], fj[j], center[j]
+            edge = lanes_j * lw_j
+            m = _dashed((c_j == W.CENTER_DASHED) * _pulse(al, F32(0.0), F32(0.06), fpj), fs_j, 9.0, 3.0, fpj)
+            np.maximum(m, (c_j == W.CENTER_DOUBLE) * _pulse(al, F32(0.17), F32(0.06), fpj), out=m)
+            np.maximum(m, _dashed((lanes_j > 1) * _pulse(al, lw_j, F32(0.07), fpj), fs_j, 12.0, 4.0, fpj), out=m)
+            np.maximum(m, (c_j != W.CENTER_NONE) * _pulse(al, edge + F32(0.12), F32(0.08), fpj), out=m)
+            m *= np.clip((fj_j - hw_j - F32(1.0)) * F32(0.5), 0.0, 1.0)
+            zebra = _dashed(cross[j] * _pulse(fj_j, hw_j + sw[j] + F32(2.2), F32(1.5), fpj) * _step(edge - al, fpj),
+                            fl[j], 1.0, 0.5, fpj)
+            m = np.clip(np.maximum(m, zebra), 0.0, 1.0)
+            tj = tone[j] * np.where(al > edge + F32(0.2), F32(0.93), F32(1.0))
+            asph = ASPHALT[None, :] * tj[:, None]
+            asph += (PAINT[None, :] * (F32(0.9) + F32(0.1) * tone[j])[:, None] - asph) * m[:, None]
+            e = e1[j][:, None]
+            col[j] = col[j] * (F32(1.0) - e) + asph * e
+        col = self._finish(col, F32(AMBIENT + SUN * max(self.sun[2], 0.0)), dist)
         return col, t
 
     def _boxes(self, ii, bid, lam_f, tau_f, g_f, invf_f, frame):
-        lam, tu, gg, X, Y, Z, t, norm, dist = self._hits(ii, lam_f, tau_f, g_f, invf_f, frame)
-        b = self.b
-        bx, by = b["x"][bid].astype(F32), b["y"][bid].astype(F32)
-        cb, sb = b["cos"][bid].astype(F32), b["sin"][bid].astype(F32)
-        ha, hb = b["ha"][bid].astype(F32), b["hb"][bid].astype(F32)
-        z0, z1 = b["z0"][bid].astype(F32), b["z1"][bid].astype(F32)
-        mat = b["mat"][bid]
-        colour = b["colour"][bid].astype(F32)
-        prm = b["params"][bid].astype(F32)
+        lam, gg, X, Y, Z, t, norm, dx, dy = self._hits(ii, lam_f, tau_f, g_f, invf_f, frame)
+        dist = lam * norm
+        bt = np.take(self.box_cols, bid, axis=1)
+        bx, by, cb, sb, ha, hb, z0, z1 = bt[:8]
+        mat = self.b_mat[bid]
         rx, ry = X - bx, Y - by
         pa = rx * cb + ry * sb
-        pb = -rx * sb + ry * cb
+        pb = ry * cb - rx * sb
         ea = ha - np.abs(pa)
         eb = hb - np.abs(pb)
         et = z1 - Z
         eo = Z - z0
-        face = np.argmin(np.stack([ea, eb, et, eo]), axis=0)      # 0: a-face, 1: b-face, 2: top, 3: bottom
-        sa_ = np.where(pa >= 0, F32(1.0), F32(-1.0))
-        sb_ = np.where(pb >= 0, F32(1.0), F32(-1.0))
-        nx = np.where(face == 0, sa_ * cb, np.where(face == 1, -sb_ * sb, F32(0.0)))
-        ny = np.where(face == 0, sa_ * sb, np.where(face == 1, sb_ * cb, F32(0.0)))
-        nz = np.where(face == 2, F32(1.0), np.where(face == 3, F32(-1.0), F32(0.0)))
-        # texture coordinates: along the face from its left corner, and height
-        u = np.where(face == 0, hb + sa_ * pb, np.where(face == 1, ha - sb_ * pa, pa))
-        v = np.where(face >= 2, pb, Z)
-        wf = np.where(face == 0, F32(2.0) * hb, F32(2.0) * ha)
-        dn = np.abs(nx * (tu * F32(frame[1][0]) + F32(frame[2][0])) + ny * (tu * F32(frame[1][1]) + F32(frame[2][1]))
-                    + nz * gg) / norm
-        fp = np.maximum(t / F32(self.f_mean) / np.sqrt(np.maximum(dn, F32(0.03))), F32(1e-3))
-        off = self.b_off[bid]
-        mt = self.mat_tex
-        tex_fine, tex_coarse = mt[mat, 0], mt[mat, 1]
-        n1 = self.tex.sample((u + off) / tex_fine, (v + F32(3.0) * off) / tex_fine, fp / tex_fine)
-        n2 = self.tex.sample((v - off) / tex_coarse, (u + off) / tex_coarse, fp / tex_coarse)
-        tone = (F32(1.0) + mt[mat, 2] * n1) * (F32(1.0) + mt[mat, 3] * n2)
-        col = colour * tone[:, None]
-        # windows on facades and houses
-        sub = np.flatnonzero(((mat == W.MAT_FACADE) | (mat == W.MAT_HOUSE)) & (face < 2))
+        fa = (ea <= eb) & (ea <= et) & (ea <= eo)                 # the face of normal +-a
+        fb = ~fa & (eb <= et) & (eb <= eo)                        # the face of normal +-b
+        cap = ~(fa | fb)
+        ft = cap & (et <= eo)                                     # roof (else bottom)
+        sa_ = np.sign(pa) + (pa == 0)
+        sb_ = np.sign(pb) + (pb == 0)
+        nx = fa * sa_ * cb - fb * sb_ * sb
+        ny = fa * sa_ * sb + fb * sb_ * cb
+        nz = ft.astype(F32) - (cap & ~ft)
+        u = np.where(fa, hb + sa_ * pb, np.where(fb, ha - sb_ * pa, pa))
+        v = np.where(cap, pb, Z)
+        wf = np.where(fa, hb, ha) * F32(2.0)
+        dn = np.abs(nx * dx + ny * dy + nz * gg) / norm
+        fp = np.maximum(t * F32(1.0 / self.f_mean) / np.sqrt(np.maximum(dn, F32(0.03))), F32(1e-3))
+        off = bt[15]
+        itx = self.mat_itx[mat]
+        n1 = self.tex.sample((u + off) * itx, (v + F32(3.0) * off) * itx, fp * itx)
+        col = bt[8:11].T * (F32(1.0) + self.mat_con[mat] * n1)[:, None]
+        # windows on facades and houses, glass and wheels on cars
+        sub = np.flatnonzero(((mat == W.MAT_FACADE) | (mat == W.MAT_HOUSE)) & ~cap)
         if sub.size:
-            col[sub] = self._windows(col[sub], u[sub], Z[sub], wf[sub], fp[sub], z1[sub], prm[sub], mat[sub], n2[sub])
+            col[sub] = self._windows(col[sub], u[sub], Z[sub], wf[sub], fp[sub], z1[sub], bt[11:15, sub], mat[sub],
+                                     n1[sub])
         sub = np.flatnonzero(mat == W.MAT_CAR)
         if sub.size:
             h = (z1 - z0)[sub]
             Zs, fps = Z[sub], fp[sub]
-            band = _pulse(Zs, z0[sub] + F32(0.78) * h, F32(0.14) * h, fps) * (face[sub] < 2)
-            low = _step(F32(0.3) - Zs, fps)
-            dark = np.clip(np.maximum(band, low), 0.0, 1.0)
+            band = _pulse(Zs, z0[sub] + F32(0.78) * h, F32(0.14) * h, fps) * ~cap[sub]
+            dark = np.clip(np.maximum(band, _step(F32(0.3) - Zs, fps)), 0.0, 1.0)
             cs = col[sub]
             col[sub] = cs + (GLASS[None, :] * F32(0.7) - cs) * dark[:, None]
-        top_bld = ((mat == W.MAT_FACADE) | (mat == W.MAT_HOUSE)) & (face >= 2)
-        col = np.where(top_bld[:, None], col * F32(0.55), col)
+        sub = np.flatnonzero(cap & ((mat == W.MAT_FACADE) | (mat == W.MAT_HOUSE)))
+        if sub.size:
+            col[sub] *= F32(0.55)
         ndl = np.maximum(nx * F32(self.sun[0]) + ny * F32(self.sun[1]) + nz * F32(self.sun[2]), F32(0.0))
-        ao = F32(1.0) - F32(0.25) * np.exp(-np.maximum(Z, F32(0.0)) * F32(2.0))
-        shade = (F32(AMBIENT) + F32(SUN) * ndl) * ao
-        col = self._haze(col * shade[:, None], dist)
-        return col, t
+        light = (F32(AMBIENT) + F32(SUN) * ndl) * (F32(1.0) - F32(0.25) * np.exp(np.maximum(Z, F32(0.0)) * F32(-2.0)))
+        return self._finish(col, light, dist), t
 
-    def _windows(self, col, u, Z, wf, fp, z1, prm, mat, n2):
-        period, floor_h, frac, ground_h = prm[:, 0], prm[:, 1], prm[:, 2], prm[:, 3]
+    def _windows(self, col, u, Z, wf, fp, z1, prm, mat, n1):
+        period, floor_h, frac, ground_h = prm
         ncol = np.maximum(np.floor(wf / period), F32(1.0))
         pp = wf / ncol
         um = u - np.floor(u / pp) * pp
@@ -668,41 +783,37 @@ class Renderer:
         door = _pulse(u, F32(0.5) * wf, F32(0.5), fp) * _pulse(Z, F32(1.05), F32(1.05), fp)
         extra = np.where(facade, sx * sz, door)
         win = np.clip(np.maximum(wx * wz, extra), 0.0, 1.0)
-        glass = GLASS[None, :] * (F32(1.0) + F32(0.25) * n2)[:, None]
+        glass = GLASS[None, :] * (F32(1.0) + F32(0.25) * n1)[:, None]
         return col + (glass - col) * win[:, None]
 
     def _cylinders(self, ii, cid, lam_f, tau_f, g_f, invf_f, frame):
-        lam, tu, gg, X, Y, Z, t, norm, dist = self._hits(ii, lam_f, tau_f, g_f, invf_f, frame)
-        c = self.c
-        cx, cy, r = c["x"][cid].astype(F32), c["y"][cid].astype(F32), c["r"][cid].astype(F32)
-        z0, z1 = c["z0"][cid].astype(F32), c["z1"][cid].astype(F32)
-        mat = c["mat"][cid]
-        colour = c["colour"][cid].astype(F32)
+        lam, gg, X, Y, Z, t, norm, dx, dy = self._hits(ii, lam_f, tau_f, g_f, invf_f, frame)
+        dist = lam * norm
+        ct = np.take(self.cyl_cols, cid, axis=1)
+        cx, cy, r, z0, z1 = ct[:5]
+        mat = self.c_mat[cid]
         rx, ry = (X - cx) / r, (Y - cy) / r
         rad = np.sqrt(rx * rx + ry * ry)
-        side = np.abs(rad - F32(1.0)) * r < np.minimum(np.abs(Z - z1), np.abs(Z - z0))
-        nx = np.where(side, rx / np.maximum(rad, F32(1e-6)), F32(0.0))
-        ny = np.where(side, ry / np.maximum(rad, F32(1e-6)), F32(0.0))
-        nz = np.where(side, F32(0.0), np.where(np.abs(Z - z1) < np.abs(Z - z0), F32(1.0), F32(-1.0)))
-        dn = np.abs(nx * (tu * F32(frame[1][0]) + F32(frame[2][0])) + ny * (tu * F32(frame[1][1]) + F32(frame[2][1]))
-                    + nz * gg) / norm
-        fp = np.maximum(t / F32(self.f_mean) / np.sqrt(np.maximum(dn, F32(0.05))), F32(1e-3))
-        off = self.c_off[cid]
+        dtop, dbot = np.abs(Z - z1), np.abs(Z - z0)
+        side = np.abs(rad - F32(1.0)) * r < np.minimum(dtop, dbot)
+        irad = side / np.maximum(rad, F32(1e-6))
+        nx = rx * irad
+        ny = ry * irad
+        nz = (~side) * np.where(dtop < dbot, F32(1.0), F32(-1.0))
+        dn = np.abs(nx * dx + ny * dy + nz * gg) / norm
+        fp = np.maximum(t * F32(1.0 / self.f_mean) / np.sqrt(np.maximum(dn, F32(0.05))), F32(1e-3))
+        off = ct[8]
         u = X * F32(0.8) + Y * F32(0.6) + off
         v = Z + (Y * F32(0.8) - X * F32(0.6)) * F32(0.5)
-        mt = self.mat_tex
-        tf, tc = mt[mat, 0], mt[mat, 1]
-        bark = mat == W.MAT_BARK
-        n1 = self.tex.sample(np.where(bark, u * F32(3.0), u) / tf, np.where(bark, v * F32(0.4), v) / tf, fp / tf)
-        n2 = self.tex.sample(v / tc, u / tc, fp / tc)
-        tone = (F32(1.0) + mt[mat, 2] * n1) * (F32(1.0) + mt[mat, 3] * n2)
-        col = colour * tone[:, None]
+        itx = self.mat_itx[mat]
+        bark = (mat == W.MAT_BARK).astype(F32)
+        n1 = self.tex.sample(u * (F32(1.0) + F32(2.0) * bark) * itx, v * (F32(1.0) - F32(0.6) * bark) * itx, fp * itx)
+        col = ct[5:8].T * (F32(1.0) + self.mat_con[mat] * n1)[:, None]
         ndl = np.maximum(nx * F32(self.sun[0]) + ny * F32(self.sun[1]) + nz * F32(self.sun[2]), F32(0.0))
-        shade = F32(AMBIENT) + F32(SUN) * ndl
-        shade = np.where(mat == W.MAT_FOLIAGE, shade * (F32(0.75) + F32(0.25) * np.clip((Z - z0) / (z1 - z0), 0, 1)),
-                         shade)
-        col = self._haze(col * shade[:, None], dist)
-        return col, t
+        light = F32(AMBIENT) + F32(SUN) * ndl
+        fol = mat == W.MAT_FOLIAGE
+        light = light * (F32(1.0) - fol * (F32(0.25) - F32(0.25) * np.clip((Z - z0) / (z1 - z0), 0, 1)))
+        return self._finish(col, light, dist), t
 
 
 __all__ = ["RenderParams", "Renderer", "MipAtlas", "noise_tile"]

@@ -541,6 +541,16 @@ class WorldParams:
     pole_spacing: float = 32.0      # mean spacing of street lamps, m
     view_distance: float = 220.0    # objects farther than this from the route are not placed
 
+    def validate(self, where: str) -> None:
+        from motionhint.config import require
+
+        require(0.25 <= self.field_cell <= 4.0, f"{where}.field_cell", f"must be in [0.25, 4] m, got {self.field_cell}")
+        require(0.0 <= self.building_gap <= 1.0, f"{where}.building_gap",
+                f"must be a probability in [0, 1], got {self.building_gap}")
+        for name in ("tree_spacing", "pole_spacing"):
+            require(getattr(self, name) >= 2.0, f"{where}.{name}", f"must be >= 2 m, got {getattr(self, name)}")
+        require(self.view_distance >= 30.0, f"{where}.view_distance", f"must be >= 30 m, got {self.view_distance}")
+
 
 class _Placer:
     def __init__(self, field: GroundField, styles: np.ndarray, route: np.ndarray, view: float):

@@ -1,0 +1,21 @@
+# Paper profile (the authors' fine-tuning script): Adam at lr 1e-7 on the pre-trained model, batch 12, 20 epochs
+# with a x0.1 step at epoch 15, MLRA once after 1250 training samples (lambda 1), the Pose Manager filled by a
+# full forward pass of the pre-trained model (each entry with its photometric loss), and samples without a
+# confident label skipped altogether ("If not, we skip this training sample").
+finetune:
+  epochs: 20
+  max_steps_per_epoch: null
+  batch_size: 12
+  lr: 1.0e-7
+  lr_milestones: [15]
+  lr_gamma: 0.1
+  num_workers: 4
+  log_every: 10
+  checkpoint_every: 1000
+  cache: true
+  fill: forward
+  unlabelled: skip
+  predict_batch: 16
+  mlra_samples: 1250
+  mlra_mode: once
+  mlra_lambda: 1.0

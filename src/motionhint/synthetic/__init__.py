@@ -1,0 +1,10 @@
+"""The embedded synthetic benchmark: KITTI-format sequences rendered from a procedural world.
+
+- :mod:`~motionhint.synthetic.world`       road network, planned route, ground field, objects
+- :mod:`~motionhint.synthetic.motion`      speed profile, kinematic bicycle model, suspension, camera poses
+- :mod:`~motionhint.synthetic.render`      per-pixel analytic ray casting with filtered procedural textures
+- :mod:`~motionhint.synthetic.orbslam_sim` simulated monocular ORB-SLAM2 keyframe trajectories (error model)
+- :mod:`~motionhint.synthetic.benchmark`   writes the dataset (KITTI layout) and the preview figure
+- :mod:`~motionhint.synthetic.params`      the ``synthesize:`` params section
+- :mod:`~motionhint.synthetic.cli`         ``motionhint synthesize``
+"""

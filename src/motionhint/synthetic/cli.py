@@ -1,0 +1,63 @@
+"""``motionhint synthesize``: render the embedded synthetic benchmark outside DVC.
+
+Defaults come from the ``synthesize:`` section (and the top-level ``seed``) of ``params.yaml`` in the
+current folder when there is one, else from the built-in defaults; the options override them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from motionhint.config import DEFAULT_PARAMS, load_params
+from motionhint.errors import ParamsError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", default=None, help="output folder (default: synthesize.out)")
+    p.add_argument("--sequences", type=int, default=None, help="number of sequences, 00..N-1 (at most 22)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="frames per sequence (default: KITTI's counts times synthesize.frame_scale)")
+    p.add_argument("--height", type=int, default=None, help="image height in pixels")
+    p.add_argument("--width", type=int, default=None, help="image width in pixels")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: params.yaml seed, else 0)")
+    p.add_argument("--stereo", action="store_true", default=None, help="also render the right camera (image_3)")
+    p.add_argument("--params", default=DEFAULT_PARAMS, help="params file to read when it exists (default params.yaml)")
+    p.add_argument("--preview", default=None, help="also write the preview figure to this PNG")
+
+
+def resolve(args: argparse.Namespace) -> tuple[Any, int]:
+    """The validated params and the seed for ``args`` (params.yaml values overridden by the options)."""
+    from motionhint.synthetic.params import synthesize_params
+
+    params: dict[str, Any] = {}
+    if args.params and Path(args.params).exists():
+        params = load_params(args.params)
+    section = dict(params.get("synthesize") or {})
+    if not isinstance(params.get("synthesize", {}) or {}, dict):
+        raise ParamsError("synthesize: expected a mapping", args.params)
+    for key in ("out", "sequences", "frames", "height", "width", "stereo"):
+        v = getattr(args, key)
+        if v is not None:
+            section[key] = v
+    p = synthesize_params(section)
+    seed = args.seed if args.seed is not None else params.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ParamsError(f"seed: expected a non-negative integer, got {seed!r}", args.params)
+    return p, int(seed)
+
+
+def run(args: argparse.Namespace) -> int:
+    from motionhint.synthetic.benchmark import render_benchmark, write_preview
+
+    p, seed = resolve(args)
+    manifest, timings = render_benchmark(p, seed, progress=lambda line: print(line, flush=True))
+    if args.preview:
+        write_preview(p.out, args.preview)
+    print(f"wrote {p.out}: {len(manifest['sequences'])} sequences, {manifest['frames_total']} frames "
+          f"({p.height}x{p.width}) in {timings['total_s']:.1f} s; rendering {timings['render_fps']:.1f} frames/s, "
+          f"{timings['fps']:.1f} frames/s with PNG writing, world building and ORB-SLAM2 simulation",
+          file=sys.stdout)
+    return 0
