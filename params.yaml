@@ -30,6 +30,7 @@ synthesize:
   stereo: false            # also render image_3 (0.54 m to the right)
   depth: true              # depth_2/NNNNNN.png, uint16 millimetres
   png_compression: 1
+  threads: 2               # frames rendered and PNG-encoded in parallel (0: one per CPU core)
   vehicle: {}              # kinematic bicycle model, controller, suspension (motionhint.synthetic.motion)
   world: {}                # densities of the procedural world (motionhint.synthetic.world)
   render: {}               # ray casting and texture settings (motionhint.synthetic.render)

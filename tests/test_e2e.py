@@ -127,7 +127,7 @@ def test_second_repro_runs_nothing_and_one_ablation_reruns_only_its_branch(smoke
     original = params_path.read_text()
     params = yaml.safe_load(original)
     params["ablations"]["monodepth2-no_mlra"]["threshold"] = 0.9
-    params_path.write_text(yaml.safe_dump(params, sort_keys=False))
+    params_path.write_text(json.dumps(params, indent=1))   # JSON is YAML; strings stay quoted
     try:
         assert changed_stages(proj) == {"finetune@monodepth2-no_mlra"}
         dry = sh([sys.executable, "-m", "dvc", "repro", "--dry"], proj).stdout

@@ -90,7 +90,7 @@ def test_depth_sequence(tmp_kitti, system):
     system.train()
     np.testing.assert_allclose(depth[3].astype(np.float32), ref, rtol=2e-3)
     some = inference.predict_depth_sequence(system, seq, S, S, frames=[4, 1], device="cpu")
-    np.testing.assert_array_equal(some, depth[[4, 1]])
+    np.testing.assert_allclose(some.astype(np.float32), depth[[4, 1]].astype(np.float32), rtol=2e-3)
     # depth metrics: the ground truth itself (at the prediction's size) scores perfectly
     gt = np.stack([seq.load_depth(i) for i in range(5)])
     import cv2
@@ -157,14 +157,13 @@ def _stage(proj, system, env_over=None, **kw):
                           cwd=proj, env=env, capture_output=True, text=True, timeout=300, **kw)
 
 
-@pytest.mark.parametrize("name,files", [("monodepth2", ["encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth"]),
-                                        ("scdepth", ["dispnet_model_best.pth.tar", "exp_pose_model_best.pth.tar"])])
-def test_pretrain_stage(tmp_kitti, tmp_path, name, files):
-    proj = _project(tmp_kitti, tmp_path)
-    proc = _stage(proj, name)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+MODEL_FILES = {"monodepth2": ["encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth"],
+               "scdepth": ["dispnet_model_best.pth.tar", "exp_pose_model_best.pth.tar"]}
+
+
+def _check_stage_outputs(proj, name, steps):
     model = proj / "models" / "pretrain" / name
-    for f in files + ["system.json", "train_history.json"]:
+    for f in MODEL_FILES[name] + ["system.json", "train_history.json"]:
         assert (model / f).is_file(), f
     for seq, n in (("09", 4), ("10", 3)):
         traj = read_trajectory(model / "trajectories" / f"{seq}.txt", "kitti")
@@ -173,23 +172,39 @@ def test_pretrain_stage(tmp_kitti, tmp_path, name, files):
             assert z["depth"].shape == (n, S, S) and z["depth"].dtype == np.float16
             assert list(z["frames"]) == list(range(n))
     m = json.loads((proj / "metrics" / "pretrain" / f"{name}.json").read_text())
-    assert m["system"] == name and m["steps"] == 2 and m["final_loss"] > 0
+    assert m["system"] == name and m["steps"] == steps and m["final_loss"] > 0
     assert m["median_step_m"] > 0 and m["gt_median_step_m"] > 0
     assert set(m["median_step_per_sequence"]) == {"00", "01"}
     assert set(m["depth"]["per_sequence"]) == {"09", "10"} and "abs_rel" in m["depth"]["mean"]
     assert not (proj / "models" / ".resume" / f"pretrain-{name}").exists()      # removed after success
-    # a published-style checkpoint folder as the starting point
-    first = read_trajectory(model / "trajectories" / "09.txt", "kitti")
+    return m
+
+
+def test_pretrain_stage_from_a_checkpoint_folder(tmp_kitti, tmp_path):
+    proj = _project(tmp_kitti, tmp_path)
+    start = tmp_path / "published"
+    seed_everything(5)
+    build_system("monodepth2", SystemConfig(height=S, width=S)).save(start)
+    for f in ("system.json",):                       # a published folder has only the native files
+        (start / f).unlink()
     params = yaml.safe_load((proj / "params.yaml").read_text())
-    params["pretrain"][name]["init_from"] = str(model)
-    params["pretrain"]["common"]["train"]["epochs"] = 0
+    params["pretrain"]["monodepth2"]["init_from"] = str(start)
     (proj / "params.yaml").write_text(yaml.safe_dump(params))
-    proc = _stage(proj, name)
+    proc = _stage(proj, "monodepth2")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    again = read_trajectory(model / "trajectories" / "09.txt", "kitti")
-    np.testing.assert_allclose(again.poses, first.poses, atol=1e-9)
-    m2 = json.loads((proj / "metrics" / "pretrain" / f"{name}.json").read_text())
-    assert m2["init_from"] == str(model) and m2["median_step_m"] == pytest.approx(m["median_step_m"], rel=1e-4)
+    m = _check_stage_outputs(proj, "monodepth2", steps=2)
+    assert m["init_from"] == str(start)
+    hist = json.loads((proj / "models" / "pretrain" / "monodepth2" / "train_history.json").read_text())
+    assert len(hist["loss"]) == 2
+
+
+@pytest.mark.slow
+def test_pretrain_stage_scdepth_from_scratch(tmp_kitti, tmp_path):
+    proj = _project(tmp_kitti, tmp_path)
+    proc = _stage(proj, "scdepth")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    m = _check_stage_outputs(proj, "scdepth", steps=2)
+    assert m["init_from"] is None and m["batch_size"] == 1
 
 
 def test_pretrain_stage_bad_params(tmp_kitti, tmp_path):

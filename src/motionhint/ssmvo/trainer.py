@@ -488,7 +488,7 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
             global_step = int(ck["global_step"])
             acc = ck["epoch_acc"]
             history["resumed_at"].append(global_step)
-            if main and progress:
+            if main:
                 print(f"resuming from {ckpt_path} (epoch {start_epoch + 1}, step {start_step}, "
                       f"global step {global_step})", file=sys.stderr)
 

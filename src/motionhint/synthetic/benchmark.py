@@ -21,8 +21,11 @@ The whole folder is written atomically: a failed run leaves nothing behind.
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import dataclasses
 import math
+import os
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -159,19 +162,30 @@ def write_sequence(root: Path, plan: SequencePlan, p: SynthesizeParams, seed: in
         (seq_dir / f"image_{s}").mkdir(parents=True, exist_ok=True)
     if p.depth:
         (seq_dir / "depth_2").mkdir(parents=True, exist_ok=True)
-    t_render = t_write = 0.0
-    for i in range(n):
+    def job(i: int) -> list[tuple[int, bytes, bytes | None, float, float]]:
+        out = []
         for s in sides:
-            pose = drive.cam_to_map[i] @ camera_offset(s)
             a = time.perf_counter()
-            rgb, depth = renderers[s].render(pose)
+            rgb, depth = renderers[s].render(drive.cam_to_map[i] @ camera_offset(s))
             b = time.perf_counter()
-            (seq_dir / f"image_{s}" / f"{i:06d}.png").write_bytes(_png(np.ascontiguousarray(rgb[..., ::-1]),
-                                                                          p.png_compression))
-            if s == 2 and p.depth:
-                (seq_dir / "depth_2" / f"{i:06d}.png").write_bytes(depth_png(depth, p.png_compression))
-            t_render += b - a
-            t_write += time.perf_counter() - b
+            img = _png(np.ascontiguousarray(rgb[..., ::-1]), p.png_compression)
+            dep = depth_png(depth, p.png_compression) if (s == 2 and p.depth) else None
+            out.append((s, img, dep, b - a, time.perf_counter() - b))
+        return out
+
+    t_render = t_write = 0.0
+    threads = p.threads or (os.cpu_count() or 1)
+    t_frames = time.perf_counter()
+    with concurrent.futures.ThreadPoolExecutor(max_workers=threads) if threads > 1 else contextlib.nullcontext() as ex:
+        results = ex.map(job, range(n)) if ex is not None else map(job, range(n))
+        for i, res in enumerate(results):
+            for s, img, dep, tr, tw in res:
+                (seq_dir / f"image_{s}" / f"{i:06d}.png").write_bytes(img)
+                if dep is not None:
+                    (seq_dir / "depth_2" / f"{i:06d}.png").write_bytes(dep)
+                t_render += tr
+                t_write += tw
+    t_frames = time.perf_counter() - t_frames
     write_calib(seq_dir / "calib.txt", calibration(H, W))
     times = drive.times
     write_times(seq_dir / "times.txt", times)
@@ -200,11 +214,13 @@ def write_sequence(root: Path, plan: SequencePlan, p: SynthesizeParams, seed: in
                      "map_scales": [round(m.scale, 6) for m in maps]},
     }
     timing = {"world_s": t_world, "render_s": t_render, "write_s": t_write, "frames": n * len(sides),
-              "total_s": time.perf_counter() - t0}
+              "frames_s": t_frames, "threads": threads, "total_s": time.perf_counter() - t0}
     if progress is not None:
         progress(f"{plan.name} {plan.character:<11s} {n:5d} frames {drive.path_length:7.1f} m  "
                  f"{len(maps)} map(s) {entry['orbslam2']['keyframes']} keyframes  "
-                 f"render {n * len(sides) / max(t_render, 1e-9):6.1f} frames/s  ({timing['total_s']:.1f} s)")
+                 f"render {n * len(sides) / max(t_render, 1e-9):6.1f} frames/s a thread, "
+                 f"{n * len(sides) / max(t_frames, 1e-9):6.1f} frames/s written ({threads} threads)  "
+                 f"({timing['total_s']:.1f} s)")
     return entry, timing
 
 

@@ -34,6 +34,7 @@ class SynthesizeParams:
     stereo: bool = False
     depth: bool = True
     png_compression: int = 1
+    threads: int = 2                # frames rendered and encoded in parallel (0: one per CPU core)
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     world: WorldParams = field(default_factory=WorldParams)
     render: RenderParams = field(default_factory=RenderParams)
@@ -63,6 +64,7 @@ class SynthesizeParams:
             require(len(k) == 2 and k.isdigit() and int(k) < MAX_SEQUENCES, f"{where}.min_length_m",
                     f"keys must be sequence names 00..21, got {k!r}")
             require(v >= 0, f"{where}.min_length_m.{k}", f"must be >= 0 metres, got {v}")
+        require(0 <= self.threads <= 64, f"{where}.threads", f"must be in 0..64 (0: one per core), got {self.threads}")
         require(0 <= self.png_compression <= 9, f"{where}.png_compression",
                 f"must be in 0..9, got {self.png_compression}")
 

@@ -513,8 +513,8 @@ class Renderer:
         tau *= inv_f
         g = (cc[0] * U).astype(F32)[None, :] + (cc[1] * V + cc[2]).astype(F32)[:, None]
         g *= inv_f
-        g[g == 0] = F32(1e-12)
-        inv_g = F32(1.0) / g
+        with np.errstate(divide="ignore"):
+            inv_g = F32(1.0) / g
         cz = float(C[2])
         H, Wd = self.H, self.W
         ground = g < F32(-1e-7)
@@ -574,8 +574,7 @@ class Renderer:
         g_f = g.reshape(-1)
         invf_f = inv_f.reshape(-1)
         col_of = self.col_of
-        frame = (C, rh, fh, cz)
-        self._stack = np.stack([lam_f, tau_f, g_f, invf_f])
+        frame = (C, rh, fh, cz, np.stack([lam_f, tau_f, g_f, invf_f]))
 
         sky = np.flatnonzero(slot_f < 0)
         if sky.size:
@@ -609,8 +608,8 @@ class Renderer:
 
     # --- shading of each kind of surface ------------------------------------------------------------------------
     def _hits(self, ii, lam_f, tau_f, g_f, invf_f, frame):
-        C, rh, fh, cz = frame
-        lam, tu, gg, ivf = np.take(self._stack, ii, axis=1)
+        C, rh, fh, cz, stack = frame
+        lam, tu, gg, ivf = np.take(stack, ii, axis=1)
         dx = tu * F32(rh[0])
         dx += F32(fh[0])
         dy = tu * F32(rh[1])
@@ -741,7 +740,6 @@ class Renderer:
         nz = ft.astype(F32) - (cap & ~ft)
         u = np.where(fa, hb + sa_ * pb, np.where(fb, ha - sb_ * pa, pa))
         v = np.where(cap, pb, Z)
-        wf = np.where(fa, hb, ha) * F32(2.0)
         dn = np.abs(nx * dx + ny * dy + nz * gg) / norm
         fp = np.maximum(t * F32(1.0 / self.f_mean) / np.sqrt(np.maximum(dn, F32(0.03))), F32(1e-3))
         off = bt[15]
@@ -751,7 +749,8 @@ class Renderer:
         # windows on facades and houses, glass and wheels on cars
         sub = np.flatnonzero(((mat == W.MAT_FACADE) | (mat == W.MAT_HOUSE)) & ~cap)
         if sub.size:
-            col[sub] = self._windows(col[sub], u[sub], Z[sub], wf[sub], fp[sub], z1[sub], bt[11:15, sub], mat[sub],
+            wf = np.where(fa[sub], hb[sub], ha[sub]) * F32(2.0)
+            col[sub] = self._windows(col[sub], u[sub], Z[sub], wf, fp[sub], z1[sub], bt[11:15, sub], mat[sub],
                                      n1[sub])
         sub = np.flatnonzero(mat == W.MAT_CAR)
         if sub.size:
