@@ -30,7 +30,7 @@ synthesize:
   stereo: false            # also render image_3 (0.54 m to the right)
   depth: true              # depth_2/NNNNNN.png, uint16 millimetres
   png_compression: 1
-  threads: 2               # frames rendered and PNG-encoded in parallel (0: one per CPU core)
+  workers: 1               # processes rendering and PNG-encoding frames (1: the stage's own; 0: one per core)
   vehicle: {}              # kinematic bicycle model, controller, suspension (motionhint.synthetic.motion)
   world: {}                # densities of the procedural world (motionhint.synthetic.world)
   render: {}               # ray casting and texture settings (motionhint.synthetic.render)
@@ -128,9 +128,39 @@ ppnet:
 
 # ---- pretrain: the SSM-VO systems -------------------------------------------------------------------------------
 pretrain:
-  common: {}
-  monodepth2: {}
-  scdepth: {}
+  # Sized for the one-hour pipeline on 2 CPU cores (see docs/pretrain.md): about 8-10 minutes per system.
+  # 64x192 keeps KITTI's 3.3:1 aspect at a third of the pixels of the rendered 96x320 frames; one pass over
+  # ~2000 training samples from scratch is enough for both systems to learn depth and ego-motion on the
+  # benchmark. profiles/paper/pretrain.yaml restores the authors' settings (640x192, batch 12, 20 epochs).
+  common:
+    height: 64                  # training and inference resolution (multiple of 32, >= 64)
+    width: 192
+    augment: true               # MonoDepth2's flips and colour jitter (p = 0.5 each)
+    cache: memory               # false | true (per loader worker) | memory (every resized frame, decoded once)
+    inference_batch_size: 16
+    step_stride: 2              # median_step_m samples the motions k -> k+1 for k = 0, 2, 4, ... of every
+                                # training sequence
+    train:
+      epochs: 1
+      batch_size: 8
+      lr: 1.0e-4
+      lr_milestones: []         # epochs at which lr *= lr_gamma
+      lr_gamma: 0.1
+      weight_decay: 0.0
+      num_workers: 1
+      max_steps_per_epoch: 250  # optimizer steps per epoch (null: the whole training set)
+      log_every: 10
+      disp_image_every: 50
+      grad_clip: 0.0
+      checkpoint_every: 50      # steps between resume checkpoints (and at every epoch's end)
+  monodepth2:
+    init_from: ""               # a published checkpoint folder to start from ("" = from scratch)
+    model: {}                   # SystemConfig overrides (motionhint.ssmvo.systems)
+    train: {}                   # overrides of pretrain.common.train
+  scdepth:
+    init_from: ""
+    model: {}
+    train: {}
 
 # ---- finetune: MotionHint phase 3, shared settings ----------------------------------------------------------------
 finetune:
@@ -158,7 +188,9 @@ finetune:
   fill: pose                      # Pose Manager fill: pose (pose network over every frame pair, cheap) |
                                   # forward (full forward pass, entries carry their loss: the authors', slower)
   unlabelled: keep                # samples without a label keep their original loss | skip (the paper)
+  fill_cache: true                # one fill per pre-trained system, shared by its rows (models/.cache/)
   predict_batch: 16               # batch of the fill pass and of the test-sequence inference
+  depth_stride: 5                 # test-sequence depth maps of every 5th frame (trajectories: every frame)
   mlra_samples: 20                # MLRA period in training samples: after 5 of the 20 steps (paper: 1250)
   mlra_mode: once                 # once (paper) | periodic (lambda rule every period)
   mlra_lambda: 1.0

@@ -11,7 +11,8 @@ the same for both and is excluded). Prints one JSON object on its last line: ``s
 requirement: at most 1.05) is the median over the step pairs of MotionHint time / baseline time (adjacent steps
 see the same machine state, so slow drifts of a shared machine cancel); the ratio of the median step times and
 the time spent in MotionHint's own code (hook + Pose Manager update, timed inside the MotionHint steps) are
-reported beside it.
+reported beside it. On a machine shared with other work, the step ratios carry a few per cent of noise either
+way; ``motionhint_code_share`` (MotionHint's own time over a baseline step) is the direct measurement.
 """
 
 from __future__ import annotations
@@ -154,6 +155,7 @@ def main() -> int:
         "step_time_ratio": statistics.median(m / b for m, b in zip(moh, base)),
         "ratio_of_median_steps": m_med / b_med,
         "ratio_of_mean_steps": statistics.fmean(moh) / statistics.fmean(base),
+        "ratio_of_fastest_steps": min(moh) / min(base),
         "motionhint_code_s_median": statistics.median(hook_seconds),
         "motionhint_code_share": statistics.median(hook_seconds) / b_med,
         "labelled_pairs_per_step": labelled, "pairs_per_step": 2 * args.batch,

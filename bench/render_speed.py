@@ -9,7 +9,9 @@ without params.yaml), several times, and reports frames per second:
 - ``fps_*_with_png``: rendering plus encoding the RGB and the depth PNG of every frame (what the stage
   does per frame, without the file system);
 - ``fps_*_per_cpu_second``: rendering only, frames per second of CPU time of this process (the speed of
-  one core that nobody else uses; on a shared machine the wall-clock figures are lower).
+  one core that nobody else uses; on a shared machine the wall-clock figures are lower);
+- ``fps_*_with_png_2workers``: rendering and PNG encoding in two worker processes (the stage with
+  ``synthesize.workers: 2``), wall clock, best repeat.
 
 The world building (road network, objects) is not timed. The last line is one JSON object.
 """
@@ -89,6 +91,27 @@ def measure(scenes, p, height: int, width: int, repeats: int) -> dict:
             "runs": [round(v, 2) for v in render_fps]}
 
 
+def measure_workers(scenes, p, height: int, width: int, workers: int) -> float:
+    """Frames per second (wall clock) rendering and PNG-encoding in ``workers`` processes, as the stage
+    does with ``synthesize.workers``."""
+    from motionhint.synthetic import benchmark
+    from motionhint.synthetic.render import Renderer
+
+    K = benchmark.intrinsics(height, width)
+    n = 0
+    t = 0.0
+    for _, scene, poses in scenes:
+        r = Renderer(scene, K, height, width, p.render)
+        r.render(poses[0])
+        benchmark._JOB.update(renderers={2: r}, poses=poses, sides=[2], png=p.png_compression, depth=True)
+        a = time.perf_counter()
+        for _ in benchmark._frames(len(poses), workers):
+            n += 1
+        t += time.perf_counter() - a
+        benchmark._JOB.clear()
+    return n / t
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=40, help="frames per scene and repeat (default 40)")
@@ -99,21 +122,25 @@ def main(argv: list[str] | None = None) -> int:
     dh, dw = _default_size()
     big = measure(scenes, p, 192, 640, args.repeats)
     small = measure(scenes, p, dh, dw, args.repeats)
+    big2 = max(measure_workers(scenes, p, 192, 640, 2) for _ in range(args.repeats))
+    small2 = max(measure_workers(scenes, p, dh, dw, 2) for _ in range(args.repeats))
     result = {
         "fps_192x640": round(big["median"], 2),
         "fps_192x640_best": round(big["best"], 2),
         "fps_192x640_with_png": round(big["with_png"], 2),
         "fps_192x640_per_cpu_second": round(big["cpu"], 2),
+        "fps_192x640_with_png_2workers": round(big2, 2),
         "fps_default": round(small["median"], 2),
         "fps_default_best": round(small["best"], 2),
         "fps_default_with_png": round(small["with_png"], 2),
         "fps_default_per_cpu_second": round(small["cpu"], 2),
+        "fps_default_with_png_2workers": round(small2, 2),
         "default_size": f"{dh}x{dw}",
         "runs_192x640": big["runs"],
         "runs_default": small["runs"],
         "frames_per_run": 2 * args.frames,
         "scenes": [s[0] for s in scenes],
-        "threads": 1,
+        "processes": "1 (fps_*_2workers: 2 worker processes, synthesize.workers = 2; best repeat)",
         "load_average_before": [round(v, 2) for v in load0],
         "load_average_after": [round(v, 2) for v in os.getloadavg()],
         "note": "fps_* = rendering only, wall clock (median of the repeats); fps_*_with_png adds encoding the RGB "

@@ -10,7 +10,9 @@ history.json (per-step curves, MLRA weights and events) and summary.json.
 
 Resume state lives outside the DVC output, in models/.resume/finetune-<ablation>-<hash>/ (the hash covers the
 row, the finetune settings, the dataset, the seed and the pre-trained model's files); an interrupted run (SIGTERM)
-resumes from it, a finished one deletes it.
+resumes from it, a finished one deletes it. With finetune.fill_cache the Pose Manager fill, which depends only on
+the pre-trained model, the training frames and the fill settings, is kept in
+models/.cache/finetune-fill/<system>-<hash of exactly those>.npz and shared by the rows of that system.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ppnet", default="models/ppnet", help="folder of the PPnet variants")
     ap.add_argument("--out", default="models/finetune", help="output folder (one sub-folder per row)")
     ap.add_argument("--resume-root", default="models/.resume", help="where interrupted runs keep their state")
+    ap.add_argument("--cache-root", default="models/.cache", help="where the shared Pose Manager fills are kept")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     try:
@@ -94,9 +97,16 @@ def main(argv: list[str] | None = None) -> int:
               if row.motion_loss and row.label_source == "ground_truth" else None)
         dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache, seed=seed)
 
+        pre_digest = ft.folder_digest(pre_dir)
         key = params_hash({"row": to_dict(row), "finetune": to_dict(cfg), "dataset": [root, train_seqs],
-                           "seed": seed, "pretrain": ft.folder_digest(pre_dir), "device": device.type})
+                           "seed": seed, "pretrain": pre_digest, "device": device.type})
         resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
+        fill_cache = None
+        if row.motion_loss and cfg.fill_cache:
+            fill_key = params_hash({"pretrain": pre_digest, "frames": ft.dataset_digest(root, train_seqs),
+                                    "sequences": train_seqs, "fill": cfg.fill, "batch": cfg.predict_batch,
+                                    "size": [height, width], "seed": seed, "device": device.type})
+            fill_cache = Path(args.cache_root) / "finetune-fill" / f"{row.system}-{fill_key}.npz"
         tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
                 "label_source": row.label_source, "motion_loss": row.motion_loss}
         logged = {"finetune": to_dict(cfg), "ablation": to_dict(row)}
@@ -107,10 +117,10 @@ def main(argv: list[str] | None = None) -> int:
             with atomic_dir(out_dir) as tmp:
                 res = ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize,
                                       gt_poses=gt, out_dir=tmp, resume_dir=resume, device=device, tracker=run,
-                                      progress=not args.no_progress)
+                                      progress=not args.no_progress, fill_cache=fill_cache)
                 with torch.no_grad():
                     predicted = ft.write_predictions(system, root, test_seqs, tmp, height, width,
-                                                     cfg.predict_batch, device)
+                                                     cfg.predict_batch, device, cfg.depth_stride)
                 summary = {"ablation": args.ablation, "row": to_dict(row), "finetune": to_dict(cfg),
                            "seed": seed, "height": height, "width": width, "centralize": centralize,
                            "pretrain": str(pre_dir), "test_sequences": predicted, **res.summary}

@@ -437,15 +437,17 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
         "seed": 3, "device": "cpu", "num_threads": 0,
         "dataset": {"root": str(root), "train_sequences": ["00"], "test_sequences": ["09"]},
         "finetune": {"epochs": 1, "max_steps_per_epoch": 3, "batch_size": 4, "lr": 1e-4, "mlra_samples": 8,
-                     "predict_batch": 4},
+                     "predict_batch": 4, "depth_stride": 2},
         "ablations": {"md-unpaired": {"system": "monodepth2", "ppnet": "unpaired", "threshold": 0.825}},
     }
     pfile = tmp_path / "params.yaml"
     pfile.write_text(yaml.safe_dump(params))
     out = tmp_path / "models" / "finetune"
     resume = tmp_path / "models" / ".resume"
+    cache = tmp_path / "models" / ".cache"
     rc = stage.main(["--ablation", "md-unpaired", "--params", str(pfile), "--pretrain", str(pre),
-                     "--ppnet", str(ppn), "--out", str(out), "--resume-root", str(resume), "--no-progress"])
+                     "--ppnet", str(ppn), "--out", str(out), "--resume-root", str(resume), "--cache-root", str(cache),
+                     "--no-progress"])
     assert rc == 0
     d = out / "md-unpaired"
     for f in ("encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth", "system.json", "history.json",
@@ -454,8 +456,8 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
     traj = read_trajectory(d / "trajectories" / "09.txt", "kitti")
     assert len(traj) == 6
     depth = np.load(d / "depth" / "09.npz")
-    assert depth["depth"].dtype == np.float16 and depth["depth"].shape == (6, H, W)
-    assert depth["frames"].tolist() == list(range(6))
+    assert depth["depth"].dtype == np.float16 and depth["depth"].shape == (3, H, W)
+    assert depth["frames"].tolist() == [0, 2, 4]
     import json
 
     hist = json.loads((d / "history.json").read_text())
@@ -468,6 +470,8 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
     ev = hist["mlra_events"][0]
     np.testing.assert_allclose(ev["after"][0] * ev["means"][0], ev["after"][1] * ev["means"][1], rtol=1e-9)
     assert summary["fill"]["filled_fraction"] == 1.0
+    fills = list((cache / "finetune-fill").glob("monodepth2-*.npz"))           # shared with the other rows
+    assert len(fills) == 1 and summary["fill"]["cached_to"] == str(fills[0])
     assert not any(resume.iterdir())                                  # finished: no resume state left
     # the fine-tuned model differs from the pre-trained one
     a = torch.load(d / "pose.pth", weights_only=True)
@@ -489,13 +493,15 @@ def test_run_finetune_ground_truth_labels_scdepth_is_deterministic(tmp_kitti, tm
     cfg = FinetuneConfig(epochs=1, max_steps_per_epoch=2, batch_size=4, lr=1e-4, fill="pose", predict_batch=8,
                          mlra_samples=4)
     runs = []
-    for k in range(2):
+    cache = tmp_path / "fill.npz"
+    for k in range(2):                       # the second run reads the fill the first one cached
         system = load_system(pre / "scdepth", "scdepth")
         ds = TripletDataset(root, ["00"], H, W, augment=True, seed=5)
         runs.append(run_finetune(system, ds, row, cfg, seed=5, gt_poses=ground_truth_poses(root, ["00"]),
-                                 out_dir=None, resume_dir=None, device="cpu", progress=False))
+                                 out_dir=None, resume_dir=None, device="cpu", progress=False, fill_cache=cache))
     a, b = runs
     assert a.summary["fill"]["mode"] == "pose" and a.summary["fill"]["filled_fraction"] == 1.0
+    assert "cached_to" in a.summary["fill"] and b.summary["fill"]["from_cache"] == str(cache)
     assert a.history == b.history
     assert a.history["mean_confidence"] == [1.0 if n else None for n in a.history["valid_pairs"]]
     assert sum(a.history["labelled_pairs"]) > 0
@@ -548,3 +554,24 @@ def test_extra_state_survives_a_weights_only_checkpoint(tmp_path):
     np.testing.assert_array_equal(other.pm.filled(2), pm.filled(2))
     assert np.array_equal(other.mlra.weights, mlra.weights) and other.mlra.history == mlra.history
     assert other.history == mh.history and other.history["mean_confidence"] == [None]
+
+
+def test_pose_manager_fill_file_round_trip(tmp_path):
+    from motionhint.errors import FormatError
+    from motionhint.finetune import load_pose_manager, save_pose_manager
+
+    pm = PoseManager({(0, 2): 30, (7, 2): 22})
+    pm.set_motions(7, random_motions(21, seed=9), np.linspace(0.3, 0.4, 21))
+    save_pose_manager(pm, tmp_path / "c" / "fill.npz", {"mode": "pose", "seconds": 1.5})
+    other = PoseManager({(0, 2): 30, (7, 2): 22})
+    stats = load_pose_manager(other, tmp_path / "c" / "fill.npz")
+    assert stats["mode"] == "pose" and stats["from_cache"].endswith("fill.npz")
+    for seq in (0, 7):
+        np.testing.assert_array_equal(other.motions(seq), pm.motions(seq))
+        np.testing.assert_array_equal(other.losses(seq), pm.losses(seq))
+        np.testing.assert_array_equal(other.filled(seq), pm.filled(seq))
+    (tmp_path / "bad.npz").write_bytes(b"not an archive")
+    with pytest.raises(FormatError, match="bad.npz"):
+        load_pose_manager(other, tmp_path / "bad.npz")
+    with pytest.raises(FormatError, match="wrong size"):
+        load_pose_manager(PoseManager({(0, 2): 31, (7, 2): 22}), tmp_path / "c" / "fill.npz")

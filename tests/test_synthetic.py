@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import json
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -97,11 +97,11 @@ def test_two_runs_are_byte_identical(tmp_path):
     p = synthesize_params({**TINY, "sequences": 2, "frames": 20})
     a, b = tmp_path / "a", tmp_path / "b"
     render_benchmark(p, seed=11, out=a)
-    render_benchmark(p, seed=11, out=b)
+    render_benchmark(synthesize_params({**TINY, "sequences": 2, "frames": 20, "workers": 2}), seed=11, out=b)
     files_a = sorted(f.relative_to(a) for f in a.rglob("*") if f.is_file())
     files_b = sorted(f.relative_to(b) for f in b.rglob("*") if f.is_file())
     assert files_a == files_b and len(files_a) > 80
-    for f in files_a:
+    for f in files_a:                      # (b ran in two worker processes: the same bytes)
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
     # another seed gives another drive
     c = tmp_path / "c"
@@ -141,6 +141,40 @@ def test_consecutive_frames_are_similar_but_not_equal(bench):
     assert apart.mean() > 1.5 * consecutive.mean()
 
 
+def test_frames_warp_onto_each_other_with_the_true_depth_and_pose(bench):
+    """Depth, poses, calibration and shading agree: warping frame k+1 onto frame k with the ground-truth
+    depth of k and the relative pose leaves a much smaller photometric error than not warping at all."""
+    import cv2
+
+    root, _, manifest = bench
+    ds = KittiOdometry(root)
+    for name in ("01", "03"):
+        seq = ds.sequence(name)
+        K = seq.intrinsics()
+        calib = seq.calib
+        off = np.eye(4)
+        off[:3, 3] = -np.linalg.solve(calib["P2"][:, :3], calib["P2"][:, 3])
+        G = read_trajectory(root / manifest["sequences"][name]["ground_truth"], "kitti").poses
+        H, W = seq.image_size
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        warped_err, plain_err = [], []
+        for k in range(2, seq.num_frames - 1, 3):
+            I0 = seq.load_image(k).astype(np.float32) / 255
+            I1 = seq.load_image(k + 1).astype(np.float32) / 255
+            D = seq.load_depth(k).astype(np.float64)
+            P = np.linalg.solve(K, np.stack([u.ravel(), v.ravel(), np.ones(u.size)])) * D.ravel()
+            T = np.linalg.inv(G[k + 1] @ off) @ (G[k] @ off)
+            q = K @ (T[:3, :3] @ P + T[:3, 3:4])
+            x = (q[0] / q[2]).reshape(H, W).astype(np.float32)
+            y = (q[1] / q[2]).reshape(H, W).astype(np.float32)
+            warped = cv2.remap(I1, x, y, cv2.INTER_LINEAR)
+            ok = (D > 0) & (x > 1) & (x < W - 2) & (y > 1) & (y < H - 2)
+            warped_err.append(np.abs(warped - I0).mean(axis=2)[ok].mean())
+            plain_err.append(np.abs(I1 - I0).mean(axis=2)[ok].mean())
+        assert np.mean(warped_err) < 0.03 and np.mean(warped_err) < 0.7 * np.mean(plain_err), \
+            (name, np.mean(warped_err), np.mean(plain_err))
+
+
 def test_a_failed_run_leaves_nothing(tmp_path, monkeypatch):
     from motionhint.synthetic import benchmark
 
@@ -166,12 +200,13 @@ def test_cli_writes_a_benchmark(tmp_path, capsys):
 
     out = tmp_path / "cli"
     rc = main(["synthesize", "--out", str(out), "--sequences", "1", "--frames", "20", "--height", "32",
-               "--width", "64", "--seed", "5", "--params", str(tmp_path / "absent.yaml")])
+               "--width", "64", "--seed", "5", "--stereo", "--params", str(tmp_path / "absent.yaml")])
     assert rc == 0
     ds = KittiOdometry(out)
-    assert ds.sequences() == ["00"] and ds.sequence("00").image_size == (32, 64)
-    import json
-
+    seq = ds.sequence("00")
+    assert ds.sequences() == ["00"] and seq.image_size == (32, 64)
+    left, right = seq.load_image(10, 2).astype(float), seq.load_image(10, 3).astype(float)
+    assert right.shape == left.shape and 0 < np.abs(left - right).mean() < 60     # the same scene, 0.54 m apart
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["seed"] == 5 and manifest["frames_total"] == 20
     assert "frames/s" in capsys.readouterr().out
@@ -191,4 +226,3 @@ def test_cli_rejects_bad_params_before_any_work(tmp_path, capsys):
     rc = main(["synthesize", "--out", str(out), "--params", str(params)])
     assert rc == 2 and "multiple of 32" in capsys.readouterr().err
     assert not out.exists()
-    _ = Path

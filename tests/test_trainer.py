@@ -60,9 +60,17 @@ def _dataset(root, seed=0, augment=True):
     return TripletDataset(root, ["00", "01"], S, S, augment=augment, seed=seed)
 
 
+_BUILT: dict = {}
+
+
 def _system(name="monodepth2", seed=0):
-    seed_everything(seed)
-    return build_system(name, SystemConfig(height=S, width=S))
+    """A freshly initialised system (built once per name and seed, then copied: building is the slow part)."""
+    import copy
+
+    if (name, seed) not in _BUILT:
+        seed_everything(seed)
+        _BUILT[(name, seed)] = build_system(name, SystemConfig(height=S, width=S))
+    return copy.deepcopy(_BUILT[(name, seed)])
 
 
 def _cfg(**kw):
@@ -144,7 +152,6 @@ def test_train_learns_saves_and_logs(root, tmp_path):
     steps = len(ds) // 2
     assert steps == 2 and hist["global_step"] == 3 * steps and len(hist["loss"]) == 3 * steps
     losses = [e["loss"] for e in hist["epochs"]]
-    print("epoch losses", losses)
     assert losses[-1] < losses[0], losses                       # it learns on a fixed set
     assert [e["lr"] for e in hist["epochs"]] == pytest.approx([1e-3, 1e-3, 5e-4])
     assert {"photometric", "smoothness"} <= set(hist["epochs"][0])
@@ -285,6 +292,9 @@ def test_pretrain_settings():
     assert st.train.batch_size == 6 and st.train.epochs == 2 and st.train.seed == 3
     assert st.model.smoothness_weight == 0.01 and st.cache == "memory"
     assert load_pretrain_settings(params, "scdepth").train.batch_size == 4
+    params["pretrain"]["scdepth"] = {"height": 256, "width": 832}
+    sc = load_pretrain_settings(params, "scdepth")
+    assert (sc.height, sc.width, sc.model.height, sc.model.width) == (256, 832, 256, 832)
     bad = json.loads(json.dumps(params))
     bad["pretrain"]["scdepth"] = {"model": {"height": 128}}
     with pytest.raises(ParamsError, match="set pretrain.common.height"):

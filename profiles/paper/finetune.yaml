@@ -16,6 +16,7 @@ finetune:
   fill: forward
   unlabelled: skip
   predict_batch: 16
+  depth_stride: 1
   mlra_samples: 1250
   mlra_mode: once
   mlra_lambda: 1.0

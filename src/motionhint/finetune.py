@@ -68,7 +68,8 @@ __all__ = [
     "centred_last_pose", "ground_truth_labels", "gt_target_in_centre", "confidence_from_uncertainty",
     "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update",
     "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
-    "write_predictions", "ground_truth_poses", "folder_digest",
+    "write_predictions", "ground_truth_poses", "folder_digest", "dataset_digest", "save_pose_manager",
+    "load_pose_manager",
 ]
 
 WINDOW = 20          # poses PPnet sees
@@ -126,8 +127,11 @@ class FinetuneConfig:
     loss +inf (cheaper; any training sample then overwrites them). ``unlabelled``: what happens to a sample
     without a motion label: ``keep`` its original loss (rows then differ from the baseline only by the motion
     term) or ``skip`` it altogether (the paper: "If not, we skip this training sample"; the authors' script),
-    see :class:`MotionHint`. ``predict_batch``: batch size of the fill pass and of the test-sequence
-    inference. ``mlra_*``: MLRA's period in training samples, ``once`` (the
+    see :class:`MotionHint`. ``fill_cache``: share one fill between the rows of a system (a file outside the
+    DVC outputs, named by a hash of the pre-trained model, the training frames and the fill settings).
+    ``predict_batch``: batch size of the fill pass and of the test-sequence inference; ``depth_stride``: the
+    test-sequence depth maps are written for every ``depth_stride``-th frame (``frames`` in the archive says
+    which). The trajectories always cover every frame. ``mlra_*``: MLRA's period in training samples, ``once`` (the
     paper) or ``periodic`` (lambda rule every period), lambda, and the starting weights.
     """
 
@@ -147,7 +151,9 @@ class FinetuneConfig:
     cache: Any = "memory"
     fill: Literal["forward", "pose"] = "forward"
     unlabelled: Literal["keep", "skip"] = "keep"
+    fill_cache: bool = True
     predict_batch: int = 8
+    depth_stride: int = 1
     mlra_samples: int = 1250
     mlra_mode: Literal["once", "periodic"] = "once"
     mlra_lambda: float = 1.0
@@ -171,6 +177,7 @@ class FinetuneConfig:
         require(self.disp_image_every >= 0, f"{where}.disp_image_every", "must be >= 0")
         require(self.cache in (False, True, "memory"), f"{where}.cache", "must be false, true or 'memory'")
         require(self.predict_batch >= 1, f"{where}.predict_batch", "must be >= 1")
+        require(self.depth_stride >= 1, f"{where}.depth_stride", "must be >= 1")
         require(self.mlra_samples >= 1, f"{where}.mlra_samples", "must be >= 1")
         require(self.mlra_lambda >= 0, f"{where}.mlra_lambda", "must be >= 0")
         require(len(self.mlra_initial) == 2 and all(w > 0 for w in self.mlra_initial),
@@ -867,12 +874,15 @@ class FinetuneResult:
 def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: FinetuneConfig, seed: int, *,
                  ppnet: Any = None, centralize: bool = True, gt_poses: Mapping[int, np.ndarray] | None = None,
                  out_dir: str | Path | None = None, resume_dir: str | Path | None = None, device: Any = "cpu",
-                 tracker: Any = None, progress: bool = True) -> FinetuneResult:
+                 tracker: Any = None, progress: bool = True, fill_cache: str | Path | None = None) -> FinetuneResult:
     """Fine-tune a loaded (pre-trained) ``system`` on ``dataset`` as row ``ablation`` prescribes.
 
     The Pose Manager is filled by one pass of the system before training (not for the baseline), then the
     shared trainer runs with :class:`MotionHint` as loss hook, step callback and resumable extra state.
     ``out_dir`` receives what the trainer writes (the native checkpoint and ``train_history.json``).
+    ``fill_cache``: a ``.npz`` file holding the filled Pose Manager; read when it exists, else written after the
+    fill. The fill depends only on the pre-trained model, the training frames and the fill settings, so every
+    row of one system can share it; the caller names the file by a hash of exactly those.
     """
     import copy
 
@@ -891,7 +901,16 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
         seed_everything(seed)
         plain = copy.copy(dataset)            # the same frames (and frame cache), without augmentation
         plain.augment = False
-        fill_stats = fill_pose_manager(pm, system, plain, cfg.predict_batch, device, cfg.fill)
+        cache = Path(fill_cache) if fill_cache is not None else None
+        if cache is not None and cache.is_file():
+            t_load = time.perf_counter()
+            fill_stats = load_pose_manager(pm, cache)
+            fill_stats["seconds_loading_cache"] = time.perf_counter() - t_load
+        else:
+            fill_stats = fill_pose_manager(pm, system, plain, cfg.predict_batch, device, cfg.fill)
+            if cache is not None:
+                save_pose_manager(pm, cache, fill_stats)
+                fill_stats = {**fill_stats, "cached_to": str(cache)}
     if ppnet is not None:
         ppnet.cpu()          # tiny: on the CPU it costs less than the kernel launches it would need on a GPU
     mh = MotionHint(ablation, pm, cfg.make_mlra(ablation),
@@ -936,10 +955,56 @@ def fill_pose_manager(pm: PoseManager, system: Any, dataset: Any, batch_size: in
             "seconds": time.perf_counter() - t0}
 
 
+def save_pose_manager(pm: PoseManager, path: str | Path, stats: Mapping[str, Any]) -> None:
+    """Write the Pose Manager's arrays and the fill statistics to ``path`` (``.npz``, atomically)."""
+    import json
+
+    from motionhint.fileio import atomic_path
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, __stats__=np.asarray(json.dumps(dict(stats))), **pm.state_dict())
+
+
+def load_pose_manager(pm: PoseManager, path: str | Path) -> dict[str, Any]:
+    """Fill ``pm`` from a file of :func:`save_pose_manager`; returns the statistics of the original fill."""
+    import json
+
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            state = {k: z[k] for k in z.files if k != "__stats__"}
+            stats = json.loads(str(z["__stats__"])) if "__stats__" in z.files else {}
+    except (OSError, ValueError, KeyError) as e:
+        raise FormatError(f"cannot read the Pose Manager fill ({e}); delete it to fill afresh", path) from None
+    pm.load_state_dict(state, source=path)
+    return {**stats, "from_cache": str(path)}
+
+
+def dataset_digest(root: str | Path, sequences: Sequence[str], side: int = 2) -> str:
+    """A short hash of the image files (names and bytes) of ``sequences`` under a KITTI-layout ``root``."""
+    import hashlib
+
+    from motionhint.kitti import KittiOdometry
+
+    kitti = KittiOdometry(root)
+    h = hashlib.sha256()
+    for name in sequences:
+        seq = kitti.sequence(name, validate=False)
+        for i in range(seq.num_frames):
+            p = seq.image_path(i, side)
+            h.update(f"{name}/{p.name}\0".encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
 def write_predictions(system: Any, dataset_root: str | Path, sequences: Sequence[str], out_dir: str | Path,
-                      height: int, width: int, batch_size: int, device: Any) -> dict[str, Any]:
+                      height: int, width: int, batch_size: int, device: Any, depth_stride: int = 1) -> dict[str, Any]:
     """``<out_dir>/trajectories/NN.txt`` (KITTI, every frame) and ``<out_dir>/depth/NN.npz`` (``depth``
-    float16 ``[N, H, W]``, ``frames``) of each test sequence; returns the frame counts and median steps."""
+    float16 ``[M, H, W]`` of the frames ``0, stride, 2 stride, ...`` listed in ``frames``) of each test
+    sequence; returns the frame counts and median steps."""
     from motionhint.fileio import atomic_path
     from motionhint.kitti import KittiOdometry
     from motionhint.ssmvo.inference import median_step, predict_depth_sequence, predict_trajectory
@@ -952,12 +1017,13 @@ def write_predictions(system: Any, dataset_root: str | Path, sequences: Sequence
         seq = kitti.sequence(name)
         traj = predict_trajectory(system, seq, height, width, batch_size, device)
         write_trajectory(out / "trajectories" / f"{seq.name}.txt", traj, "kitti")
-        depth = predict_depth_sequence(system, seq, height, width, batch_size, device)
+        frames = np.arange(0, len(traj), int(depth_stride), dtype=np.int64)
+        depth = predict_depth_sequence(system, seq, height, width, batch_size, device, frames=frames.tolist())
         target = out / "depth" / f"{seq.name}.npz"
         target.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(target) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, depth=depth, frames=np.arange(len(depth), dtype=np.int64))
+                np.savez_compressed(fh, depth=depth, frames=frames)
         info[seq.name] = {"frames": len(traj), "median_step": median_step(traj)}
     return info
 

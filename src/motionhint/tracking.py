@@ -103,6 +103,10 @@ def _quiet_env() -> None:
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "10")
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    # no usage telemetry: this machine may have no network, and its background thread must not be running
+    # when a stage forks worker processes (a forked child can inherit a lock that thread holds)
+    os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+    os.environ.setdefault("DO_NOT_TRACK", "true")
 
 
 def init_store(uri: str | None = None, experiment: str | None = None, root: Path | None = None) -> str:

@@ -37,7 +37,7 @@ from torch.utils.data import Dataset
 from motionhint.errors import DatasetError
 
 __all__ = ["TripletDataset", "load_image_resized", "color_jitter", "JitterParams", "draw_augmentation",
-           "flip_intrinsics", "worker_init", "sample_generator"]
+           "flip_intrinsics", "worker_init", "prepare_fork", "sample_generator"]
 
 BRIGHTNESS = 0.2
 CONTRAST = 0.2
@@ -62,8 +62,20 @@ def load_image_resized(path: str | Path, height: int, width: int) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
+def prepare_fork() -> None:
+    """Call in the parent before forking loader workers: OpenCV's thread pool does not survive ``fork``.
+
+    A forked child that touches a pool its parent had started (any multi-threaded cv2 call, or
+    ``cv2.setNumThreads``) can wait forever on the pool's dead threads. With threading off in the parent
+    before the fork, the children inherit a pool they never use. (Decoding stays parallel: one frame per
+    worker process or per Python thread.)
+    """
+    cv2.setNumThreads(0)
+
+
 def worker_init(_worker_id: int = 0) -> None:
-    """DataLoader worker set-up: one thread each (the main process owns the cores), SIGTERM left to the parent.
+    """DataLoader worker set-up: one torch thread each (the main process owns the cores), SIGTERM left to the
+    parent (see :func:`prepare_fork` for OpenCV).
 
     A SIGTERM sent to the whole process group (a terminal, DVC) must reach the trainer, which finishes its
     step and checkpoints; a worker that died first would make that last step fail.
@@ -71,7 +83,6 @@ def worker_init(_worker_id: int = 0) -> None:
     import signal
 
     torch.set_num_threads(1)
-    cv2.setNumThreads(1)
     try:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
     except (ValueError, OSError):  # pragma: no cover - not the main thread

@@ -32,9 +32,9 @@ checkpoints, logs, progress bars and the final model.
 
 from __future__ import annotations
 
+import collections
 import contextlib
-import dataclasses
-import json
+import gc
 import math
 import os
 import random
@@ -135,8 +135,16 @@ class PretrainSystemParams:
     """``pretrain.<system>``: the model configuration, training overrides, an optional starting checkpoint."""
 
     init_from: str = ""            # a published checkpoint folder (MonoDepth2 / SC-Depth format); "" = scratch
-    model: dict[str, Any] = field(default_factory=dict)   # SystemConfig keys (height/width: pretrain.common)
+    height: int | None = None      # this system's resolution; null = pretrain.common's
+    width: int | None = None
+    model: dict[str, Any] = field(default_factory=dict)   # SystemConfig keys (height/width: see above)
     train: dict[str, Any] = field(default_factory=dict)   # TrainConfig keys, over pretrain.common.train
+
+    def validate(self, where: str) -> None:
+        for k in ("height", "width"):
+            v = getattr(self, k)
+            require(v is None or (v >= 64 and v % 32 == 0), f"{where}.{k}",
+                    f"must be null or a multiple of 32 and at least 64, got {v}")
 
 
 @dataclass
@@ -159,7 +167,8 @@ def load_pretrain_settings(params: dict[str, Any], system: str) -> PretrainSetti
     """Resolve ``pretrain.common`` + ``pretrain.<system>`` (strictly) for ``system``.
 
     The training seed defaults to the top-level ``seed``; the model's height and width are
-    ``pretrain.common``'s (setting them under ``model`` is an error).
+    ``pretrain.<system>.height/width`` when set, else ``pretrain.common``'s (setting them under ``model`` is
+    an error). The fine-tuner reads the same settings.
     """
     from motionhint.config import get_section
     from motionhint.errors import ParamsError
@@ -171,12 +180,14 @@ def load_pretrain_settings(params: dict[str, Any], system: str) -> PretrainSetti
     own = from_dict(PretrainSystemParams, get_section(params, f"pretrain.{system}"), f"pretrain.{system}")
     for key in ("height", "width"):
         if key in own.model:
-            raise ParamsError(f"pretrain.{system}.model.{key}: set pretrain.common.{key} instead", "params.yaml")
-    model = from_dict(SystemConfig, {**own.model, "height": common.height, "width": common.width},
-                      f"pretrain.{system}.model")
+            raise ParamsError(f"pretrain.{system}.model.{key}: set pretrain.common.{key} (or "
+                              f"pretrain.{system}.{key}) instead", "params.yaml")
+    height = own.height if own.height is not None else common.height
+    width = own.width if own.width is not None else common.width
+    model = from_dict(SystemConfig, {**own.model, "height": height, "width": width}, f"pretrain.{system}.model")
     seed = params.get("seed", 0)
     train_cfg = from_dict(TrainConfig, {"seed": seed, **common.train, **own.train}, f"pretrain.{system}.train")
-    return PretrainSettings(system=system, height=common.height, width=common.width, augment=common.augment,
+    return PretrainSettings(system=system, height=height, width=width, augment=common.augment,
                             cache=common.cache, inference_batch_size=common.inference_batch_size,
                             step_stride=common.step_stride, init_from=own.init_from, model=model,
                             train=train_cfg)
@@ -499,6 +510,10 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
         model = DDP(system, device_ids=[device.index] if device.type == "cuda" else None,
                     find_unused_parameters=True)
 
+    if cfg.num_workers > 0:
+        from motionhint.ssmvo.data import prepare_fork
+
+        prepare_fork()
     loader = DataLoader(
         dataset, batch_sampler=sampler, num_workers=cfg.num_workers, pin_memory=device.type == "cuda",
         persistent_workers=cfg.num_workers > 0, worker_init_fn=_worker_init if cfg.num_workers > 0 else None,
@@ -519,6 +534,9 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
         })
 
     log_keys: list[str] | None = None
+    # tensors of the latest collectives stay referenced until the process group is gone: a gloo thread that
+    # releases the last reference of a Python-owned tensor needs the GIL, which the group's destructor holds
+    keep: collections.deque = collections.deque(maxlen=16)
     with _StopFlag() as stop:
         try:
             for epoch in range(start_epoch, cfg.epochs):
@@ -569,6 +587,7 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
                     vec = torch.tensor([values.get(k, 0.0) for k in log_keys] + [1.0 if stop.set else 0.0],
                                        dtype=torch.float64)
                     if info.distributed:
+                        keep.append(vec)
                         dist.all_reduce(vec)          # gloo / nccl: sum
                         vec[:-1] /= info.world_size
                     reduced = {k: float(vec[i]) for i, k in enumerate(log_keys)}
@@ -607,7 +626,8 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
                         raise TrainingInterrupted(
                             f"training stopped by SIGTERM at epoch {epoch + 1}, step {step_in_epoch + 1} "
                             f"(global step {global_step}); state saved to {where}; run again to resume")
-                    if cfg.checkpoint_every and global_step % cfg.checkpoint_every == 0:
+                    if (cfg.checkpoint_every and global_step % cfg.checkpoint_every == 0
+                            and step_in_epoch + 1 < sampler.steps_per_epoch):   # the epoch's end saves anyway
                         checkpoint(epoch, step_in_epoch + 1)
                 bar.close()
 
@@ -644,12 +664,15 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
                 dist.broadcast(buf, src=0)
             sums = torch.stack([p.detach().double().sum() for p in system.parameters()])
             lo, hi = sums.clone(), sums.clone()
+            keep.extend([lo, hi])
             dist.all_reduce(lo, op=dist.ReduceOp.MIN)
             dist.all_reduce(hi, op=dist.ReduceOp.MAX)
         history["ranks_agree"] = bool(torch.equal(lo, hi))
         if not history["ranks_agree"]:
             raise MotionHintError("the processes' weights diverged during distributed training")
         dist.barrier()
+        del model                 # the DDP reducer goes first, while the group is still registered
+        gc.collect()
     if out_dir is not None and main:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -659,6 +682,7 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
         dist.barrier()
         if created_group:
             dist.destroy_process_group()
+        keep.clear()
     return history
 
 

@@ -21,8 +21,6 @@ The whole folder is written atomically: a failed run leaves nothing behind.
 
 from __future__ import annotations
 
-import concurrent.futures
-import contextlib
 import dataclasses
 import math
 import os
@@ -121,7 +119,10 @@ def _trim(layout: Layout, progress: float, view: float) -> Layout:
 def _png(img: np.ndarray, level: int) -> bytes:
     import cv2
 
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
+    flags = [cv2.IMWRITE_PNG_COMPRESSION, int(level)]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):          # one fixed filter: twice as fast as the adaptive choice
+        flags += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+    ok, buf = cv2.imencode(".png", img, flags)
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
@@ -140,6 +141,42 @@ def _ground_plane(cam0_to_map: np.ndarray) -> list[float]:
     R, c = cam0_to_map[:3, :3], cam0_to_map[:3, 3]
     n = R.T @ np.array([0.0, 0.0, 1.0])
     return [float(n[0]), float(n[1]), float(n[2]), float(c[2])]
+
+
+_JOB: dict[str, Any] = {}      # the frames being written: read by the worker processes (inherited by fork)
+
+
+def _frame_job(i: int) -> list[tuple[int, bytes, bytes | None, float, float]]:
+    """Render frame ``i`` of the current sequence for every camera; PNG bytes and timings."""
+    out = []
+    for s in _JOB["sides"]:
+        a = time.perf_counter()
+        rgb, depth = _JOB["renderers"][s].render(_JOB["poses"][i] @ camera_offset(s))
+        b = time.perf_counter()
+        img = _png(np.ascontiguousarray(rgb[..., ::-1]), _JOB["png"])
+        dep = depth_png(depth, _JOB["png"]) if (s == 2 and _JOB["depth"]) else None
+        out.append((s, img, dep, b - a, time.perf_counter() - b))
+    return out
+
+
+def _frames(n: int, workers: int):
+    """The frame jobs in order, in ``workers`` forked processes (or in this process)."""
+    import multiprocessing
+
+    import cv2
+
+    if workers <= 1 or n < 2 * workers or "fork" not in multiprocessing.get_all_start_methods():
+        yield from map(_frame_job, range(n))
+        return
+    # OpenCV's own thread pool does not survive a fork: the workers inherit a single-threaded OpenCV
+    # (set here, before forking; calling setNumThreads in a forked child can hang)
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            yield from pool.imap(_frame_job, range(n), chunksize=4)
+    finally:
+        cv2.setNumThreads(before)
 
 
 def write_sequence(root: Path, plan: SequencePlan, p: SynthesizeParams, seed: int,
@@ -162,29 +199,20 @@ def write_sequence(root: Path, plan: SequencePlan, p: SynthesizeParams, seed: in
         (seq_dir / f"image_{s}").mkdir(parents=True, exist_ok=True)
     if p.depth:
         (seq_dir / "depth_2").mkdir(parents=True, exist_ok=True)
-    def job(i: int) -> list[tuple[int, bytes, bytes | None, float, float]]:
-        out = []
-        for s in sides:
-            a = time.perf_counter()
-            rgb, depth = renderers[s].render(drive.cam_to_map[i] @ camera_offset(s))
-            b = time.perf_counter()
-            img = _png(np.ascontiguousarray(rgb[..., ::-1]), p.png_compression)
-            dep = depth_png(depth, p.png_compression) if (s == 2 and p.depth) else None
-            out.append((s, img, dep, b - a, time.perf_counter() - b))
-        return out
-
     t_render = t_write = 0.0
-    threads = p.threads or (os.cpu_count() or 1)
+    workers = p.workers or (os.cpu_count() or 1)
     t_frames = time.perf_counter()
-    with concurrent.futures.ThreadPoolExecutor(max_workers=threads) if threads > 1 else contextlib.nullcontext() as ex:
-        results = ex.map(job, range(n)) if ex is not None else map(job, range(n))
-        for i, res in enumerate(results):
+    _JOB.update(renderers=renderers, poses=drive.cam_to_map, sides=sides, png=p.png_compression, depth=p.depth)
+    try:
+        for i, res in enumerate(_frames(n, workers)):
             for s, img, dep, tr, tw in res:
                 (seq_dir / f"image_{s}" / f"{i:06d}.png").write_bytes(img)
                 if dep is not None:
                     (seq_dir / "depth_2" / f"{i:06d}.png").write_bytes(dep)
                 t_render += tr
                 t_write += tw
+    finally:
+        _JOB.clear()
     t_frames = time.perf_counter() - t_frames
     write_calib(seq_dir / "calib.txt", calibration(H, W))
     times = drive.times
@@ -214,12 +242,12 @@ def write_sequence(root: Path, plan: SequencePlan, p: SynthesizeParams, seed: in
                      "map_scales": [round(m.scale, 6) for m in maps]},
     }
     timing = {"world_s": t_world, "render_s": t_render, "write_s": t_write, "frames": n * len(sides),
-              "frames_s": t_frames, "threads": threads, "total_s": time.perf_counter() - t0}
+              "frames_s": t_frames, "workers": workers, "total_s": time.perf_counter() - t0}
     if progress is not None:
         progress(f"{plan.name} {plan.character:<11s} {n:5d} frames {drive.path_length:7.1f} m  "
                  f"{len(maps)} map(s) {entry['orbslam2']['keyframes']} keyframes  "
-                 f"render {n * len(sides) / max(t_render, 1e-9):6.1f} frames/s a thread, "
-                 f"{n * len(sides) / max(t_frames, 1e-9):6.1f} frames/s written ({threads} threads)  "
+                 f"render {n * len(sides) / max(t_render, 1e-9):6.1f} frames/s a process, "
+                 f"{n * len(sides) / max(t_frames, 1e-9):6.1f} frames/s written ({workers} processes)  "
                  f"({timing['total_s']:.1f} s)")
     return entry, timing
 
@@ -238,8 +266,8 @@ def render_benchmark(p: SynthesizeParams, seed: int, out: str | Path | None = No
         for plan in plans:
             entries[plan.name], timings["sequences"][plan.name] = write_sequence(tmp, plan, p, seed, progress)
         params = to_dict(p)
-        params.pop("out", None)
-        params.pop("preview", None)
+        for key in ("out", "preview", "workers"):        # where and how fast, not what
+            params.pop(key, None)
         manifest = {
             "generator": "motionhint.synthetic (procedural world, analytic ray casting, simulated ORB-SLAM2)",
             "seed": int(seed),
@@ -320,7 +348,7 @@ def write_preview(root: str | Path, path: str | Path, samples: int = 6) -> None:
         ax.tick_params(labelsize=6)
     fig.suptitle("Synthetic benchmark: sample frames, depth and bird's-eye trajectories (x right, z forward; m)",
                  fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=72, format="png")
     plt.close(fig)

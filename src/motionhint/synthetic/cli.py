@@ -35,9 +35,10 @@ def resolve(args: argparse.Namespace) -> tuple[Any, int]:
     params: dict[str, Any] = {}
     if args.params and Path(args.params).exists():
         params = load_params(args.params)
-    section = dict(params.get("synthesize") or {})
-    if not isinstance(params.get("synthesize", {}) or {}, dict):
-        raise ParamsError("synthesize: expected a mapping", args.params)
+    raw = params.get("synthesize") or {}
+    if not isinstance(raw, dict):
+        raise ParamsError(f"synthesize: expected a mapping, got {raw!r}", args.params)
+    section = dict(raw)
     for key in ("out", "sequences", "frames", "height", "width", "stereo"):
         v = getattr(args, key)
         if v is not None:

@@ -10,7 +10,8 @@ the files the real system writes with ``SaveKeyFrameTrajectoryTUM`` on KITTI:
 - the world frame is the first keyframe of a map, the scale arbitrary per map (``scale_range``: map
   units per metre, monocular ORB-SLAM2 normalises the initial map to median depth 1);
 - slow drift: the log-scale and the rotation follow random walks over the distance travelled
-  (``scale_drift``, ``rot_drift_deg``) plus a constant rotation drift per map (``rot_bias_deg_per_100m``);
+  (``scale_drift``, ``rot_drift_deg``) plus a constant scale and rotation drift rate per map
+  (``scale_trend_per_100m``, ``rot_bias_deg_per_100m``);
 - pose noise on every keyframe (``trans_noise`` relative to the keyframe step, ``rot_noise_deg``);
 - occasional tracking loss (``loss_per_1000_frames``): a gap of ``loss_gap`` frames without keyframes,
   then a new map with a new world frame and a new scale;
@@ -43,6 +44,7 @@ class OrbSlamParams:
     min_motion_m: float = 0.2
     scale_range: tuple[float, float] = (0.03, 0.3)
     scale_drift: float = 0.004
+    scale_trend_per_100m: float = 0.015
     rot_drift_deg: float = 0.006
     rot_bias_deg_per_100m: float = 0.35
     trans_noise: float = 0.02
@@ -62,7 +64,8 @@ class OrbSlamParams:
         require(self.turn_gap >= 1, f"{where}.turn_gap", f"must be >= 1, got {self.turn_gap}")
         lo, hi = self.scale_range
         require(0 < lo <= hi, f"{where}.scale_range", f"must be [low, high] with 0 < low <= high, got {[lo, hi]}")
-        for name in ("turn_rate_deg", "min_motion_m", "scale_drift", "rot_drift_deg", "rot_bias_deg_per_100m",
+        for name in ("turn_rate_deg", "min_motion_m", "scale_drift", "scale_trend_per_100m", "rot_drift_deg",
+                     "rot_bias_deg_per_100m",
                      "trans_noise", "rot_noise_deg", "loss_per_1000_frames"):
             require(getattr(self, name) >= 0, f"{where}.{name}", f"must be >= 0, got {getattr(self, name)}")
         require(self.bad_factor >= 1, f"{where}.bad_factor", f"must be >= 1, got {self.bad_factor}")
@@ -130,12 +133,13 @@ def _map_poses(gt: np.ndarray, kfs: np.ndarray, rng: np.random.Generator, params
     scale0 = float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
     log_s = math.log(scale0)
     bias = np.radians(rng.standard_normal(3) * params.rot_bias_deg_per_100m * k) / 100.0   # rad per metre
+    trend = float(rng.standard_normal()) * params.scale_trend_per_100m * k / 100.0          # log-scale per metre
     E = np.eye(4)
     poses = [E.copy()]
     for a, b in zip(kfs[:-1], kfs[1:]):
         r = np.linalg.inv(gt[a]) @ gt[b]
         step = float(np.linalg.norm(r[:3, 3]))
-        log_s += rng.standard_normal() * params.scale_drift * k * math.sqrt(step)
+        log_s += trend * step + rng.standard_normal() * params.scale_drift * k * math.sqrt(step)
         drift = bias * step + np.radians(rng.standard_normal(3) * params.rot_drift_deg * k * math.sqrt(step))
         est = np.eye(4)
         est[:3, :3] = _so3_exp(drift) @ r[:3, :3]

@@ -28,13 +28,13 @@ class SynthesizeParams:
     size_multiple: int = 32
     frame_scale: float = 0.1
     min_frames: int = 150
-    max_frames: int = 500
+    max_frames: int = 420
     frames: int = 0
     min_length_m: dict[str, float] = field(default_factory=lambda: {"09": 400.0, "10": 400.0})
     stereo: bool = False
     depth: bool = True
     png_compression: int = 1
-    threads: int = 2                # frames rendered and encoded in parallel (0: one per CPU core)
+    workers: int = 1                # processes rendering and encoding frames (1: this one; 0: one per core)
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     world: WorldParams = field(default_factory=WorldParams)
     render: RenderParams = field(default_factory=RenderParams)
@@ -64,7 +64,8 @@ class SynthesizeParams:
             require(len(k) == 2 and k.isdigit() and int(k) < MAX_SEQUENCES, f"{where}.min_length_m",
                     f"keys must be sequence names 00..21, got {k!r}")
             require(v >= 0, f"{where}.min_length_m.{k}", f"must be >= 0 metres, got {v}")
-        require(0 <= self.threads <= 64, f"{where}.threads", f"must be in 0..64 (0: one per core), got {self.threads}")
+        require(0 <= self.workers <= 64, f"{where}.workers",
+                f"must be in 0..64 (0: one per CPU core), got {self.workers}")
         require(0 <= self.png_compression <= 9, f"{where}.png_compression",
                 f"must be in 0..9, got {self.png_compression}")
 

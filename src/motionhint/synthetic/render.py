@@ -19,6 +19,7 @@ patterns. A 0.5 px Gaussian (the optics) softens the geometric edges.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -34,8 +35,8 @@ F32 = np.float32
 class RenderParams:
     """Renderer settings (``synthesize.render`` in params.yaml)."""
 
-    far: float = 260.0              # solids farther than this are not drawn (the haze hides them)
-    haze_distance: float = 220.0    # e-folding distance of the haze, m
+    far: float = 350.0              # solids farther than this are not drawn (the haze hides them)
+    haze_distance: float = 180.0    # e-folding distance of the haze, m
     box_layers: int = 6             # candidate boxes per column block
     cylinder_layers: int = 4        # candidate cylinders per column block
     column_block: int = 4           # image columns sharing one candidate list
@@ -77,6 +78,12 @@ def noise_tile(n: int, seed: int, beta: float = 1.0) -> np.ndarray:
     tile -= tile.mean()
     tile /= tile.std()
     return tile
+
+
+@functools.lru_cache(maxsize=4)
+def mip_atlas(size: int, seed: int) -> "MipAtlas":
+    """The (cached, read-only) texture atlas of a noise tile."""
+    return MipAtlas(noise_tile(size, seed))
 
 
 class MipAtlas:
@@ -262,7 +269,7 @@ class Renderer:
         self.U = ((np.arange(self.W) - self.cx) / self.fx).astype(np.float64)
         self.V = ((np.arange(self.H) - self.cy) / self.fy).astype(np.float64)
         self.f_mean = 0.5 * (self.fx + self.fy)
-        self.tex = MipAtlas(noise_tile(params.texture_size, texture_seed))
+        self.tex = mip_atlas(params.texture_size, texture_seed)
         self.tex_period = float(params.texture_size)
         b, c = scene.boxes, scene.cylinders
         self.b = {k: np.asarray(v) for k, v in b.items()}

@@ -20,6 +20,7 @@ the same world.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -88,10 +89,24 @@ class Road:
         self.points = p
         seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
         self.s = np.concatenate([[0.0], np.cumsum(seg)])
+        self._s_list = None
+        self._p_list = None
 
     @property
     def length(self) -> float:
         return float(self.s[-1])
+
+    def frame1(self, s: float) -> tuple[float, float, float, float]:
+        """Position and unit tangent ``(x, y, tx, ty)`` at one arc length (clamped to the road)."""
+        if self._s_list is None:
+            self._s_list = self.s.tolist()
+            self._p_list = self.points.tolist()
+        s = min(max(float(s), 0.0), self.length)
+        i = min(max(bisect.bisect_right(self._s_list, s) - 1, 0), len(self._s_list) - 2)
+        (ax, ay), (bx, by) = self._p_list[i], self._p_list[i + 1]
+        seg = max(self._s_list[i + 1] - self._s_list[i], 1e-9)
+        w = (s - self._s_list[i]) / seg
+        return ax + w * (bx - ax), ay + w * (by - ay), (bx - ax) / seg, (by - ay) / seg
 
     def frame_at(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions ``[K, 2]`` and unit tangents ``[K, 2]`` at arc lengths ``s``."""
@@ -174,9 +189,9 @@ class Layout:
 
 
 _GRID = {   # block spacing range (m), turn probabilities (left, right), stop probability, fillet radius
-    "urban": ((55.0, 110.0), (0.22, 0.26), 0.35, 9.0),
-    "residential": ((80.0, 150.0), (0.16, 0.3), 0.25, 10.0),
-    "loop": ((90.0, 160.0), (0.0, 0.0), 0.2, 10.0),
+    "urban": ((50.0, 100.0), (0.28, 0.3), 0.3, 9.0),
+    "residential": ((65.0, 130.0), (0.22, 0.32), 0.2, 10.0),
+    "loop": ((70.0, 130.0), (0.0, 0.0), 0.15, 10.0),
 }
 
 
@@ -325,8 +340,8 @@ def _s_of_point(route: np.ndarray, s_route: np.ndarray, p: np.ndarray) -> float:
 
 
 _CURVY = {   # arc radius range, straight length range, arc angle range (deg), max |heading deviation| (deg), style
-    "highway": ((350.0, 1500.0), (150.0, 600.0), (10.0, 40.0), 70.0, "highway"),
-    "country": ((45.0, 320.0), (40.0, 260.0), (15.0, 85.0), 100.0, "country"),
+    "highway": ((300.0, 900.0), (60.0, 300.0), (10.0, 35.0), 70.0, "highway"),
+    "country": ((40.0, 220.0), (20.0, 140.0), (20.0, 90.0), 100.0, "country"),
     "straight": ((1500.0, 4000.0), (300.0, 900.0), (1.0, 6.0), 10.0, "country"),
 }
 
@@ -339,8 +354,9 @@ def _curvy_layout(rng: np.random.Generator, character: str, length: float) -> La
     pieces: list[tuple] = [("line", 60.0)]
     total, dev = 60.0, 0.0
     need = length + 400.0
+    first = True
     while total < need:
-        if rng.random() < 0.5:
+        if rng.random() < (0.35 if first else 0.5):
             L = float(rng.uniform(l_lo, l_hi))
             pieces.append(("line", L))
             total += L
@@ -353,6 +369,7 @@ def _curvy_layout(rng: np.random.Generator, character: str, length: float) -> La
             dev += sgn * ang
             pieces.append(("arc", R, sgn * ang))
             total += R * ang
+        first = False
     # the road starts 60 m behind the start of the route, so that the first frames see road behind it
     back = np.array([math.cos(h0), math.sin(h0)])
     start = -60.0 * back
@@ -428,11 +445,44 @@ class GroundField:
         from motionhint.synthetic.render import remap_flat
 
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        if len(xy) == 1:
+            v, r = self.sample1(float(xy[0, 0]), float(xy[0, 1]))
+            return np.array([v]), np.array([r], dtype=np.int64)
         mx = (xy[:, 0] - self.origin[0]) / self.cell
         my = (xy[:, 1] - self.origin[1]) / self.cell
+        if len(xy) <= 256:                       # a few points: plain numpy is faster than OpenCV
+            H, W = self.road.shape
+            inside = (mx >= 0) & (my >= 0) & (mx <= W - 1) & (my <= H - 1)
+            x = np.clip(mx, 0, W - 1.000001)
+            y = np.clip(my, 0, H - 1.000001)
+            i, j = y.astype(np.int64), x.astype(np.int64)
+            wy, wx = (y - i)[:, None], (x - j)[:, None]
+            d = self.data
+            vals = ((d[i, j] * (1 - wx) + d[i, j + 1] * wx) * (1 - wy)
+                    + (d[i + 1, j] * (1 - wx) + d[i + 1, j + 1] * wx) * wy).astype(np.float64)
+            vals[~inside] = (FAR, FAR, 0.0, FAR)
+            rid = self.road[np.rint(y).astype(np.int64), np.rint(x).astype(np.int64)].astype(np.int64)
+            rid[~inside] = 0
+            return vals, rid
         vals = remap_flat(self.data, mx, my, cv2.INTER_LINEAR, (FAR, FAR, 0.0, FAR))
         rid = remap_flat(self.road, mx, my, cv2.INTER_NEAREST, 0.0)
         return vals.reshape(-1, 4).astype(np.float64), rid.reshape(-1).astype(np.int64)
+
+
+    def sample1(self, x: float, y: float) -> tuple[tuple[float, float, float, float], int]:
+        """:meth:`sample` at one point, in plain Python."""
+        H, W = self.road.shape
+        fx = (x - self.origin[0]) / self.cell
+        fy = (y - self.origin[1]) / self.cell
+        if not (0.0 <= fx <= W - 1 and 0.0 <= fy <= H - 1):
+            return (FAR, FAR, 0.0, FAR), 0
+        j = min(int(fx), W - 2)
+        i = min(int(fy), H - 2)
+        wx, wy = fx - j, fy - i
+        q = self.data[i:i + 2, j:j + 2].tolist()
+        vals = tuple((q[0][0][k] * (1 - wx) + q[0][1][k] * wx) * (1 - wy) + (q[1][0][k] * (1 - wx) + q[1][1][k] * wx) * wy
+                     for k in range(4))
+        return vals, int(self.road[int(round(fy)), int(round(fx))])
 
 
 def build_ground_field(roads: list[Road], junctions: np.ndarray, cell: float = 1.0,
@@ -554,7 +604,7 @@ class WorldParams:
 
 class _Placer:
     def __init__(self, field: GroundField, styles: np.ndarray, route: np.ndarray, view: float):
-        from scipy.spatial import cKDTree
+        from scipy import ndimage
 
         self.field = field
         self.clear = np.array([STYLES[s].clearance for s in styles])
@@ -563,28 +613,44 @@ class _Placer:
         self.occ_cell = 0.5
         self.occ = np.zeros((int(H * field.cell / self.occ_cell) + 2, int(W * field.cell / self.occ_cell) + 2),
                             dtype=bool)
-        self.tree = cKDTree(route[::8])
+        # cells (4 m) within the view distance of the route
+        self.near_cell = 4.0
+        nh = int(H * field.cell / self.near_cell) + 2
+        nw = int(W * field.cell / self.near_cell) + 2
+        mask = np.ones((nh, nw), dtype=bool)
+        ij = np.floor((route - field.origin[None]) / self.near_cell).astype(np.int64)
+        ok = (ij[:, 0] >= 0) & (ij[:, 0] < nw) & (ij[:, 1] >= 0) & (ij[:, 1] < nh)
+        mask[ij[ok, 1], ij[ok, 0]] = False
+        self.near = (ndimage.distance_transform_edt(mask) * self.near_cell) < view
         self.view = view
         self.boxes: list[tuple] = []
         self.cyls: list[tuple] = []
 
+    _grids: dict = {}
+
     def _footprint(self, cx, cy, c, s, ha, hb, step=0.4):
         na = max(2, int(math.ceil(2 * ha / step)) + 1)
         nb = max(2, int(math.ceil(2 * hb / step)) + 1)
-        u = np.linspace(-ha, ha, na)
-        v = np.linspace(-hb, hb, nb)
-        U, V = np.meshgrid(u, v, indexing="ij")
-        return np.stack([cx + U.ravel() * c - V.ravel() * s, cy + U.ravel() * s + V.ravel() * c], axis=1)
+        key = (na, nb)
+        g = self._grids.get(key)
+        if g is None:
+            U, V = np.meshgrid(np.linspace(-1, 1, na), np.linspace(-1, 1, nb), indexing="ij")
+            g = self._grids[key] = (U.ravel(), V.ravel())
+        U, V = g[0] * ha, g[1] * hb
+        return np.stack([cx + U * c - V * s, cy + U * s + V * c], axis=1)
 
     def _occ_idx(self, pts):
-        ij = np.floor((pts - self.field.origin[None]) / self.occ_cell).astype(np.int64)
-        ij[:, 0] = np.clip(ij[:, 0], 0, self.occ.shape[1] - 1)
-        ij[:, 1] = np.clip(ij[:, 1], 0, self.occ.shape[0] - 1)
+        ij = np.floor((pts - self.field.origin[None]) * (1.0 / self.occ_cell)).astype(np.int64)
+        np.clip(ij[:, 0], 0, self.occ.shape[1] - 1, out=ij[:, 0])
+        np.clip(ij[:, 1], 0, self.occ.shape[0] - 1, out=ij[:, 1])
         return ij
 
     def near_route(self, x, y) -> bool:
-        d, _ = self.tree.query([x, y])
-        return d < self.view
+        i = int((y - self.field.origin[1]) // self.near_cell)
+        j = int((x - self.field.origin[0]) // self.near_cell)
+        if 0 <= i < self.near.shape[0] and 0 <= j < self.near.shape[1]:
+            return bool(self.near[i, j])
+        return False
 
     def free(self, pts, extra: float = 0.0, on_road_ok: bool = False) -> bool:
         ij = self._occ_idx(pts)
@@ -614,8 +680,7 @@ class _Placer:
     def cyl(self, cx, cy, r, z0, z1, mat, colour, *, check=True, on_road_ok=False, extra=0.0, mark=True) -> bool:
         if not self.near_route(cx, cy):
             return False
-        ang = np.linspace(0, 2 * math.pi, 9)[:-1]
-        pts = np.concatenate([[[cx, cy]], np.stack([cx + r * np.cos(ang), cy + r * np.sin(ang)], axis=1)])
+        pts = np.array([[cx, cy]]) + r * _RING
         if check and not self.free(pts, extra, on_road_ok):
             return False
         if mark:
@@ -624,14 +689,19 @@ class _Placer:
         return True
 
 
+_RING = np.concatenate([[[0.0, 0.0]], np.stack([np.cos(np.arange(8) * math.pi / 4),
+                                                 np.sin(np.arange(8) * math.pi / 4)], axis=1)])
+
+
 def _jitter(rng, colour, amount=0.06):
     return tuple(np.clip(np.asarray(colour) * (1.0 + amount * rng.standard_normal(3)), 0.02, 0.98))
 
 
 def _side_frames(road: Road, s: np.ndarray, side: float, offset: float):
-    p, t = road.frame_at(s)
-    nrm = np.stack([-t[:, 1], t[:, 0]], axis=1) * side
-    return p + offset * nrm, t, nrm
+    """Point ``offset`` metres to the ``side`` (+1 left, -1 right) of the road at arc length ``s[0]``."""
+    x, y, tx, ty = road.frame1(float(s[0]))
+    nx, ny = -ty * side, tx * side
+    return np.array([[x + offset * nx, y + offset * ny]]), np.array([[tx, ty]]), np.array([[nx, ny]])
 
 
 def _place_buildings(pl: _Placer, rng, road: Road, st: RoadStyle, kind: str, wp: WorldParams):
@@ -752,8 +822,7 @@ def _tree(pl: _Placer, rng, x, y, small=False, on_road_ok=False) -> bool:
     if not pl.cyl(x, y, r_t, 0.0, h_t + 0.5, MAT_BARK, _jitter(rng, (0.30, 0.22, 0.15), 0.1),
                   on_road_ok=on_road_ok, mark=False):
         return False
-    ang = np.linspace(0, 2 * math.pi, 9)[:-1]
-    pl.mark(np.stack([x + 0.5 * r_c * np.cos(ang), y + 0.5 * r_c * np.sin(ang)], axis=1))
+    pl.mark(np.array([[x, y]]) + 0.5 * r_c * _RING)
     pl.cyl(x, y, r_c, h_t, h_c, MAT_FOLIAGE, _jitter(rng, (0.18, 0.34, 0.12), 0.15), check=False, mark=False)
     return True
 
