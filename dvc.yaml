@@ -6,6 +6,9 @@ stages:
     deps:
       - stages/synthesize.py
       - src/motionhint/synthetic
+      - src/motionhint/kitti.py
+      - src/motionhint/trajectory.py
+      - src/motionhint/geometry.py
     params:
       - seed
       - synthesize
@@ -118,6 +121,8 @@ stages:
       deps:
         - stages/evaluate.py
         - src/motionhint/evaluation.py
+        - src/motionhint/plots.py
+        - src/motionhint/trajectory.py
         - models/pretrain/${item}
         - ${dataset.root}
       params:
@@ -137,6 +142,8 @@ stages:
       deps:
         - stages/evaluate.py
         - src/motionhint/evaluation.py
+        - src/motionhint/plots.py
+        - src/motionhint/trajectory.py
         - models/finetune/${key}
         - ${dataset.root}
       params:

@@ -62,6 +62,10 @@ def main() -> int:
                "rc": proc.returncode}
         stages.append(rec)
         print(json.dumps(rec), file=sys.stderr, flush=True)
+        partial = Path(args.out).with_suffix(".partial.json")
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        partial.write_text(json.dumps({"profile": args.profile, "stages": stages,
+                                       "elapsed_s": round(time.perf_counter() - t_all, 1)}, indent=2) + "\n")
         if proc.returncode != 0:
             print(out[-4000:], file=sys.stderr)
             break
@@ -78,6 +82,7 @@ def main() -> int:
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(result, indent=2) + "\n")
+    out_path.with_suffix(".partial.json").unlink(missing_ok=True)
     if not args.keep:
         shutil.rmtree(tmp, ignore_errors=True)
     else:

@@ -30,6 +30,8 @@ REFERENCE = {
     "96x320": {"samples_per_s": 2.36, "bare_samples_per_s": 3.9},
 }
 REPO = Path(__file__).resolve().parents[1]
+# as the pretrain stage does (stages/pretrain.py): OpenMP threads wait passively
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -180,7 +182,8 @@ def main(argv: list[str] | None = None) -> int:
                   + (f"  vs reference x{vs['samples_per_s']:.2f} (bare x{vs['bare_samples_per_s']:.2f})" if vs else ""),
                   file=sys.stderr, flush=True)
     print(json.dumps({"bench": "train_throughput", "default_size": default, "reference": REFERENCE,
-                      "cpu_count": os.cpu_count(), "results": results}))
+                      "cpu_count": os.cpu_count(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+                      "load_average": os.getloadavg(), "results": results}))
     return 0
 
 

@@ -48,26 +48,31 @@ def test_bad_params_raise(section, message):
         synthesize_params(section)
 
 
-def test_params_of_the_profiles_are_valid():
+def _profile(name: str) -> dict:
+    from motionhint.profiles import deep_merge
+
     base = yaml.safe_load((ROOT / "params.yaml").read_text())["synthesize"]
-    p = synthesize_params(base)
+    if name == "default":
+        return base
+    over = yaml.safe_load((ROOT / "profiles" / name / "synthesize.yaml").read_text())["synthesize"]
+    return deep_merge(base, over)
+
+
+def test_params_of_the_profiles_are_valid():
+    p = synthesize_params(_profile("default"))
     assert (p.height, p.width) == (96, 320) and p.sequences == 22
     total = sum(pl.frames for pl in sequence_plans(p))
     assert 2000 <= total <= 8000
-    for name in ("smoke", "paper"):
-        over = yaml.safe_load((ROOT / "profiles" / name / "synthesize.yaml").read_text())["synthesize"]
-        q = synthesize_params({**base, **over})
-        assert q.height % 32 == 0 and q.width % 32 == 0
-    paper = synthesize_params({**base, **yaml.safe_load((ROOT / "profiles" / "paper" / "synthesize.yaml").read_text())
-                               ["synthesize"]})
+    smoke = synthesize_params(_profile("smoke"))
+    assert (smoke.height, smoke.width) == (32, 96)
+    paper = synthesize_params(_profile("paper"))
     assert (paper.height, paper.width) == (192, 640)
     assert [pl.frames for pl in sequence_plans(paper)][:3] == [4541, 1101, 4661]
+    assert all(pl.min_length == 0 for pl in sequence_plans(paper))
 
 
 def test_smoke_test_sequences_are_long_enough_for_segment_metrics():
-    base = yaml.safe_load((ROOT / "params.yaml").read_text())["synthesize"]
-    over = yaml.safe_load((ROOT / "profiles" / "smoke" / "synthesize.yaml").read_text())["synthesize"]
-    p = synthesize_params({**base, **over})
+    p = synthesize_params(_profile("smoke"))
     plans = {pl.name: pl for pl in sequence_plans(p)}
     assert all(60 <= pl.frames <= 140 for pl in plans.values())
     for name in ("09", "10"):

@@ -206,6 +206,10 @@ def test_resume_after_sigterm_is_bit_identical(root, tmp_path):
     ref = train(ref_sys, _dataset(root), cfg, device="cpu", progress=False)
 
     res = tmp_path / "resume"
+    # OpenCV's thread pool busy in this (the parent) process before loader workers fork: they must not hang
+    import cv2
+    cv2.setNumThreads(2)
+    cv2.resize(np.zeros((1500, 1500, 3), np.uint8), (700, 700), interpolation=cv2.INTER_AREA)
 
     def stop_at_2(batch, output, step):
         if step == 2:                                   # epoch 2, after its first step
