@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
                 "figures/fig1_trajectories.png": "Fig. 1: ground truth, baseline and MotionHint (unpaired), "
                                                  "and their error-coloured paths, per system",
                 "figures/training_curves.png": "fine-tuning curves of every ablation (losses, MLRA weight, "
-                                               "share of pairs with a motion loss)",
+                                               "share of samples with a motion loss)",
                 "figures/synthetic_preview.png": "the synthetic benchmark: frames, depth, all trajectories",
             }
             for v in sorted((params.get("ppnet") or {}).get("variants", {})):

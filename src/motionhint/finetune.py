@@ -687,7 +687,7 @@ class MotionHint:
     ``unlabelled="keep"``: ``L_origin = output.loss`` over the whole batch and ``L_motion`` the batch mean of
     the per-sample motion losses (0 for unlabelled samples); MLRA counts every sample. ``"skip"``: both terms
     are means over the labelled samples only (``output.sample_losses``, the differentiable per-sample original
-    loss) and MLRA counts only those; a batch without any label contributes a zero loss (the shared trainer
+    loss; a fully labelled batch uses ``output.loss`` itself) and MLRA counts only those; a batch without any label contributes a zero loss (the shared trainer
     still takes its optimizer step, where the authors' script skips it).
     """
 

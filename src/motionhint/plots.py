@@ -183,7 +183,7 @@ def training_curves_figure(curves: Mapping[str, Mapping[str, Sequence[float]]], 
     fig = new_figure(4.0 * len(keys), 3.4)
     axes = fig.subplots(1, len(keys), squeeze=False)[0]
     names = {"loss_origin": "original loss", "loss_motion": "motion loss", "w_motion": "MLRA weight of the "
-             "motion loss", "labelled_share": "share of pairs with a motion loss"}
+             "motion loss", "labelled_share": "share of samples with a motion loss"}
     for ax, key in zip(axes, keys):
         for name, c in curves.items():
             steps = np.asarray(c.get("step", []), dtype=float)
