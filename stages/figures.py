@@ -52,9 +52,13 @@ def main(argv: list[str] | None = None) -> int:
                     rows.append(row)
             fig1 = save_figure(trajectory_comparison_figure(rows, f"Trajectories ({align} aligned)"),
                                out / "figures" / "fig1_trajectories.png", dpi=110)
+            # the rows dvc.yaml declares as this stage's deps: baseline and MotionHint (unpaired) per system
             curves = {}
-            for hist in sorted(Path(args.models).glob("*/history.json")):
-                curves[hist.parent.name] = json.loads(hist.read_text())
+            for system in SYSTEM_LABELS:
+                for variant in ("baseline", "unpaired"):
+                    hist = Path(args.models) / f"{system}-{variant}" / "history.json"
+                    if hist.exists():
+                        curves[hist.parent.name] = json.loads(hist.read_text())
             if not curves:
                 raise MotionHintError("no fine-tuning history found", args.models)
             fig2 = save_figure(training_curves_figure(curves, "MotionHint fine-tuning"),
@@ -63,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
             figures = {
                 "figures/fig1_trajectories.png": "Fig. 1: ground truth, baseline and MotionHint (unpaired), "
                                                  "and their error-coloured paths, per system",
-                "figures/training_curves.png": "fine-tuning curves of every ablation (losses, MLRA weight, "
-                                               "share of samples with a motion loss)",
+                "figures/training_curves.png": "fine-tuning curves of the baseline and MotionHint (unpaired) rows "
+                                               "(losses, MLRA weight, share of samples with a motion loss)",
                 "figures/synthetic_preview.png": "the synthetic benchmark: frames, depth, all trajectories",
             }
             for v in sorted((params.get("ppnet") or {}).get("variants", {})):
