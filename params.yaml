@@ -128,10 +128,15 @@ ppnet:
 
 # ---- pretrain: the SSM-VO systems -------------------------------------------------------------------------------
 pretrain:
-  # Sized for the one-hour pipeline on 2 CPU cores (see docs/pretrain.md): about 8-10 minutes per system.
-  # 64x192 keeps KITTI's 3.3:1 aspect at a third of the pixels of the rendered 96x320 frames; one pass over
-  # ~2000 training samples from scratch is enough for both systems to learn depth and ego-motion on the
-  # benchmark. profiles/paper/pretrain.yaml restores the authors' settings (640x192, batch 12, 20 epochs).
+  # Sized for the one-hour pipeline on 2 CPU cores: about 8-10 minutes per system, from scratch.
+  # 64x192 keeps KITTI's 3.3:1 aspect at 40% of the pixels of the rendered 96x320 frames (64 is the least
+  # height the stride-32 encoders take). Measured on the default benchmark (2255 training samples): both
+  # systems learn depth within 250 steps of 8 (abs_rel ~0.18 against 0.50 for a constant depth), but
+  # MonoDepth2's ego-motion needs more: at 250 steps its t_err on 09 is 15% (a straight line: 20%), at 500
+  # steps 9%. So MonoDepth2 gets 2 x 200 steps of 8 (3200 samples, ~8 min at 6-7 samples/s) and SC-Depth,
+  # which costs twice as much per sample (bench/train_throughput.py), 2 x 100 steps (~9 min).
+  # profiles/paper/pretrain.yaml restores the authors' settings (640x192, batch 12, 20 epochs, lr x0.1 at
+  # epoch 15; SC-Depth 832x256).
   common:
     height: 64                  # training and inference resolution (multiple of 32, >= 64)
     width: 192
@@ -141,14 +146,14 @@ pretrain:
     step_stride: 2              # median_step_m samples the motions k -> k+1 for k = 0, 2, 4, ... of every
                                 # training sequence
     train:
-      epochs: 1
+      epochs: 2
       batch_size: 8
       lr: 1.0e-4
       lr_milestones: []         # epochs at which lr *= lr_gamma
       lr_gamma: 0.1
       weight_decay: 0.0
-      num_workers: 1
-      max_steps_per_epoch: 250  # optimizer steps per epoch (null: the whole training set)
+      num_workers: 1            # the frames come from the in-memory cache: one worker keeps up
+      max_steps_per_epoch: 200  # optimizer steps per epoch (null: the whole training set)
       log_every: 10
       disp_image_every: 50
       grad_clip: 0.0
@@ -160,7 +165,7 @@ pretrain:
   scdepth:
     init_from: ""
     model: {}
-    train: {}
+    train: {max_steps_per_epoch: 100}
 
 # ---- finetune: MotionHint phase 3, shared settings ----------------------------------------------------------------
 finetune:

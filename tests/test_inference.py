@@ -73,8 +73,8 @@ def test_trajectory_chains_pair_predictions(tmp_kitti, system):
         other = inference.predict_trajectory(system, seq, S, S, batch_size=bs, device="cpu")
         np.testing.assert_allclose(other.poses, traj.poses, atol=1e-5)
     # strided pairs are the same motions
-    sub = inference.predict_relative_pairs(system, seq, [0, 2, 5], S, S, batch_size=2, device="cpu")
-    np.testing.assert_allclose(sub, rel[[0, 2, 5]], atol=1e-5)
+    sub = inference.predict_relative_pairs(system, seq, [5, 0, 2, 0], S, S, batch_size=2, device="cpu")
+    np.testing.assert_allclose(sub, rel[[5, 0, 2, 0]], atol=1e-5)
     with pytest.raises(ValueError, match="pair starts"):
         inference.predict_relative_pairs(system, seq, [6], S, S)
 

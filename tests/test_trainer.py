@@ -147,20 +147,18 @@ def test_train_learns_saves_and_logs(root, tmp_path):
     system = _system()
     rec = Recorder()
     cfg = _cfg(epochs=3, disp_image_every=4, lr_milestones=[2], lr_gamma=0.5)
-    out, res = tmp_path / "out", tmp_path / "resume"
-    hist = train(system, ds, cfg, out_dir=out, resume_dir=res, device="cpu", tracker=rec, progress=False)
+    out = tmp_path / "out"
+    hist = train(system, ds, cfg, out_dir=out, resume_dir=None, device="cpu", tracker=rec, progress=False)
     steps = len(ds) // 2
     assert steps == 2 and hist["global_step"] == 3 * steps and len(hist["loss"]) == 3 * steps
     losses = [e["loss"] for e in hist["epochs"]]
     assert losses[-1] < losses[0], losses                       # it learns on a fixed set
     assert [e["lr"] for e in hist["epochs"]] == pytest.approx([1e-3, 1e-3, 5e-4])
     assert {"photometric", "smoothness"} <= set(hist["epochs"][0])
-    # native checkpoint + history in out_dir; the resume state at the end of training in resume_dir
+    # native checkpoint + history in out_dir
     assert {"encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth", HISTORY_NAME} <= {p.name for p in out.iterdir()}
     saved = json.loads((out / HISTORY_NAME).read_text())
     assert saved["loss"] == pytest.approx(hist["loss"])
-    ck = torch.load(res / CHECKPOINT_NAME, weights_only=True)
-    assert ck["epoch"] == 3 and ck["step_in_epoch"] == 0 and ck["global_step"] == 3 * steps
     # tracker: per-step metrics and disparity images
     steps_logged = [s for s, m in rec.metrics if "train/loss" in m]
     assert steps_logged == list(range(1, 3 * steps + 1))
@@ -168,11 +166,6 @@ def test_train_learns_saves_and_logs(root, tmp_path):
     assert any("epoch/loss" in m for _, m in rec.metrics)
     assert [n for n, _ in rec.images] == [f"disparity/step_{k:07d}.png" for k in (4,)]
     assert rec.images[0][1].shape == (S, S, 3) and rec.images[0][1].dtype == np.uint8
-    # a finished run resumes to "nothing left to do" with the same weights
-    before = _params(system)
-    again = train(system, ds, cfg, out_dir=None, resume_dir=res, device="cpu", progress=False)
-    assert again["global_step"] == hist["global_step"]
-    _assert_same_state(before, _params(system))
 
 
 def test_hooks(root):
@@ -224,7 +217,7 @@ def test_resume_after_sigterm_is_bit_identical(root, tmp_path):
     ck = torch.load(res / CHECKPOINT_NAME, weights_only=True)
     assert (ck["epoch"], ck["step_in_epoch"], ck["global_step"]) == (1, 1, 3)
 
-    fresh = _system(seed=123)                                   # other initial weights: all come from last.pt
+    fresh = _system()
     hist = train(fresh, _dataset(root), _cfg(epochs=2, num_workers=2),
                  resume_dir=res, device="cpu", progress=False)
     assert hist["resumed_at"] == [3]
@@ -249,10 +242,17 @@ def test_resume_after_crash_from_step_checkpoint(root, tmp_path):
               progress=False)
     ck = torch.load(res / CHECKPOINT_NAME, weights_only=True)
     assert ck["global_step"] == 2
-    fresh = _system("scdepth", seed=9)
+    fresh = _system("scdepth")
     hist = train(fresh, _dataset(root, seed=7), cfg, resume_dir=res, device="cpu", progress=False)
     assert hist["loss"] == ref["loss"]
     _assert_same_state(ref_sys.state_dict(), fresh.state_dict())
+    # the state at the end of training: running again finds nothing left to do
+    ck = torch.load(res / CHECKPOINT_NAME, weights_only=True)
+    assert (ck["epoch"], ck["step_in_epoch"], ck["global_step"]) == (1, 0, 3)
+    third = _system("scdepth")
+    again = train(third, _dataset(root, seed=7), cfg, resume_dir=res, device="cpu", progress=False)
+    assert again["global_step"] == 3 and again["resumed_at"] == [2, 3]
+    _assert_same_state(ref_sys.state_dict(), third.state_dict())
 
 
 def test_mismatched_or_corrupt_checkpoint(root, tmp_path, capsys):
@@ -261,7 +261,10 @@ def test_mismatched_or_corrupt_checkpoint(root, tmp_path, capsys):
     train(_system(), ds, _cfg(epochs=1, max_steps_per_epoch=1), resume_dir=res, device="cpu", progress=False)
     # another batch size: the old state does not apply; a fresh run starts (here: with nothing to do)
     hist = train(_system(), ds, _cfg(epochs=0, batch_size=1), resume_dir=res, device="cpu", progress=False)
-    assert hist["resumed_at"] == [] and "other settings; starting afresh" in capsys.readouterr().err
+    assert hist["resumed_at"] == [] and "other settings or starting weights; starting afresh" in capsys.readouterr().err
+    # other starting weights (another seed, another init_from): not this run's state either
+    hist = train(_system(seed=1), ds, _cfg(epochs=0), resume_dir=res, device="cpu", progress=False)
+    assert hist["resumed_at"] == [] and "starting afresh" in capsys.readouterr().err
     (res / CHECKPOINT_NAME).write_bytes(b"truncated")
     with pytest.raises(CheckpointError, match="last.pt"):
         train(_system(), ds, _cfg(epochs=0), resume_dir=res, device="cpu", progress=False)

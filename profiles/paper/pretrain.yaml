@@ -22,3 +22,4 @@ pretrain:
   scdepth:
     height: 256
     width: 832
+    train: {max_steps_per_epoch: null}

@@ -15,3 +15,5 @@ pretrain:
       log_every: 1
       disp_image_every: 2
       checkpoint_every: 0
+  scdepth:
+    train: {max_steps_per_epoch: 2}

@@ -75,8 +75,9 @@ def predict_relative_pairs(system: Any, sequence: Any, starts: Iterable[int], he
     system.to(device)
     # the frames needed, each decoded once
     needed = sorted(set(starts) | {s + 1 for s in starts})
-    out = np.zeros((len(starts), 6))
-    pos = {s: k for k, s in enumerate(starts)}
+    unique = sorted(set(starts))
+    out = np.zeros((len(unique), 6))
+    pos = {s: k for k, s in enumerate(unique)}
     cache: dict[int, torch.Tensor] = {}
     pending: list[int] = []
 
@@ -104,7 +105,7 @@ def predict_relative_pairs(system: Any, sequence: Any, starts: Iterable[int], he
             flush(pending)
     if not np.all(np.isfinite(out)):
         raise ValueError("predict_relative_pairs: the system predicted non-finite motions")
-    return out
+    return out[[pos[s] for s in starts]]
 
 
 def predict_trajectory(system: Any, sequence: Any, height: int, width: int, batch_size: int = 16,

@@ -16,8 +16,8 @@ function of ``(seed, epoch, step)``:
 
 It is written after every epoch, every ``checkpoint_every`` steps, and when the process receives SIGTERM
 (the current step finishes, the state is saved, and :class:`TrainingInterrupted` is raised; running again
-resumes). A checkpoint whose configuration does not match the run (another batch size, dataset, world size,
-...) is ignored with a warning and the run starts afresh.
+resumes). A checkpoint whose run does not match (another batch size, dataset size, world size, other starting
+weights: another seed or ``init_from``, ...) is ignored with a warning and the run starts afresh.
 
 Hooks: ``loss_hook(batch, output, step) -> (total_loss, logs)`` replaces the default total (``output.loss``),
 e.g. to add MotionHint's motion loss; ``step_callback(batch, output, step)`` runs after each optimizer step
@@ -353,11 +353,17 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 
 def _fingerprint(cfg: TrainConfig, system: torch.nn.Module, n_samples: int, world_size: int) -> str:
+    """What a resume state must match: the settings that change the numbers, the dataset size, the world size
+    and the starting weights (a checksum: another seed or ``init_from`` is another run)."""
     c = to_dict(cfg)
     for k in _NEUTRAL_FIELDS:
         c.pop(k, None)
-    shapes = [[k, list(v.shape)] for k, v in system.state_dict().items()]
-    return params_hash({"cfg": c, "system": type(system).__name__, "shapes": shapes,
+    with torch.no_grad():
+        state = system.state_dict()
+        shapes = [[k, list(v.shape)] for k, v in state.items()]
+        sums = [[float(v.double().sum()), float(v.double().square().sum())] for v in state.values()
+                if v.is_floating_point()]
+    return params_hash({"cfg": c, "system": type(system).__name__, "shapes": shapes, "start": sums,
                         "samples": int(n_samples), "world_size": int(world_size)})
 
 
@@ -471,6 +477,10 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
     optimizer = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
 
     fingerprint = _fingerprint(cfg, system, n, info.world_size)
+    if info.distributed:      # every rank follows rank 0's weights (DDP broadcasts them), so its fingerprint
+        shared = [fingerprint]
+        dist.broadcast_object_list(shared, src=0)
+        fingerprint = shared[0]
     history: dict[str, Any] = {"loss": [], "logs": [], "epochs": [], "resumed_at": [],
                                "world_size": info.world_size, "samples": n,
                                "steps_per_epoch": sampler.steps_per_epoch}
@@ -483,8 +493,8 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
         ck = _load_checkpoint(ckpt_path)
         if ck.get("fingerprint") != fingerprint:
             if main:
-                print(f"warning: {ckpt_path}: saved by a run with other settings; starting afresh",
-                      file=sys.stderr)
+                print(f"warning: {ckpt_path}: saved by a run with other settings or starting weights; "
+                      "starting afresh", file=sys.stderr)
         else:
             try:
                 system.load_state_dict(ck["model"])
