@@ -46,6 +46,9 @@ stages:
       deps:
         - stages/pretrain.py
         - src/motionhint/ssmvo
+        - src/motionhint/kitti.py
+        - src/motionhint/evaluation.py
+        - src/motionhint/trajectory.py
         - ${dataset.root}
       params:
         - seed
