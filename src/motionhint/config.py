@@ -75,14 +75,13 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
         args = get_args(tp)
         if value is None and type(None) in args:
             return None
-        errors = []
         for arg in args:
             if arg is type(None):
                 continue
             try:
                 return _convert(arg, value, where)
-            except ParamsError as e:
-                errors.append(e)
+            except ParamsError:
+                continue
         raise ParamsError(f"{where}: expected {_type_name(tp)}, got {value!r}", DEFAULT_PARAMS)
     if origin is Literal:
         if value not in get_args(tp):

@@ -123,9 +123,9 @@ class ImportParams:
     jump_factor: float = 4.0
     # split where the step length changes abruptly by more than this factor (a new map with a new scale)
     scale_ratio: float = 4.0
-    # keyframe steps on each side of a step for its local medians (the steadiness test looks 10x as far)
     # split where consecutive poses rotate faster than this (degrees per frame; KITTI's drives reach 4.8)
     max_rotation_deg_per_frame: float = 8.0
+    # keyframe steps on each side of a step for its local medians (the steadiness test looks 10x as far)
     window: int = 5
     # a jump is measured against at least this fraction of the longer-view median step (so that the jitter
     # of a vehicle at a stand-still is no jump)
