@@ -83,7 +83,8 @@ trajectories:
 ppnet:
   model: {seq_len: 20, hidden: 8, layers: 1}     # the authors' released shape (state dicts load as they are)
   train:
-    epochs: 300                 # PPnet keeps improving for a long time; an epoch of ~2k windows takes ~0.1 s
+    epochs: 1200                # ~35k Adam steps on the ~1.8k default windows; at 300 the confidences stay below the
+                                # threshold (no sample passes 0.825); an epoch takes ~0.1-0.15 s
     batch_size: 64
     lr: 0.001
     betas: [0.9, 0.999]
@@ -96,6 +97,7 @@ ppnet:
     auto_systems: [monodepth2, scdepth]   # scale_range auto covers the steps these systems predict
     figure_sequence: "09"
     progress: true
+    threads: 1                  # torch threads while training: the tiny LSTM runs ~4x faster on one than on two
   # setup: where the training poses come from (ground_truth = dataset.root poses; else data/trajectories/<source>);
   # sequences a source lacks (dropped by the quality gate) are skipped with a warning.
   # scale_range: [lo, hi] or auto (= [0.5 min_s r_s, 2 max_s r_s], r_s = SSM-VO step / training-pose step).
@@ -176,18 +178,19 @@ finetune:
   # and every row equal to the baseline. lr 5e-5 (half the pre-training rate) lets 20 Adam steps move the
   # networks measurably (lr x steps = 1e-3, a third of the paper's 3.3e-3) while refining rather than
   # re-training the pre-trained model. profiles/paper/finetune.yaml restores the authors' settings.
-  epochs: 1
-  max_steps_per_epoch: 20         # optimizer steps per epoch (null: the whole training set)
-  batch_size: 4
-  lr: 5.0e-5
-  lr_milestones: []               # epochs at which lr *= lr_gamma
-  lr_gamma: 0.1
-  weight_decay: 0.0
-  grad_clip: 0.0
-  num_workers: 0
-  log_every: 1
-  checkpoint_every: 0             # steps between resume checkpoints (0: end of epoch; models/.resume/finetune-*/)
-  disp_image_every: 0
+  train:                          # the shared trainer's keys, as in pretrain.common.train (seed: the top-level one)
+    epochs: 1
+    max_steps_per_epoch: 20       # optimizer steps per epoch (null: the whole training set)
+    batch_size: 4
+    lr: 5.0e-5
+    lr_milestones: []             # epochs at which lr *= lr_gamma
+    lr_gamma: 0.1
+    weight_decay: 0.0
+    grad_clip: 0.0
+    num_workers: 0
+    log_every: 1
+    checkpoint_every: 0           # steps between resume checkpoints (0: end of epoch; models/.resume/finetune-*/)
+    disp_image_every: 0
   augment: true                   # flips + colour jitter (flipped motions are mirrored back in the Pose Manager)
   cache: true                     # decode a frame when a sample first needs it (20 steps touch few frames)
   fill: pose                      # Pose Manager fill: pose (pose network over every frame pair, cheap) |

@@ -1,10 +1,12 @@
 """Run the pipeline from scratch, stage by stage, and record wall time and peak memory per stage.
 
-    python bench/pipeline_profile.py [--profile default|smoke] [--keep]
+    python bench/pipeline_profile.py [--profile default|smoke] [--keep] [--resume DIR]
 
 Works in a fresh copy of the project (a temporary git + DVC repository), so the workspace is untouched; writes
 reports/pipeline_profile.json here and prints the figures as one JSON object on its last line.
 Peak memory is the maximum resident set size of the stage's process tree (os.wait4's ru_maxrss).
+``--resume DIR`` continues a copy kept by ``--keep`` after a failed stage: the workspace's files are copied in
+again, the stages that succeeded before (read from ``--out``) are kept as recorded and the rest run.
 """
 
 from __future__ import annotations
@@ -27,12 +29,25 @@ def main() -> int:
     ap.add_argument("--profile", default="default", help="profile to run (default: the committed params.yaml)")
     ap.add_argument("--keep", action="store_true", help="keep the temporary project copy")
     ap.add_argument("--out", default=str(ROOT / "reports" / "pipeline_profile.json"))
+    ap.add_argument("--resume", metavar="DIR", help="continue the project copy DIR (kept by an earlier --keep run)")
     args = ap.parse_args()
 
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
     env.pop("DVC_ROOT", None)
-    tmp = Path(tempfile.mkdtemp(prefix="motionhint-profile-"))
-    proj = tmp / "proj"
+    if args.resume:
+        proj = Path(args.resume).resolve()
+        tmp = proj.parent
+        if not (proj / "dvc.yaml").is_file():
+            ap.error(f"--resume {args.resume}: not a project copy (no dvc.yaml)")
+        before = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
+        if before.get("profile", args.profile) != args.profile:
+            ap.error(f"--resume: {args.out} records the {before['profile']!r} profile, not {args.profile!r}")
+        done = [s for s in before.get("stages", []) if s.get("rc") == 0]
+        elapsed_before = sum(float(s["wall_s"]) for s in done)   # the failed stage's time not counted
+    else:
+        tmp = Path(tempfile.mkdtemp(prefix="motionhint-profile-"))
+        proj = tmp / "proj"
+        done, elapsed_before = [], 0.0
     files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
                            text=True, check=True).stdout.split("\n")
     for f in filter(None, files):
@@ -40,17 +55,23 @@ def main() -> int:
             (proj / f).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(ROOT / f, proj / f)
     run = lambda *c: subprocess.run(list(c), cwd=proj, env=env, check=True, capture_output=True, text=True)
-    run("git", "init", "-q")
+    if not args.resume:
+        run("git", "init", "-q")
     if args.profile != "default":
         run(sys.executable, "-m", "motionhint", "profile", args.profile)
     run("git", "add", "-A")
-    run("git", "-c", "user.name=bench", "-c", "user.email=bench@localhost", "commit", "-qm", "profile")
-    run(sys.executable, "-m", "motionhint", "tracking-init")
+    run("git", "-c", "user.name=bench", "-c", "user.email=bench@localhost", "commit", "-qm", "profile",
+        "--allow-empty")
+    if not args.resume:
+        run(sys.executable, "-m", "motionhint", "tracking-init")
     names = [s for s in run(sys.executable, "-m", "dvc", "stage", "list", "--names-only").stdout.split() if s]
 
-    stages = []
-    t_all = time.perf_counter()
+    stages = [s for s in done if s["stage"] in names]
+    finished = {s["stage"] for s in stages}
+    t_all = time.perf_counter() - elapsed_before
     for name in names:
+        if name in finished:
+            continue
         t0 = time.perf_counter()
         proc = subprocess.Popen([sys.executable, "-m", "dvc", "repro", "--single-item", name], cwd=proj, env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -74,7 +95,7 @@ def main() -> int:
               "total_wall_min": round(total / 60, 2),
               "peak_rss_mb": max((s["peak_rss_mb"] for s in stages), default=0.0),
               "ok": all(s["rc"] == 0 for s in stages) and len(stages) == len(names),
-              "stages": stages, "cpu_count": os.cpu_count()}
+              "resumed": bool(args.resume), "stages": stages, "cpu_count": os.cpu_count()}
     for t in ("table1", "table2", "table3"):
         p = proj / "reports" / f"{t}.md"
         if p.exists():

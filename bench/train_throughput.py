@@ -30,8 +30,6 @@ REFERENCE = {
     "96x320": {"samples_per_s": 2.36, "bare_samples_per_s": 3.9},
 }
 REPO = Path(__file__).resolve().parents[1]
-# as the pretrain stage does (stages/pretrain.py): OpenMP threads wait passively
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -98,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
         dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache, seed=seed)
 
         pre_digest = ft.folder_digest(pre_dir)
-        key = params_hash({"row": to_dict(row), "finetune": to_dict(cfg), "dataset": [root, train_seqs],
+        settings = cfg.resolved(seed)         # train resolved over the fine-tuning defaults
+        key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
                            "seed": seed, "pretrain": pre_digest, "device": device.type})
         resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
         fill_cache = None
@@ -109,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
             fill_cache = Path(args.cache_root) / "finetune-fill" / f"{row.system}-{fill_key}.npz"
         tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
                 "label_source": row.label_source, "motion_loss": row.motion_loss}
-        logged = {"finetune": to_dict(cfg), "ablation": to_dict(row)}
+        logged = {"finetune": settings, "ablation": to_dict(row)}
         out_dir = Path(args.out) / args.ablation
         with stage_run("finetune", params=logged, tags=tags, all_params=params) as run:
             run.log_params({"seed": seed, "dataset.root": root, "dataset.train_sequences": train_seqs,
@@ -121,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
                 with torch.no_grad():
                     predicted = ft.write_predictions(system, root, test_seqs, tmp, height, width,
                                                      cfg.predict_batch, device, cfg.depth_stride)
-                summary = {"ablation": args.ablation, "row": to_dict(row), "finetune": to_dict(cfg),
+                summary = {"ablation": args.ablation, "row": to_dict(row), "finetune": settings,
                            "seed": seed, "height": height, "width": width, "centralize": centralize,
                            "pretrain": str(pre_dir), "test_sequences": predicted, **res.summary}
                 write_json(tmp / "history.json", res.history)

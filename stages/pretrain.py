@@ -18,18 +18,12 @@ before a run) and is removed after success; a run stopped by SIGTERM resumes fro
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 import time
 from pathlib import Path
 
-# OpenMP threads that wait passively: torch's busy-waiting intra-op threads slow training several times over
-# when anything else wants a core (the loader workers, other stages, a shared 2-core machine). Read once, at
-# the first import of torch, so it is set here; the environment can still override it.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -303,7 +303,20 @@ def test_params_ablations_and_finetune_section_parse():
     assert not rows["monodepth2-no_uncertainty"].use_uncertainty
     assert not rows["monodepth2-no_threshold"].use_threshold
     cfg = from_dict(FinetuneConfig, params.get("finetune"), "finetune")
-    assert cfg.train_config(params["seed"]).lr == cfg.lr
+    tc = cfg.train_config(params["seed"])
+    assert tc.lr == params["finetune"]["train"]["lr"] and tc.seed == params["seed"]
+    assert cfg.resolved(params["seed"])["train"]["max_steps_per_epoch"] == tc.max_steps_per_epoch
+    # the fine-tuning defaults under a partial train block; the trainer's keys are checked strictly
+    partial = from_dict(FinetuneConfig, {"train": {"lr": 3e-6}}, "finetune").train_config(1)
+    assert (partial.lr, partial.epochs, partial.batch_size, partial.lr_milestones) == (3e-6, 1, 4, [])
+    with pytest.raises(ParamsError, match=r"finetune\.train: unknown key 'learning_rate'"):
+        from_dict(FinetuneConfig, {"train": {"learning_rate": 1e-5}}, "finetune")
+    with pytest.raises(ParamsError, match=r"finetune\.train\.lr: must be > 0"):
+        from_dict(FinetuneConfig, {"train": {"lr": -1.0}}, "finetune")
+    with pytest.raises(ParamsError, match=r"finetune\.train\.seed: .*top-level seed"):
+        from_dict(FinetuneConfig, {"train": {"seed": 4}}, "finetune")
+    with pytest.raises(ParamsError, match=r"finetune\.train\.epochs: must be >= 1"):
+        from_dict(FinetuneConfig, {"train": {"epochs": 0}}, "finetune")
     with pytest.raises(ParamsError, match="unknown key 'treshold'"):
         from_dict(AblationConfig, {"system": "monodepth2", "ppnet": "unpaired", "treshold": 0.8}, "ablations.x")
     with pytest.raises(ParamsError, match="threshold"):
@@ -436,8 +449,8 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
     params = {
         "seed": 3, "device": "cpu", "num_threads": 0,
         "dataset": {"root": str(root), "train_sequences": ["00"], "test_sequences": ["09"]},
-        "finetune": {"epochs": 1, "max_steps_per_epoch": 3, "batch_size": 4, "lr": 1e-4, "mlra_samples": 8,
-                     "predict_batch": 4, "depth_stride": 2},
+        "finetune": {"train": {"epochs": 1, "max_steps_per_epoch": 3, "batch_size": 4, "lr": 1e-4},
+                     "mlra_samples": 8, "predict_batch": 4, "depth_stride": 2},
         "ablations": {"md-unpaired": {"system": "monodepth2", "ppnet": "unpaired", "threshold": 0.825}},
     }
     pfile = tmp_path / "params.yaml"
@@ -490,8 +503,8 @@ def test_run_finetune_ground_truth_labels_scdepth_is_deterministic(tmp_kitti, tm
     root = tmp_kitti({"00": 26}, size=(H, W))
     pre, _ = _write_pretrained_and_ppnet(tmp_path, "scdepth")
     row = AblationConfig(system="scdepth", ppnet="unpaired", label_source="ground_truth")
-    cfg = FinetuneConfig(epochs=1, max_steps_per_epoch=2, batch_size=4, lr=1e-4, fill="pose", predict_batch=8,
-                         mlra_samples=4)
+    cfg = FinetuneConfig(train={"epochs": 1, "max_steps_per_epoch": 2, "batch_size": 4, "lr": 1e-4}, fill="pose",
+                         predict_batch=8, mlra_samples=4)
     runs = []
     cache = tmp_path / "fill.npz"
     for k in range(2):                       # the second run reads the fill the first one cached

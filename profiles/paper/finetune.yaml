@@ -3,15 +3,16 @@
 # full forward pass of the pre-trained model (each entry with its photometric loss), and samples without a
 # confident label skipped altogether ("If not, we skip this training sample").
 finetune:
-  epochs: 20
-  max_steps_per_epoch: null
-  batch_size: 12
-  lr: 1.0e-7
-  lr_milestones: [15]
-  lr_gamma: 0.1
-  num_workers: 4
-  log_every: 10
-  checkpoint_every: 1000
+  train:
+    epochs: 20
+    max_steps_per_epoch: null
+    batch_size: 12
+    lr: 1.0e-7
+    lr_milestones: [15]
+    lr_gamma: 0.1
+    num_workers: 4
+    log_every: 10
+    checkpoint_every: 1000
   cache: true
   fill: forward
   unlabelled: skip

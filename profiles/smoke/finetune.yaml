@@ -2,11 +2,12 @@
 # Pose Manager fill, MLRA after the first step. Enough to exercise every row's code path (the sequences of the
 # smoke data set are 60-140 frames long, so targets past frame 20 exist and get motion labels).
 finetune:
-  epochs: 1
-  max_steps_per_epoch: 2
-  batch_size: 2
-  lr: 2.0e-5
-  checkpoint_every: 0
+  train:
+    epochs: 1
+    max_steps_per_epoch: 2
+    batch_size: 2
+    lr: 2.0e-5
+    checkpoint_every: 0
   cache: true
   fill: pose
   predict_batch: 8

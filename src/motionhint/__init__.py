@@ -5,10 +5,9 @@ The library behind the reproducibility pipeline. Numerics live in pure modules
 plots at the edges (``trajectory``, ``kitti``, ``plots``, ``tracking``).
 """
 
-import os as _os
-
-# OpenMP threads that sleep instead of spinning while they wait: on a small shared CPU, spinning threads of one
-# process starve the others (a training step measured ~7x slower under contention). Must precede importing torch.
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# OpenMP's wait policy is left to the environment: its default (spin briefly, then sleep) is the fastest on an
+# otherwise idle machine (2 cores, default profile: 6.4 samples/s, against 4.96 with OMP_WAIT_POLICY=PASSIVE);
+# on a CPU shared with other heavy jobs, OMP_WAIT_POLICY=PASSIVE avoids spinning threads starving each other
+# (a training step was ~7x slower there). See README, "Speed".
 
 __version__ = "0.1.0"

@@ -61,10 +61,10 @@ from typing import Any, Literal, Mapping, Sequence
 import numpy as np
 
 from motionhint.config import require
-from motionhint.errors import DatasetError, FormatError
+from motionhint.errors import DatasetError, FormatError, ParamsError
 
 __all__ = [
-    "AblationConfig", "FinetuneConfig", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
+    "AblationConfig", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
     "centred_last_pose", "ground_truth_labels", "gt_target_in_centre", "confidence_from_uncertainty",
     "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update",
     "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
@@ -110,12 +110,19 @@ class AblationConfig:
         require(0.0 <= self.threshold < 1.0, f"{where}.threshold", f"must be in [0, 1), got {self.threshold}")
 
 
+# The trainer settings a fine-tune starts from; ``finetune.train`` overrides them key by key (the trainer's own
+# defaults are those of pre-training).
+TRAIN_DEFAULTS: dict[str, Any] = {"epochs": 1, "batch_size": 4, "lr": 1e-5, "lr_milestones": [], "num_workers": 0,
+                                  "log_every": 1, "disp_image_every": 0}
+
+
 @dataclass
 class FinetuneConfig:
     """``finetune:`` shared by every row (same optimiser, length, learning rate and seed for all of them).
 
-    The training keys (``epochs`` .. ``disp_image_every``) are those of
-    :class:`motionhint.ssmvo.trainer.TrainConfig`; the seed is the top-level ``seed``. The embedded default is
+    ``train`` holds the shared trainer's settings, the keys of :class:`motionhint.ssmvo.trainer.TrainConfig`
+    as in ``pretrain.common.train``, over the fine-tuning defaults :data:`TRAIN_DEFAULTS` (one short epoch,
+    batch 4, lr 1e-5); the seed is the top-level ``seed``. The embedded default is
     sized so that the 14 fine-tunes fit the one-hour pipeline on two CPU cores (see params.yaml); the paper
     profile sets the authors' values (lr 1e-7, batch 12, 20 epochs, x0.1 at epoch 15, MLRA after 1250
     samples).
@@ -135,18 +142,7 @@ class FinetuneConfig:
     paper) or ``periodic`` (lambda rule every period), lambda, and the starting weights.
     """
 
-    epochs: int = 1
-    max_steps_per_epoch: int | None = None
-    batch_size: int = 4
-    lr: float = 1e-5
-    lr_milestones: list[int] = field(default_factory=list)
-    lr_gamma: float = 0.1
-    weight_decay: float = 0.0
-    grad_clip: float = 0.0
-    num_workers: int = 0
-    log_every: int = 1
-    checkpoint_every: int = 0
-    disp_image_every: int = 0
+    train: dict[str, Any] = field(default_factory=dict)
     augment: bool = True
     cache: Any = "memory"
     fill: Literal["forward", "pose"] = "forward"
@@ -160,21 +156,10 @@ class FinetuneConfig:
     mlra_initial: list[float] = field(default_factory=lambda: [0.5, 0.5])
 
     def validate(self, where: str) -> None:
-        require(self.epochs >= 1, f"{where}.epochs", "must be >= 1")
-        require(self.max_steps_per_epoch is None or self.max_steps_per_epoch >= 1,
-                f"{where}.max_steps_per_epoch", "must be >= 1 or null")
-        require(self.batch_size >= 1, f"{where}.batch_size", "must be >= 1")
-        require(self.lr > 0, f"{where}.lr", f"must be > 0, got {self.lr}")
-        require(all(m >= 1 for m in self.lr_milestones), f"{where}.lr_milestones", "epochs must be >= 1")
-        require(list(self.lr_milestones) == sorted(set(self.lr_milestones)), f"{where}.lr_milestones",
-                "must be increasing")
-        require(0 < self.lr_gamma <= 1, f"{where}.lr_gamma", "must be in (0, 1]")
-        require(self.weight_decay >= 0, f"{where}.weight_decay", "must be >= 0")
-        require(self.grad_clip >= 0, f"{where}.grad_clip", "must be >= 0")
-        require(self.num_workers >= 0, f"{where}.num_workers", "must be >= 0")
-        require(self.log_every >= 1, f"{where}.log_every", "must be >= 1")
-        require(self.checkpoint_every >= 0, f"{where}.checkpoint_every", "must be >= 0")
-        require(self.disp_image_every >= 0, f"{where}.disp_image_every", "must be >= 0")
+        if "seed" in self.train:
+            raise ParamsError(f"{where}.train.seed: every fine-tune uses the top-level seed; set that instead",
+                              "params.yaml")
+        require(self.train_config(0, where).epochs >= 1, f"{where}.train.epochs", "must be >= 1")
         require(self.cache in (False, True, "memory"), f"{where}.cache", "must be false, true or 'memory'")
         require(self.predict_batch >= 1, f"{where}.predict_batch", "must be >= 1")
         require(self.depth_stride >= 1, f"{where}.depth_stride", "must be >= 1")
@@ -183,16 +168,19 @@ class FinetuneConfig:
         require(len(self.mlra_initial) == 2 and all(w > 0 for w in self.mlra_initial),
                 f"{where}.mlra_initial", "must be two positive weights")
 
-    def train_config(self, seed: int) -> Any:
-        """The shared trainer's :class:`~motionhint.ssmvo.trainer.TrainConfig` for these settings."""
+    def train_config(self, seed: int, where: str = "finetune") -> Any:
+        """The shared trainer's :class:`~motionhint.ssmvo.trainer.TrainConfig`: ``train`` over
+        :data:`TRAIN_DEFAULTS`, with ``seed``."""
+        from motionhint.config import from_dict
         from motionhint.ssmvo.trainer import TrainConfig
 
-        return TrainConfig(epochs=self.epochs, batch_size=self.batch_size, lr=self.lr,
-                           lr_milestones=list(self.lr_milestones), lr_gamma=self.lr_gamma,
-                           weight_decay=self.weight_decay, num_workers=self.num_workers,
-                           max_steps_per_epoch=self.max_steps_per_epoch, log_every=self.log_every,
-                           disp_image_every=self.disp_image_every, seed=int(seed), grad_clip=self.grad_clip,
-                           checkpoint_every=self.checkpoint_every)
+        return from_dict(TrainConfig, {**TRAIN_DEFAULTS, **self.train, "seed": int(seed)}, f"{where}.train")
+
+    def resolved(self, seed: int) -> dict[str, Any]:
+        """These settings as plain data, ``train`` resolved (what runs are logged and hashed with)."""
+        from motionhint.config import to_dict
+
+        return {**to_dict(self), "train": to_dict(self.train_config(seed))}
 
     def make_mlra(self, ablation: AblationConfig) -> MLRA:
         return MLRA(samples=self.mlra_samples, mode=self.mlra_mode, lam=self.mlra_lambda,
@@ -917,7 +905,8 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
                     ppnet=ppnet if ablation.label_source == "ppnet" else None, centralize=centralize,
                     gt_poses=gt_poses, side=side, unlabelled=cfg.unlabelled)
     t1 = time.perf_counter()
-    train_history = train(system, dataset, cfg.train_config(seed), out_dir=out_dir, resume_dir=resume_dir,
+    train_cfg = cfg.train_config(seed)
+    train_history = train(system, dataset, train_cfg, out_dir=out_dir, resume_dir=resume_dir,
                           device=device, tracker=tracker, loss_hook=mh.loss_hook, step_callback=mh.step_callback,
                           progress=progress, extra_state=mh)
     t2 = time.perf_counter()
@@ -926,7 +915,7 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
     summary = mh.summary()
     summary.update(fill=fill_stats, fill_seconds=t1 - t0, train_seconds=t2 - t1,
                    global_step=int(train_history.get("global_step", 0)),
-                   samples_per_step=cfg.batch_size, unlabelled=cfg.unlabelled)
+                   samples_per_step=train_cfg.batch_size, unlabelled=cfg.unlabelled)
     return FinetuneResult(history=history, summary=summary, train_history=train_history)
 
 

@@ -133,6 +133,7 @@ class TrainParams:
     auto_systems: list[str] = field(default_factory=lambda: ["monodepth2", "scdepth"])
     figure_sequence: str = "09"
     progress: bool = True                    # tqdm progress bar
+    threads: int = 1                         # torch intra-op threads while training (0: the process's setting)
 
     def validate(self, where: str) -> None:
         require(self.epochs >= 1, f"{where}.epochs", f"must be at least 1, got {self.epochs}")
@@ -143,6 +144,7 @@ class TrainParams:
         require(self.k > 0, f"{where}.k", f"must be positive, got {self.k}")
         require(self.val_every >= 2, f"{where}.val_every", f"must be at least 2, got {self.val_every}")
         require(self.val_block >= 1, f"{where}.val_block", f"must be at least 1, got {self.val_block}")
+        require(self.threads >= 0, f"{where}.threads", f"must be >= 0, got {self.threads}")
         require(0.0 < self.threshold < 1.0, f"{where}.threshold", f"must lie in (0, 1), got {self.threshold}")
         require(all(s > 0 for s in self.eval_scales), f"{where}.eval_scales",
                 f"must be positive factors, got {self.eval_scales}")
@@ -780,8 +782,18 @@ def train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tra
     Every training window gets a fresh scale factor (uniform in ``scale_range``) each epoch; the validation
     windows get one factor each, drawn once. The initial weights come from ``torch.manual_seed(seed)``, the
     data order and the factors from a generator seeded with ``seed``: same seed, same weights (on CPU, bit
-    for bit). ``on_epoch(epoch, {"train_loss", "val_loss"})`` is called after each epoch (1-based).
+    for bit). ``on_epoch(epoch, {"train_loss", "val_loss"})`` is called after each epoch (1-based). Training
+    runs on ``train_params.threads`` intra-op threads.
     """
+    from motionhint.runtime import torch_threads
+
+    with torch_threads(train_params.threads):
+        return _train_ppnet(train, val, model_params, train_params, scale_range, seed, progress, on_epoch)
+
+
+def _train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, train_params: TrainParams,
+                 scale_range: tuple[float, float] | None, seed: int = 0, progress: bool | None = None,
+                 on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> TrainResult:
     if len(train) == 0 or len(val) == 0:
         raise DatasetError(f"PPnet training needs windows: got {len(train)} training and {len(val)} validation")
     if train.seq_len != model_params.seq_len:

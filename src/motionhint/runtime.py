@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
+from typing import Iterator
 
 import numpy as np
 
@@ -44,3 +46,21 @@ def configure_threads(num_threads: int | None = None) -> None:
 
     if num_threads:
         torch.set_num_threads(int(num_threads))
+
+
+@contextlib.contextmanager
+def torch_threads(num_threads: int) -> Iterator[None]:
+    """Run a block with ``num_threads`` intra-op threads (0: leave them as they are), then restore the count.
+
+    Small networks (PPnet's LSTM) run fastest on one thread: handing their tiny kernels to a second OpenMP thread
+    costs more than it saves (up to 4x slower on a 2-core machine).
+    """
+    import torch
+
+    before = torch.get_num_threads()
+    if num_threads:
+        torch.set_num_threads(int(num_threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
