@@ -6,7 +6,8 @@ Works in a fresh copy of the project (a temporary git + DVC repository), so the 
 reports/pipeline_profile.json here and prints the figures as one JSON object on its last line.
 Peak memory is the maximum resident set size of the stage's process tree (os.wait4's ru_maxrss).
 ``--resume DIR`` continues a copy kept by ``--keep`` after a failed stage: the workspace's files are copied in
-again, the stages that succeeded before (read from ``--out``) are kept as recorded and the rest run.
+again, the stages that succeeded before (read from ``--out``) are kept as recorded and the rest run;
+``--rerun-from STAGE`` also runs that stage and every later one again (after a change to their code).
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ def main() -> int:
     ap.add_argument("--keep", action="store_true", help="keep the temporary project copy")
     ap.add_argument("--out", default=str(ROOT / "reports" / "pipeline_profile.json"))
     ap.add_argument("--resume", metavar="DIR", help="continue the project copy DIR (kept by an earlier --keep run)")
+    ap.add_argument("--rerun-from", metavar="STAGE",
+                    help="with --resume: run again from the first stage named STAGE (or STAGE@...) onwards")
     args = ap.parse_args()
 
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
@@ -43,11 +46,18 @@ def main() -> int:
         if before.get("profile", args.profile) != args.profile:
             ap.error(f"--resume: {args.out} records the {before['profile']!r} profile, not {args.profile!r}")
         done = [s for s in before.get("stages", []) if s.get("rc") == 0]
+        recorded = {s["stage"]: s for s in done}
+        if args.rerun_from:
+            first = next((i for i, s in enumerate(done)
+                          if s["stage"] == args.rerun_from or s["stage"].startswith(args.rerun_from + "@")), None)
+            if first is None:
+                ap.error(f"--rerun-from {args.rerun_from}: no such stage recorded in {args.out}")
+            done = done[:first]
         elapsed_before = sum(float(s["wall_s"]) for s in done)   # the failed stage's time not counted
     else:
         tmp = Path(tempfile.mkdtemp(prefix="motionhint-profile-"))
         proj = tmp / "proj"
-        done, elapsed_before = [], 0.0
+        done, recorded, elapsed_before = [], {}, 0.0
     files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
                            text=True, check=True).stdout.split("\n")
     for f in filter(None, files):
@@ -81,6 +91,9 @@ def main() -> int:
         wall = time.perf_counter() - t0
         rec = {"stage": name, "wall_s": round(wall, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
                "rc": proc.returncode}
+        if proc.returncode == 0 and "didn't change, skipping" in out and name in recorded:
+            rec = {**recorded[name], "reused": True}      # unchanged since it was measured: keep that figure
+            t_all -= rec["wall_s"] - wall
         stages.append(rec)
         print(json.dumps(rec), file=sys.stderr, flush=True)
         partial = Path(args.out).with_suffix(".partial.json")

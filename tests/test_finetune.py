@@ -287,6 +287,22 @@ def test_mlra_skips_a_loss_that_never_occurred_and_disabled_is_fixed():
     assert np.array_equal(restored.weights, m.weights) and restored.updates == 1
 
 
+def test_mlra_averages_each_loss_over_its_own_samples():
+    # the motion loss exists for 1 of 4 samples in the first batch and none in the second: its mean is that
+    # sample's loss, not diluted by the unlabelled ones (which would inflate its weight 8x here)
+    m = MLRA(samples=8)
+    assert not m.observe([0.2, 0.04], [4, 1])
+    assert m.observe([0.2, 0.0], [4, 0])
+    assert m.history[-1]["means"] == [0.2, 0.04]
+    assert math.isclose(m.weights[0] * 0.2, m.weights[1] * 0.04, rel_tol=1e-12)
+    # a period in which the motion loss never occurred is skipped, and the next one tried
+    p = MLRA(samples=4)
+    assert not p.observe([0.2, 0.5], [4, 0]) and p.history[-1]["skipped"] and p.updates == 0
+    restored = MLRA(samples=4)
+    restored.load_state_dict(p.state_dict())
+    assert restored.observe([0.2, 0.05], [4, 2]) and restored.updates == 1
+
+
 # --------------------------------------------------------------------------------------------------------------
 # params
 # --------------------------------------------------------------------------------------------------------------

@@ -41,7 +41,10 @@ Conventions
 * **MLRA normalisation.** After each re-balancing the weights are rescaled to sum to 1 (they start at
   ``(0.5, 0.5)``, so they stay a convex combination). Only the ratio ``w2 / w1`` shapes an Adam update (Adam is
   invariant to a common scale of the loss), so the normalisation only fixes the scale in which the losses are
-  logged. MLRA's statistics are the mean batch losses over the last ``mlra_samples`` training samples.
+  logged. MLRA's statistics are the mean losses over the last ``mlra_samples`` training samples, each loss
+  averaged over the samples it exists for: with ``unlabelled: keep`` the motion loss over the labelled samples
+  only (what the authors' ``skip`` training sees), so that rare labels do not get a weight inflated by the
+  unlabelled samples' zeros (measured: 2.5 % labelled samples left the photometric loss a weight of 0.01).
 * **Pose Manager fill.** ``forward`` (the authors'): a full forward pass of the pre-trained system over the
   un-augmented training set in eval mode, written with the same lower-loss rule as training. ``pose``: the
   pose network over every consecutive pair, stored with loss +inf (any training sample then replaces it).
@@ -584,29 +587,38 @@ class MLRA:
         self.weights = np.asarray(initial if enabled else fixed, dtype=np.float64).copy()
         self.n = len(self.weights)
         self._sum = np.zeros(self.n)
-        self._count = 0
+        self._counts = np.zeros(self.n, dtype=np.int64)   # samples behind each loss's sum
+        self._count = 0                                   # samples of the period
         self._seen = 0
         self.updates = 0
         self.prev_means: np.ndarray | None = None
         self.prev_total: float | None = None
         self.history: list[dict[str, Any]] = []
 
-    def observe(self, losses: Sequence[float], n: int = 1) -> bool:
-        """Record a batch's mean losses (``n`` samples); returns True when the weights changed."""
+    def observe(self, losses: Sequence[float], n: int | Sequence[int] = 1) -> bool:
+        """Record a batch's mean losses; returns True when the weights changed.
+
+        ``n``: the number of samples each mean is over, one count for all or one per loss (a loss defined on
+        only some samples, like the motion loss, is averaged over those). The period counts the samples of
+        the first loss.
+        """
         losses = np.asarray(losses, dtype=np.float64)
         if losses.shape != (self.n,):
             raise ValueError(f"MLRA.observe: expected {self.n} losses, got {list(losses.shape)}")
-        self._seen += int(n)
+        counts = np.broadcast_to(np.asarray(n, dtype=np.int64), (self.n,))
+        self._seen += int(counts[0])
         if not self.enabled:
             return False
-        self._sum += losses * n
-        self._count += int(n)
+        self._sum += np.where(counts > 0, losses, 0.0) * counts
+        self._counts += counts
+        self._count += int(counts[0])
         if self._count < self.samples:
             return False
         if self.mode == "once" and self.updates > 0:
             self._reset()
             return False
-        means = self._sum / self._count
+        with np.errstate(invalid="ignore", divide="ignore"):
+            means = np.where(self._counts > 0, self._sum / np.maximum(self._counts, 1), np.nan)
         self._reset()
         event: dict[str, Any] = {"samples_seen": self._seen, "means": means.tolist(), "before": self.weights.tolist()}
         if not np.all(np.isfinite(means)) or np.any(means <= 0):
@@ -629,10 +641,12 @@ class MLRA:
 
     def _reset(self) -> None:
         self._sum[:] = 0.0
+        self._counts[:] = 0
         self._count = 0
 
     def state_dict(self) -> dict[str, Any]:
         return {"weights": self.weights.tolist(), "sum": self._sum.tolist(), "count": self._count,
+                "counts": self._counts.tolist(),
                 "seen": self._seen, "updates": self.updates,
                 "prev_means": None if self.prev_means is None else self.prev_means.tolist(),
                 "prev_total": self.prev_total, "history": list(self.history)}
@@ -641,6 +655,7 @@ class MLRA:
         self.weights = np.asarray(state["weights"], dtype=np.float64)
         self._sum = np.asarray(state["sum"], dtype=np.float64)
         self._count = int(state["count"])
+        self._counts = np.asarray(state.get("counts", [self._count] * self.n), dtype=np.int64)
         self._seen = int(state["seen"])
         self.updates = int(state["updates"])
         self.prev_means = None if state["prev_means"] is None else np.asarray(state["prev_means"], np.float64)
@@ -776,7 +791,10 @@ class MotionHint:
         n_lab = int(has_label.sum())
         if self.unlabelled == "keep" or n_lab == b:
             motion = per_sample.mean()
-            counted = b
+            counted = [b, n_lab]
+            # MLRA sees the motion loss of the labelled samples: zeros of unlabelled ones would lower its mean
+            # and inflate its weight in proportion (rare labels, a photometric weight near zero)
+            lm_mlra = float(per_sample.detach().sum()) / n_lab if n_lab else 0.0
         else:
             sample_losses = getattr(output, "sample_losses", None)
             if sample_losses is None:
@@ -785,7 +803,7 @@ class MotionHint:
             denom = float(max(n_lab, 1))
             origin = (sample_losses * keep).sum() / denom
             motion = (per_sample * keep).sum() / denom
-            counted = n_lab
+            counted = [n_lab, n_lab]
         w = self.mlra.weights
         total = float(w[0]) * origin + float(w[1]) * motion
 
@@ -798,8 +816,8 @@ class MotionHint:
                 "mean_confidence": float(conf[valid].mean()) if valid.any() else nan,
                 "motion_loss_share": wm / (wo + wm) if (wo + wm) > 0 else 0.0}
         self._record(step, logs)
-        if self.ablation.mlra and counted > 0:
-            self.mlra.observe([lo, lm], counted)
+        if self.ablation.mlra and counted[0] > 0:
+            self.mlra.observe([lo, lm if self.unlabelled == "skip" or n_lab == b else lm_mlra], counted)
         return total, logs
 
     def step_callback(self, batch: Mapping[str, Any], output: Any, step: int) -> None:
