@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -298,6 +299,8 @@ def test_mlra_averages_each_loss_over_its_own_samples():
     # a period in which the motion loss never occurred is skipped, and the next one tried
     p = MLRA(samples=4)
     assert not p.observe([0.2, 0.5], [4, 0]) and p.history[-1]["skipped"] and p.updates == 0
+    assert p.history[-1]["means"] == [0.2, None]
+    json.dumps(p.history, allow_nan=False)                  # written to history.json as it is
     restored = MLRA(samples=4)
     restored.load_state_dict(p.state_dict())
     assert restored.observe([0.2, 0.05], [4, 2]) and restored.updates == 1

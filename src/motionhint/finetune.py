@@ -620,9 +620,11 @@ class MLRA:
         with np.errstate(invalid="ignore", divide="ignore"):
             means = np.where(self._counts > 0, self._sum / np.maximum(self._counts, 1), np.nan)
         self._reset()
-        event: dict[str, Any] = {"samples_seen": self._seen, "means": means.tolist(), "before": self.weights.tolist()}
+        event: dict[str, Any] = {"samples_seen": self._seen,
+                                 "means": [float(v) if math.isfinite(v) else None for v in means],
+                                 "before": self.weights.tolist()}
         if not np.all(np.isfinite(means)) or np.any(means <= 0):
-            event.update(after=self.weights.tolist(), skipped="a mean loss is not positive")
+            event.update(after=self.weights.tolist(), skipped="a loss did not occur in the period or is not positive")
             self.history.append(event)
             return False
         if self.updates == 0:
