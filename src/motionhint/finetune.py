@@ -1052,13 +1052,13 @@ def ground_truth_poses(dataset_root: str | Path, sequences: Sequence[str]) -> di
     return out
 
 
-def folder_digest(path: str | Path) -> str:
-    """A short hash of every file's name and bytes under ``path`` (a model folder), in sorted order."""
+def folder_digest(path: str | Path, pattern: str = "*") -> str:
+    """A short hash of the name and bytes of every file matching ``pattern`` under ``path``, in sorted order."""
     import hashlib
 
     h = hashlib.sha256()
     root = Path(path)
-    for p in sorted(q for q in root.rglob("*") if q.is_file()):
+    for p in sorted(q for q in root.rglob(pattern) if q.is_file()):
         h.update(str(p.relative_to(root)).encode())
         h.update(b"\0")
         with open(p, "rb") as fh:
