@@ -1,4 +1,4 @@
-# MotionHint pipeline parameters: the default profile (embedded synthetic benchmark, about an hour on 2 CPU cores).
+# MotionHint pipeline parameters: the default profile (embedded synthetic benchmark, ~34 min on 2 CPU cores).
 # Every stage reads its own section; unknown keys and wrong types are errors.
 # Profiles: `motionhint profile smoke|default|paper` rewrites this file (see profiles/).
 
@@ -130,7 +130,7 @@ ppnet:
 
 # ---- pretrain: the SSM-VO systems -------------------------------------------------------------------------------
 pretrain:
-  # Sized for the one-hour pipeline on 2 CPU cores: about 8-10 minutes per system, from scratch.
+  # Sized for the default pipeline (~34 min on 2 CPU cores): 6-7 minutes per system, from scratch.
   # 64x192 keeps KITTI's 3.3:1 aspect at 40% of the pixels of the rendered 96x320 frames (64 is the least
   # height the stride-32 encoders take). Measured on the default benchmark (2255 training samples): both
   # systems learn depth within 250 steps of 8 (abs_rel ~0.18 against 0.50 for a constant depth), but
@@ -172,8 +172,8 @@ pretrain:
 # ---- finetune: MotionHint phase 3, shared settings ----------------------------------------------------------------
 finetune:
   # Every row of Tables I-III uses these settings, the same pre-trained model and the same seed, so rows differ
-  # only in their ablations block. The default is sized for the one-hour pipeline on 2 CPU cores: 14 fine-tunes
-  # of about a minute each (Pose Manager fill, 20 steps, test-sequence inference). The paper's lr 1e-7 suits
+  # only in their ablations block. The default is sized for the ~34-minute pipeline on 2 CPU cores: 14 fine-tunes
+  # of 30-70 s each (Pose Manager fill, 20 steps, test-sequence inference). The paper's lr 1e-7 suits
   # 20 epochs (~33k steps) on a converged published model; with 20 steps it would leave the model unchanged
   # and every row equal to the baseline. lr 5e-5 (half the pre-training rate) lets 20 Adam steps move the
   # networks measurably (lr x steps = 1e-3, a third of the paper's 3.3e-3) while refining rather than

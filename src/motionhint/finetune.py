@@ -126,7 +126,7 @@ class FinetuneConfig:
     ``train`` holds the shared trainer's settings, the keys of :class:`motionhint.ssmvo.trainer.TrainConfig`
     as in ``pretrain.common.train``, over the fine-tuning defaults :data:`TRAIN_DEFAULTS` (one short epoch,
     batch 4, lr 1e-5); the seed is the top-level ``seed``. The embedded default is
-    sized so that the 14 fine-tunes fit the one-hour pipeline on two CPU cores (see params.yaml); the paper
+    sized so that the 14 fine-tunes fit the ~34-minute pipeline on two CPU cores (see params.yaml); the paper
     profile sets the authors' values (lr 1e-7, batch 12, 20 epochs, x0.1 at epoch 15, MLRA after 1250
     samples).
 

@@ -1,7 +1,7 @@
 """Profiles: partial params files merged over params.yaml.
 
 ``profiles/<name>/*.yaml`` (one file per params section, merged in name order) or ``profiles/<name>.yaml``.
-- ``smoke``: tiny images, few sequences' frames and steps: the whole DAG in a few minutes (CI).
+- ``smoke``: tiny images, few sequences' frames and steps: the whole DAG in about 8 minutes (CI).
 - ``paper``: the paper's scale (real KITTI at 640x192, 20 epochs; set ``dataset.root`` to your download).
 - ``default``: params.yaml as committed (``git checkout params.yaml`` restores it).
 
