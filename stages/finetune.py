@@ -9,8 +9,9 @@ trajectories/NN.txt (KITTI, every frame), depth/NN.npz ("depth" float16 [N, H, W
 history.json (per-step curves, MLRA weights and events) and summary.json.
 
 Resume state lives outside the DVC output, in models/.resume/finetune-<ablation>-<hash>/ (the hash covers the
-row, the finetune settings, the dataset, the seed, the pre-trained model's files and the library's source); an
-interrupted run (SIGTERM) resumes from it, a finished one deletes it. With finetune.fill_cache the Pose Manager
+row, the finetune settings, the dataset, the seed and the pre-trained model's files); an interrupted run
+(SIGTERM) resumes from it (unless the library's source changed since: the trainer then starts afresh), a
+finished one deletes it. With finetune.fill_cache the Pose Manager
 fill, which depends only on the pre-trained model, the training frames and the fill settings, is kept in
 models/.cache/finetune-fill/<system>-<hash of exactly those>.npz and shared by the rows of that system.
 """
@@ -99,10 +100,8 @@ def main(argv: list[str] | None = None) -> int:
 
         pre_digest = ft.folder_digest(pre_dir)
         settings = cfg.resolved(seed)         # train resolved over the fine-tuning defaults
-        # a resume state belongs to these settings and this code: after a code change the row starts afresh
-        code = ft.folder_digest(Path(ft.__file__).parent, "*.py")
         key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
-                           "seed": seed, "pretrain": pre_digest, "device": device.type, "code": code})
+                           "seed": seed, "pretrain": pre_digest, "device": device.type})
         resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
         fill_cache = None
         if row.motion_loss and cfg.fill_cache:

@@ -794,9 +794,6 @@ class MotionHint:
         if self.unlabelled == "keep" or n_lab == b:
             motion = per_sample.mean()
             counted = [b, n_lab]
-            # MLRA sees the motion loss of the labelled samples: zeros of unlabelled ones would lower its mean
-            # and inflate its weight in proportion (rare labels, a photometric weight near zero)
-            lm_mlra = float(per_sample.detach().sum()) / n_lab if n_lab else 0.0
         else:
             sample_losses = getattr(output, "sample_losses", None)
             if sample_losses is None:
@@ -819,7 +816,9 @@ class MotionHint:
                 "motion_loss_share": wm / (wo + wm) if (wo + wm) > 0 else 0.0}
         self._record(step, logs)
         if self.ablation.mlra and counted[0] > 0:
-            self.mlra.observe([lo, lm if self.unlabelled == "skip" or n_lab == b else lm_mlra], counted)
+            # MLRA sees the motion loss per labelled sample: the zeros of unlabelled ones would lower its mean and
+            # inflate its weight in proportion (rare labels, a photometric weight near zero)
+            self.mlra.observe([lo, lm * counted[0] / n_lab if n_lab else 0.0], counted)
         return total, logs
 
     def step_callback(self, batch: Mapping[str, Any], output: Any, step: int) -> None:
@@ -1052,13 +1051,13 @@ def ground_truth_poses(dataset_root: str | Path, sequences: Sequence[str]) -> di
     return out
 
 
-def folder_digest(path: str | Path, pattern: str = "*") -> str:
-    """A short hash of the name and bytes of every file matching ``pattern`` under ``path``, in sorted order."""
+def folder_digest(path: str | Path) -> str:
+    """A short hash of every file's name and bytes under ``path`` (a model folder), in sorted order."""
     import hashlib
 
     h = hashlib.sha256()
     root = Path(path)
-    for p in sorted(q for q in root.rglob(pattern) if q.is_file()):
+    for p in sorted(q for q in root.rglob("*") if q.is_file()):
         h.update(str(p.relative_to(root)).encode())
         h.update(b"\0")
         with open(p, "rb") as fh:

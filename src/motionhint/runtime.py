@@ -64,3 +64,20 @@ def torch_threads(num_threads: int) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def source_digest() -> str:
+    """A short hash of the library's Python source (every ``motionhint/**/*.py``, names and bytes, sorted).
+
+    Resume states carry it: a state saved by other code is not resumed (the numbers would mix two versions).
+    """
+    import hashlib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*.py")):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(b"\0")
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]

@@ -17,7 +17,8 @@ function of ``(seed, epoch, step)``:
 It is written after every epoch, every ``checkpoint_every`` steps, and when the process receives SIGTERM
 (the current step finishes, the state is saved, and :class:`TrainingInterrupted` is raised; running again
 resumes). A checkpoint whose run does not match (another batch size, dataset size, world size, other starting
-weights: another seed or ``init_from``, ...) is ignored with a warning and the run starts afresh.
+weights: another seed or ``init_from``, other library source, ...) is ignored with a warning and the run
+starts afresh.
 
 Hooks: ``loss_hook(batch, output, step) -> (total_loss, logs)`` replaces the default total (``output.loss``),
 e.g. to add MotionHint's motion loss; ``step_callback(batch, output, step)`` runs after each optimizer step
@@ -353,8 +354,11 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 
 def _fingerprint(cfg: TrainConfig, system: torch.nn.Module, n_samples: int, world_size: int) -> str:
-    """What a resume state must match: the settings that change the numbers, the dataset size, the world size
-    and the starting weights (a checksum: another seed or ``init_from`` is another run)."""
+    """What a resume state must match: the settings that change the numbers, the dataset size, the world size,
+    the starting weights (a checksum: another seed or ``init_from`` is another run) and the library's source
+    (:func:`motionhint.runtime.source_digest`: a state saved by other code is not resumed)."""
+    from motionhint.runtime import source_digest
+
     c = to_dict(cfg)
     for k in _NEUTRAL_FIELDS:
         c.pop(k, None)
@@ -364,7 +368,7 @@ def _fingerprint(cfg: TrainConfig, system: torch.nn.Module, n_samples: int, worl
         sums = [[float(v.double().sum()), float(v.double().square().sum())] for v in state.values()
                 if v.is_floating_point()]
     return params_hash({"cfg": c, "system": type(system).__name__, "shapes": shapes, "start": sums,
-                        "samples": int(n_samples), "world_size": int(world_size)})
+                        "samples": int(n_samples), "world_size": int(world_size), "code": source_digest()})
 
 
 def _load_checkpoint(path: Path) -> dict[str, Any]:
