@@ -26,7 +26,8 @@ synthesize:
   min_frames: 150
   max_frames: 420
   frames: 0                # > 0: every sequence gets exactly this many frames
-  min_length_m: {"09": 400.0, "10": 400.0}   # drive on (up to 2x the frames) until the path is this long
+  min_length_m: {"09": 850.0, "10": 850.0}   # drive on (up to extend_factor x the frames) until the path is this long
+  extend_factor: 8.0       # 09/10 reach 850 m: every KITTI segment length 100-800 m is evaluated on them
   stereo: false            # also render image_3 (0.54 m to the right)
   depth: true              # depth_2/NNNNNN.png, uint16 millimetres
   png_compression: 1

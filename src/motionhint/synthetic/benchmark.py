@@ -36,7 +36,7 @@ from motionhint.synthetic.motion import Drive, kitti_poses, simulate_drive
 from motionhint.synthetic.orbslam_sim import simulate_orbslam, write_keyframe_trajectory
 from motionhint.synthetic.params import SynthesizeParams
 from motionhint.synthetic.render import Renderer
-from motionhint.synthetic.world import Layout, build_scene, plan_layout
+from motionhint.synthetic.world import Layout, build_scene, plan_layout, top_speed
 
 # (name, KITTI frame count, character)
 KITTI_SEQUENCES: tuple[tuple[str, int, str], ...] = (
@@ -91,7 +91,8 @@ def sequence_plans(p: SynthesizeParams) -> list[SequencePlan]:
         else:
             n = int(np.clip(round(kitti_frames * p.frame_scale), p.min_frames, p.max_frames))
         min_len = float(p.min_length_m.get(name, 0.0))
-        plans.append(SequencePlan(name, character, n, min_len, 2 * n if min_len > 0 else n))
+        plans.append(SequencePlan(name, character, n, min_len,
+                                  int(math.ceil(p.extend_factor * n)) if min_len > 0 else n))
     return plans
 
 
@@ -103,7 +104,7 @@ def _streams(seed: int, name: str) -> list[np.random.Generator]:
 def plan_sequence(plan: SequencePlan, p: SynthesizeParams, seed: int) -> tuple[Layout, Drive, list[np.random.Generator]]:
     """The road network and the drive of one sequence (no rendering)."""
     rng_layout, rng_drive, rng_scene, rng_slam = _streams(seed, plan.name)
-    length = plan.max_frames / RATE_HZ * p.vehicle.max_speed * 1.05 + 150.0
+    length = plan.max_frames / RATE_HZ * min(p.vehicle.max_speed, top_speed(plan.character)) * 1.05 + 150.0
     layout = plan_layout(plan.character, length, rng_layout)
     drive = simulate_drive(layout, plan.frames, p.vehicle, rng_drive, rate_hz=RATE_HZ, min_length=plan.min_length,
                            max_frames=plan.max_frames)

@@ -2,9 +2,13 @@
 
 The controller is a pure-pursuit steering law on the planned lane path plus a speed controller that
 tracks a profile limited by the road's speed, the lateral acceleration in curves, acceleration and
-braking limits and the stops at junctions. The body's pitch and roll follow the longitudinal and lateral
-accelerations through a damped spring (the suspension), plus a little road roughness; the camera sits
-``camera_height`` above the road looking forward.
+braking limits, the slow-downs and stops at junctions. The driver is not a perfect controller: a
+correlated error on the throttle/brake command and on the steering angle makes the speed and the yaw
+rate fluctuate as a human driver's do. The body's pitch and roll follow the longitudinal and lateral
+accelerations through a damped spring (the suspension) and the road surface under the wheels: a random
+profile *along the road* (pitch, roll and heave as functions of the distance driven, so a standing
+vehicle stands still and a fast one shakes faster); the camera sits ``camera_height`` above the road
+looking forward. All of it is the vehicle's motion: the poses are exact, no noise is added to them.
 
 Frames: the map frame is X east, Y north, Z up; the body frame x forward, y left, z up; the camera frame
 is KITTI's (x right, y down, z forward). Poses are camera-to-map 4x4 matrices.
@@ -32,26 +36,39 @@ class VehicleParams:
     wheelbase: float = 2.7
     max_steer_deg: float = 33.0
     steer_rate_deg: float = 45.0          # steering-wheel speed limit (road-wheel angle per second)
-    accel: float = 1.6                    # m/s^2
-    brake: float = 2.6                    # m/s^2
+    accel: float = 2.5                    # m/s^2
+    brake: float = 3.5                    # m/s^2
     lat_accel: float = 2.2                # m/s^2 allowed in curves
-    max_speed: float = 15.0               # m/s
+    max_speed: float = 31.0               # m/s (the road's speed and the traffic set the speed below it)
     camera_height: float = 1.65           # m above the road
     camera_forward: float = 1.5           # m ahead of the rear axle
     pitch_per_accel_deg: float = 0.35     # nose-down pitch per m/s^2 of deceleration
     roll_per_lat_accel_deg: float = 0.45  # outward roll per m/s^2 of lateral acceleration
     suspension_hz: float = 1.3
     suspension_damping: float = 0.55
-    roughness_deg: float = 0.05           # std of the road-roughness pitch/roll
-    heave_m: float = 0.004                # std of the road-roughness vertical motion
+    roughness_deg: float = 0.06           # std of the road-surface pitch felt by the body
+    roll_roughness_deg: float = 0.08      # std of the road-surface roll (cross slope, uneven wheel tracks)
+    roughness_length_m: float = 2.5       # correlation length of the road surface along the road, m
+    heave_m: float = 0.002                # std of the road-surface vertical motion
+    bump_spacing_m: float = 30.0          # mean distance between road bumps (joints, manholes, potholes), m
+    bump_height_m: float = 0.02           # std of a bump's height (negative: a pothole), m
+    track_m: float = 1.6                  # distance between the left and right wheels, m
+    accel_noise: float = 0.8              # std of the driver's throttle/brake error, m/s^2
+    accel_noise_s: float = 0.6            # its correlation time, s
+    steer_noise_deg: float = 0.4          # std of the driver's steering error (road-wheel angle), deg
+    steer_noise_s: float = 0.6            # its correlation time, s
+    speed_gain: float = 2.0               # 1/s: acceleration command per m/s of speed error
 
     def validate(self, where: str) -> None:
         from motionhint.config import require
 
-        for name in ("wheelbase", "max_steer_deg", "steer_rate_deg", "accel", "brake", "lat_accel", "max_speed",
+        for name in ("wheelbase", "max_steer_deg", "speed_gain", "steer_rate_deg", "accel", "brake", "lat_accel", "max_speed",
                      "camera_height", "suspension_hz", "suspension_damping"):
             require(getattr(self, name) > 0, f"{where}.{name}", f"must be > 0, got {getattr(self, name)}")
-        for name in ("pitch_per_accel_deg", "roll_per_lat_accel_deg", "roughness_deg", "heave_m"):
+        for name in ("roughness_length_m", "accel_noise_s", "steer_noise_s", "bump_spacing_m", "track_m"):
+            require(getattr(self, name) > 0, f"{where}.{name}", f"must be > 0, got {getattr(self, name)}")
+        for name in ("pitch_per_accel_deg", "roll_per_lat_accel_deg", "roughness_deg", "heave_m", "accel_noise",
+                     "steer_noise_deg", "bump_height_m", "roll_roughness_deg"):
             require(getattr(self, name) >= 0, f"{where}.{name}", f"must be >= 0, got {getattr(self, name)}")
         require(self.max_speed <= 40.0, f"{where}.max_speed", f"must be <= 40 m/s, got {self.max_speed}")
 
@@ -135,14 +152,64 @@ def camera_pose(x: float, y: float, heading: float, pitch: float, roll: float, h
 
 
 def _ar1(rng: np.random.Generator, n: int, sigma: float, corr_steps: float) -> np.ndarray:
+    """A stationary first-order autoregressive sequence of ``n`` samples, std ``sigma``, correlation
+    ``exp(-1 / corr_steps)`` between neighbours."""
+    from scipy.signal import lfilter
+
     a = math.exp(-1.0 / max(corr_steps, 1e-6))
     e = rng.standard_normal(n) * sigma * math.sqrt(1.0 - a * a)
-    out = np.empty(n)
-    acc = rng.standard_normal() * sigma
-    for i in range(n):
-        acc = a * acc + e[i]
-        out[i] = acc
+    x0 = rng.standard_normal() * sigma
+    out, _ = lfilter([1.0], [1.0, -a], e, zi=[a * x0])
     return out
+
+
+ROAD_STEP = 0.05    # m: the sampling of the road-surface profile along the distance driven
+
+
+def _road_surface(rng: np.random.Generator, length: float, vp: VehicleParams) -> np.ndarray:
+    """The road surface under the vehicle ``[M, 3]`` (pitch rad, roll rad, heave m) every ``ROAD_STEP``
+    metres driven: each the sum of a smooth undulation (``roughness_length_m``) and a 4x shorter texture
+    (a third of the variance), so that the profile has the broad spectrum of a real road; plus discrete
+    bumps (joints, manholes, potholes) under the left, the right or both wheel tracks, which the front
+    and then the rear axle drive over (pitch ``(z_front - z_rear) / wheelbase``, roll
+    ``(z_left - z_right) / track``, heave their mean)."""
+    n = int(math.ceil(length / ROAD_STEP)) + 2
+    corr = vp.roughness_length_m / ROAD_STEP
+    out = np.empty((n, 3))
+    for k, sigma in enumerate((math.radians(vp.roughness_deg), math.radians(vp.roll_roughness_deg), vp.heave_m)):
+        out[:, k] = (_ar1(rng, n, sigma * math.sqrt(2.0 / 3.0), corr)
+                     + _ar1(rng, n, sigma * math.sqrt(1.0 / 3.0), 0.25 * corr))
+    # bumps: elevation of the left and right wheel tracks at distance s (rear axle at s, front at s + L)
+    lag = int(round(vp.wheelbase / ROAD_STEP))
+    zl = np.zeros(n + lag)
+    zr = np.zeros(n + lag)
+    s = float(rng.exponential(vp.bump_spacing_m))
+    while s < (n + lag) * ROAD_STEP:
+        width = float(rng.uniform(0.4, 2.5))
+        h = float(rng.normal(0.0, vp.bump_height_m))
+        side = rng.random()
+        a = int(s / ROAD_STEP)
+        m = max(2, int(width / ROAD_STEP))
+        shape = h * 0.5 * (1.0 - np.cos(2.0 * math.pi * np.arange(m) / (m - 1)))
+        b = min(a + m, n + lag)
+        if side < 0.7 or side >= 0.85:
+            zl[a:b] += shape[:b - a]
+        if side >= 0.7:
+            zr[a:b] += shape[:b - a]
+        s += width + float(rng.exponential(vp.bump_spacing_m))
+    zm = 0.5 * (zl + zr)
+    out[:, 0] -= (zm[lag:lag + n] - zm[:n]) / vp.wheelbase      # front up: nose up (pitch is nose-down positive)
+    out[:, 1] += 0.5 * ((zr[:n] - zl[:n]) + (zr[lag:lag + n] - zl[lag:lag + n])) / vp.track_m   # right down +
+    out[:, 2] += 0.5 * (zm[:n] + zm[lag:lag + n])
+    return out
+
+
+def _road_at(road: np.ndarray, driven: float) -> tuple[float, float, float]:
+    f = driven / ROAD_STEP
+    i = min(int(f), len(road) - 2)
+    w = f - i
+    a, b = road[i], road[i + 1]
+    return (float(a[0] + w * (b[0] - a[0])), float(a[1] + w * (b[1] - a[1])), float(a[2] + w * (b[2] - a[2])))
 
 
 def simulate_drive(layout: Layout, n_frames: int, vp: VehicleParams, rng: np.random.Generator, *,
@@ -155,6 +222,7 @@ def simulate_drive(layout: Layout, n_frames: int, vp: VehicleParams, rng: np.ran
     curv = route_curvature(route, s_route)
     base = speed_profile(s_route, layout.route_speed, curv, vp, layout.initial_speed)
     stops = sorted(layout.stops)
+    slows = sorted(layout.slowdowns)
     dt = 1.0 / (rate_hz * substeps)
     L = vp.wheelbase
     max_steer = math.radians(vp.max_steer_deg)
@@ -172,10 +240,12 @@ def simulate_drive(layout: Layout, n_frames: int, vp: VehicleParams, rng: np.ran
     w = 2.0 * math.pi * vp.suspension_hz
     z = vp.suspension_damping
     pitch = pitch_d = roll = roll_d = 0.0
-    n_rough = limit_frames * substeps + 1
-    rough_p = _ar1(rng, n_rough, math.radians(vp.roughness_deg), 0.25 * rate_hz * substeps)
-    rough_r = _ar1(rng, n_rough, math.radians(vp.roughness_deg) * 0.7, 0.35 * rate_hz * substeps)
-    heave = _ar1(rng, n_rough, vp.heave_m, 0.2 * rate_hz * substeps)
+    n_steps = limit_frames * substeps + 1
+    road = _road_surface(rng, float(s_route[-1]) + 50.0, vp)
+    # the driver's errors: on the acceleration command and on the steering angle (time-correlated)
+    acc_err = _ar1(rng, n_steps, vp.accel_noise, vp.accel_noise_s * rate_hz * substeps)
+    steer_err = _ar1(rng, n_steps, math.radians(vp.steer_noise_deg), vp.steer_noise_s * rate_hz * substeps)
+    driven = 0.0               # distance driven by the rear axle, m (indexes the road surface)
 
     rec = {k: [] for k in ("x", "y", "psi", "v", "a", "yaw", "pitch", "roll", "heave")}
     step = 0
@@ -186,9 +256,10 @@ def simulate_drive(layout: Layout, n_frames: int, vp: VehicleParams, rng: np.ran
         if step % substeps == 0:
             rec["x"].append(x); rec["y"].append(y); rec["psi"].append(psi); rec["v"].append(v)
             rec["a"].append(a_f); rec["yaw"].append(v * math.tan(delta) / L)
-            p_tot, r_tot = pitch + rough_p[step], roll + rough_r[step]
-            rec["pitch"].append(p_tot); rec["roll"].append(r_tot); rec["heave"].append(heave[step])
-            c = camera_pose(x, y, psi, p_tot, r_tot, heave[step], vp)[:3, 3]
+            rp, rr, rh = _road_at(road, driven)
+            p_tot, r_tot = pitch + rp, roll + rr
+            rec["pitch"].append(p_tot); rec["roll"].append(r_tot); rec["heave"].append(rh)
+            c = camera_pose(x, y, psi, p_tot, r_tot, rh, vp)[:3, 3]
             if last_c is not None:
                 travelled += float(np.linalg.norm(c - last_c))
             last_c = c
@@ -206,6 +277,10 @@ def simulate_drive(layout: Layout, n_frames: int, vp: VehicleParams, rng: np.ran
         look = s_now + max(v * 0.6, 1.0)
         j = min(int(np.searchsorted(s_route, look)), len(route) - 1)
         v_ref = float(base[j])
+        for s_slow, v_slow in slows:         # slow-downs at junctions (yield, look): brake for them in time
+            gap = s_slow - s_now
+            if -6.0 < gap < 60.0:
+                v_ref = min(v_ref, math.sqrt(v_slow * v_slow + 2.0 * 0.6 * vp.brake * max(gap, 0.0)))
         if stop_k < len(stops):
             s_stop, wait = stops[stop_k]
             gap = s_stop - s_now
@@ -222,7 +297,7 @@ def simulate_drive(layout: Layout, n_frames: int, vp: VehicleParams, rng: np.ran
                 stop_k += 1
             else:
                 v_ref = min(v_ref, math.sqrt(2.0 * 0.7 * vp.brake * max(gap - 0.5, 0.0)))
-        a_cmd = float(np.clip(1.5 * (v_ref - v), -vp.brake, vp.accel))
+        a_cmd = float(np.clip(vp.speed_gain * (v_ref - v) + (acc_err[step] if v > 0.5 else 0.0), -vp.brake, vp.accel))
         if waiting >= 0.0:
             a_cmd = -0.8 * vp.brake if v > 0 else 0.0
         a_f += (a_cmd - a_f) * min(1.0, dt / 0.35)      # actuator lag (smooth jerk)
@@ -233,7 +308,7 @@ def simulate_drive(layout: Layout, n_frames: int, vp: VehicleParams, rng: np.ran
         alpha = math.atan2(ty, tx) - psi
         alpha = math.atan2(math.sin(alpha), math.cos(alpha))
         dist = max(math.hypot(tx, ty), 1e-3)
-        d_cmd = math.atan2(2.0 * L * math.sin(alpha), dist)
+        d_cmd = math.atan2(2.0 * L * math.sin(alpha), dist) + steer_err[step]
         d_cmd = float(np.clip(d_cmd, -max_steer, max_steer))
         delta += float(np.clip(d_cmd - delta, -steer_rate * dt, steer_rate * dt))
         # integrate the kinematic bicycle model (rear-axle reference)
@@ -245,6 +320,7 @@ def simulate_drive(layout: Layout, n_frames: int, vp: VehicleParams, rng: np.ran
         x += vm * math.cos(psi_mid) * dt
         y += vm * math.sin(psi_mid) * dt
         psi += vm * math.tan(delta) / L * dt
+        driven += vm * dt
         v = v_new
         # suspension: pitch follows deceleration, roll the lateral acceleration
         a_lat = v * v * math.tan(delta) / L

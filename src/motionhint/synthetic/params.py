@@ -18,7 +18,8 @@ MAX_SEQUENCES = 22
 class SynthesizeParams:
     """What to render. Frame counts follow KITTI's per-sequence counts times ``frame_scale``, clipped to
     ``[min_frames, max_frames]``; ``frames > 0`` gives every sequence exactly that many frames. A sequence
-    listed in ``min_length_m`` is driven on (up to twice its frame count) until its path is that long."""
+    listed in ``min_length_m`` is driven on (up to ``extend_factor`` times its frame count) until its path is
+    that long."""
 
     out: str = "data/synthetic"
     preview: str = "reports/figures/synthetic_preview.png"
@@ -31,6 +32,7 @@ class SynthesizeParams:
     max_frames: int = 420
     frames: int = 0
     min_length_m: dict[str, float] = field(default_factory=lambda: {"09": 400.0, "10": 400.0})
+    extend_factor: float = 2.0      # a sequence of min_length_m gets at most this many times its frame count
     stereo: bool = False
     depth: bool = True
     png_compression: int = 1
@@ -64,6 +66,8 @@ class SynthesizeParams:
             require(len(k) == 2 and k.isdigit() and int(k) < MAX_SEQUENCES, f"{where}.min_length_m",
                     f"keys must be sequence names 00..21, got {k!r}")
             require(v >= 0, f"{where}.min_length_m.{k}", f"must be >= 0 metres, got {v}")
+        require(1.0 <= self.extend_factor <= 20.0, f"{where}.extend_factor",
+                f"must be in [1, 20], got {self.extend_factor}")
         require(0 <= self.workers <= 64, f"{where}.workers",
                 f"must be in 0..64 (0: one per CPU core), got {self.workers}")
         require(0 <= self.png_compression <= 9, f"{where}.png_compression",

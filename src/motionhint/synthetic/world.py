@@ -3,9 +3,11 @@
 Everything lives in a *map frame*: X east, Y north, Z up, metres; the ground is the plane ``Z = 0``.
 
 - :func:`plan_layout` lays out a road network and the vehicle's planned lane path on it. Urban,
-  residential and loop sequences use a street grid (the route is a walk over its junctions with turns
-  and stops); highway, country and straight sequences use one long road of straight pieces and
-  circular arcs (with side roads for country roads).
+  residential and loop sequences use a street grid (the route is a walk over its junctions with turns,
+  slow-downs and stops); highway, country and straight sequences use one long road of straight pieces
+  and circular arcs (with side roads for country roads). Along every route the speed follows the
+  traffic (a smooth random fraction of the road's speed), the lane position wanders a little within the
+  lane and multi-lane roads see lane changes.
 - :class:`GroundField` is a raster over the network holding, for every ground point, the signed
   lateral offset from the nearest road centreline, the distance to it, the arc length along it, the
   distance to the nearest junction and the nearest road's index. The renderer samples it bilinearly to
@@ -62,10 +64,10 @@ class RoadStyle:
 
 STYLES: tuple[RoadStyle, ...] = (
     RoadStyle("urban_main", 2, 3.2, 2.2, 3.0, VERGE_PAVING, CENTER_DOUBLE, 13.0, True, 0.75),
-    RoadStyle("urban_side", 1, 3.1, 2.1, 2.6, VERGE_PAVING, CENTER_DASHED, 10.5, True, 0.8),
-    RoadStyle("residential", 1, 3.0, 2.0, 2.0, VERGE_GRASS, CENTER_NONE, 8.5, False, 0.45),
+    RoadStyle("urban_side", 1, 3.1, 2.1, 2.6, VERGE_PAVING, CENTER_DASHED, 11.5, True, 0.8),
+    RoadStyle("residential", 1, 3.0, 2.0, 2.0, VERGE_GRASS, CENTER_NONE, 10.0, False, 0.45),
     RoadStyle("country", 1, 3.4, 0.6, 0.0, VERGE_GRASS, CENTER_DASHED, 13.5, False, 0.0),
-    RoadStyle("highway", 2, 3.6, 2.6, 0.0, VERGE_GRASS, CENTER_BARRIER, 15.0, False, 0.0),
+    RoadStyle("highway", 2, 3.6, 2.6, 0.0, VERGE_GRASS, CENTER_BARRIER, 27.0, False, 0.0),
     RoadStyle("country_side", 1, 2.8, 0.3, 0.0, VERGE_GRAVEL, CENTER_NONE, 8.0, False, 0.0),
 )
 STYLE_INDEX = {s.name: i for i, s in enumerate(STYLES)}
@@ -181,6 +183,7 @@ class Layout:
     route_speed: np.ndarray         # [M] speed limit along the route, m/s
     stops: list[tuple[float, float]] = field(default_factory=list)   # (arc length of the stop, wait s)
     initial_speed: float = 0.0
+    slowdowns: list[tuple[float, float]] = field(default_factory=list)   # (arc length, speed m/s) at junctions
 
     @property
     def route_s(self) -> np.ndarray:
@@ -189,10 +192,32 @@ class Layout:
 
 
 _GRID = {   # block spacing range (m), turn probabilities (left, right), stop probability, fillet radius
-    "urban": ((50.0, 100.0), (0.28, 0.3), 0.3, 9.0),
-    "residential": ((65.0, 130.0), (0.22, 0.32), 0.2, 10.0),
-    "loop": ((70.0, 130.0), (0.0, 0.0), 0.15, 10.0),
+    "urban": ((40.0, 85.0), (0.36, 0.38), 0.12, 9.0),
+    "residential": ((50.0, 105.0), (0.34, 0.38), 0.08, 10.0),
+    "loop": ((60.0, 110.0), (0.0, 0.0), 0.08, 10.0),
 }
+GRID_TRAFFIC = (0.6, 1.05, (20.0, 80.0))   # traffic factor range and key spacing on the street grid, m
+SLOWDOWN_P = 0.45            # probability of a slow-down at a junction the route goes straight through
+SLOWDOWN_SPEED = (3.0, 7.5)  # m/s, its speed range
+
+
+def traffic_factor(s: np.ndarray, rng: np.random.Generator, lo: float, hi: float,
+                   spacing: tuple[float, float] = (30.0, 120.0)) -> np.ndarray:
+    """A smooth random fraction ``[lo, hi]`` of the road's speed along arc lengths ``s``: the traffic."""
+    keys = [(0.0, float(rng.uniform(lo, hi)))]
+    while keys[-1][0] < float(s[-1]):
+        keys.append((keys[-1][0] + float(rng.uniform(*spacing)), float(rng.uniform(lo, hi))))
+    return _smooth_keys(s, keys)
+
+
+def lane_wander(s: np.ndarray, rng: np.random.Generator, sigma: float = 0.18, limit: float = 0.35,
+                spacing: tuple[float, float] = (12.0, 45.0)) -> np.ndarray:
+    """A smooth random lateral offset (m) within the lane along arc lengths ``s``: the driver's line."""
+    keys = [(0.0, 0.0)]
+    while keys[-1][0] < float(s[-1]):
+        keys.append((keys[-1][0] + float(rng.uniform(*spacing)),
+                     float(np.clip(rng.normal(0.0, sigma), -limit, limit))))
+    return _smooth_keys(s, keys)
 
 
 def _grid_styles(character: str, n_lines: int, rng: np.random.Generator) -> list[int]:
@@ -288,7 +313,7 @@ def _grid_layout(rng: np.random.Generator, character: str, length: float) -> Lay
         st = STYLES[piece_style[q]]
         lane = min(lane, st.lanes - 1)
         keys.append((a + 2.0, -(lane + 0.5) * st.lane_width))
-        if st.lanes > 1 and b - a > 110.0 and rng.random() < 0.6:
+        if st.lanes > 1 and b - a > 100.0 and rng.random() < 0.8:
             c = float(rng.uniform(a + 45.0, b - 45.0))
             keys.append((c - 20.0, -(lane + 0.5) * st.lane_width))
             lane = 1 - lane
@@ -298,21 +323,26 @@ def _grid_layout(rng: np.random.Generator, character: str, length: float) -> Lay
             lane = 1 if nxt < 0 else 0      # outer lane before a right turn, inner lane before a left turn
             keys.append((max(b - 25.0, a + 3.0), keys[-1][1]))
         keys.append((b - 2.0, -(lane + 0.5) * st.lane_width))
-    offsets = _smooth_keys(s_route, keys)
+    offsets = _smooth_keys(s_route, keys) + lane_wander(s_route, rng)
     left = np.stack([-np.sin(hds), np.cos(hds)], axis=1)
     route = pts + offsets[:, None] * left
     styles_along = np.array(piece_style)[pidx]
-    speed = np.array([STYLES[s].speed for s in styles_along]) * (0.9 + 0.15 * rng.random())
+    speed = (np.array([STYLES[s].speed for s in styles_along]) * (0.9 + 0.15 * rng.random())
+             * traffic_factor(s_route, rng, *GRID_TRAFFIC))
 
     # stops before some junctions
     stops: list[tuple[float, float]] = []
+    slowdowns: list[tuple[float, float]] = []
     for k in range(len(moves) - 1):
+        sj = _s_of_point(route, s_route, corners[k + 1])
+        cross = STYLES[sx[nodes[k][0]] if moves[k] % 2 == 0 else sy[nodes[k][1]]]
         if rng.random() < p_stop:
-            sj = _s_of_point(route, s_route, corners[k + 1])
-            cross = STYLES[sx[nodes[k][0]] if moves[k] % 2 == 0 else sy[nodes[k][1]]]
             s_stop = sj - cross.half_width - cross.sidewalk - 3.0
             if s_stop > 20.0:
-                stops.append((float(s_stop), float(rng.uniform(1.0, 6.0))))
+                stops.append((float(s_stop), float(rng.uniform(0.5, 2.5))))
+                continue
+        if turns[k + 1] == 0 and rng.random() < SLOWDOWN_P:
+            slowdowns.append((float(sj - cross.half_width), float(rng.uniform(*SLOWDOWN_SPEED))))
 
     # the streets: grid lines over the route's bounding box plus a margin
     margin = 140.0
@@ -332,7 +362,7 @@ def _grid_layout(rng: np.random.Generator, character: str, length: float) -> Lay
     jx, jy = np.meshgrid(xs[(xs >= bx0) & (xs <= bx1)], ys[(ys >= by0) & (ys <= by1)], indexing="ij")
     junctions = np.stack([jx.ravel(), jy.ravel()], axis=1)
     initial = 0.0 if rng.random() < 0.6 else float(speed[0]) * 0.8
-    return Layout(character, roads, junctions, route, speed, stops, initial)
+    return Layout(character, roads, junctions, route, speed, stops, initial, slowdowns)
 
 
 def _s_of_point(route: np.ndarray, s_route: np.ndarray, p: np.ndarray) -> float:
@@ -378,21 +408,24 @@ def _curvy_layout(rng: np.random.Generator, character: str, length: float) -> La
     keys = [(0.0, -0.5 * st.lane_width)]
     lane = 0
     if st.lanes > 1:
-        s = float(rng.uniform(150.0, 400.0))
+        s = float(rng.uniform(80.0, 250.0))
         while s < s_c[-1]:
             keys.append((s, -(lane + 0.5) * st.lane_width))
             lane = 1 - lane
-            dur = float(rng.uniform(60.0, 110.0))
+            dur = float(rng.uniform(50.0, 100.0))
             keys.append((s + dur, -(lane + 0.5) * st.lane_width))
-            s += dur + float(rng.uniform(200.0, 700.0))
-    offsets = _smooth_keys(s_c, keys)
+            s += dur + float(rng.uniform(100.0, 400.0))
+    offsets = _smooth_keys(s_c, keys) + lane_wander(s_c, rng)
     left = np.stack([-np.sin(hds), np.cos(hds)], axis=1)
     path = centre + offsets[:, None] * left
     keep = s_c >= 60.0
     route = path[keep]
-    speed = np.full(len(route), st.speed * (0.85 + 0.15 * rng.random()))
+    s_r = s_c[keep] - 60.0
+    traffic = {"highway": (0.55, 1.1), "country": (0.55, 1.0), "straight": (0.65, 1.0)}[character]
+    speed = st.speed * (0.85 + 0.15 * rng.random()) * traffic_factor(s_r, rng, *traffic, spacing=(60.0, 250.0))
     roads = [Road(centre[::2].copy(), style)]
     junctions = []
+    slowdowns: list[tuple[float, float]] = []
     if character == "country":
         s = float(rng.uniform(120.0, 300.0))
         while s < s_c[-1] - 100.0:
@@ -405,10 +438,21 @@ def _curvy_layout(rng: np.random.Generator, character: str, length: float) -> La
                 t = np.arange(0.0, L + 0.25, 0.5)
                 roads.append(Road(p[None] + sg * t[:, None] * nrm[None], STYLE_INDEX["country_side"]))
             junctions.append(p)
+            if s > 80.0 and rng.random() < SLOWDOWN_P:
+                slowdowns.append((s - 60.0, float(rng.uniform(4.0, 9.0))))
             s += float(rng.uniform(180.0, 450.0))
     jn = np.array(junctions, dtype=np.float64).reshape(-1, 2)
     initial = float(speed[0]) * float(rng.uniform(0.7, 1.0))
-    return Layout(character, roads, jn, route, speed, [], initial)
+    return Layout(character, roads, jn, route, speed, [], initial, slowdowns)
+
+
+def top_speed(character: str) -> float:
+    """An upper bound of the route speed (m/s) of a sequence of ``character``: the fastest road style it
+    uses times the largest per-sequence and traffic factors."""
+    names = {"urban": ("urban_main", "urban_side"), "residential": ("urban_side", "residential"),
+             "loop": ("urban_side", "residential"), "highway": ("highway",), "country": ("country",),
+             "straight": ("country",)}[character]
+    return max(STYLES[STYLE_INDEX[n]].speed for n in names) * 1.1 * 1.05
 
 
 def plan_layout(character: str, length: float, rng: np.random.Generator) -> Layout:
@@ -904,4 +948,4 @@ def build_scene(layout: Layout, rng: np.random.Generator, wp: WorldParams = Worl
 
 
 __all__ = ["RoadStyle", "STYLES", "CHARACTERS", "Road", "Layout", "GroundField", "Scene", "WorldParams",
-           "plan_layout", "build_ground_field", "build_scene", "trace"]
+           "plan_layout", "build_ground_field", "build_scene", "trace", "top_speed", "traffic_factor", "lane_wander"]
