@@ -104,12 +104,19 @@ def test_drives_respect_the_vehicle_model(character):
     vel = np.diff(drive.cam_to_map[:, :3, 3], axis=0)
     fwd = R[:-1, :, 2]
     cosang = np.sum(vel * fwd, axis=1) / np.maximum(np.linalg.norm(vel, axis=1), 1e-9)
-    assert np.all(cosang[moving[:-1]] > 0.97)
+    # the camera sits ahead of the rear axle: in a turn its velocity points atan(camera_forward * yaw rate / v)
+    # inwards of its axis (~15 deg in a tight urban turn); pitch and heave from the road tilt it a little more
+    ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    w, v = 0.5 * (drive.yaw_rate[:-1] + drive.yaw_rate[1:]), 0.5 * (drive.speed[:-1] + drive.speed[1:])
+    slip = np.degrees(np.arctan2(vp.camera_forward * np.abs(w), v))
+    assert np.all(np.abs(ang - slip)[moving[:-1]] < 4.0)
+    assert np.all(cosang[moving[:-1]] > 0.95)
     # it stays on its lane: close to the planned path
     from scipy.spatial import cKDTree
 
     dev, _ = cKDTree(layout.route).query(drive.position)
-    assert dev.max() < 1.0
+    # (the rear axle cuts a tight urban corner by up to ~1 m; the driver's steering error adds a little)
+    assert dev.max() < 1.2 and np.median(dev) < 0.2
     G = motion.kitti_poses(drive.cam_to_map)
     np.testing.assert_allclose(G[0], np.eye(4), atol=1e-12)
     if character == "highway":

@@ -323,7 +323,11 @@ def _grid_layout(rng: np.random.Generator, character: str, length: float) -> Lay
             lane = 1 if nxt < 0 else 0      # outer lane before a right turn, inner lane before a left turn
             keys.append((max(b - 25.0, a + 3.0), keys[-1][1]))
         keys.append((b - 2.0, -(lane + 0.5) * st.lane_width))
-    offsets = _smooth_keys(s_route, keys) + lane_wander(s_route, rng)
+    # the driver's line wanders on the straights and follows the lane through the turns
+    on_line = (np.array(piece_move)[pidx] >= 0).astype(np.float64)
+    ramp = np.ones(81) / 81.0                     # +-10 m at the route's 0.25 m spacing
+    on_line = np.minimum(on_line, np.convolve(on_line, ramp, mode="same"))
+    offsets = _smooth_keys(s_route, keys) + lane_wander(s_route, rng) * on_line
     left = np.stack([-np.sin(hds), np.cos(hds)], axis=1)
     route = pts + offsets[:, None] * left
     styles_along = np.array(piece_style)[pidx]
