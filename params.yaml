@@ -32,7 +32,7 @@ synthesize:
   depth: true              # depth_2/NNNNNN.png, uint16 millimetres
   png_compression: 1
   workers: 1               # processes rendering and PNG-encoding frames (1: the stage's own; 0: one per core)
-  vehicle: {}              # kinematic bicycle model, controller, suspension (motionhint.synthetic.motion)
+  vehicle: {}              # kinematic bicycle model, controller, driver errors, suspension, road surface (motionhint.synthetic.motion)
   world: {}                # densities of the procedural world (motionhint.synthetic.world)
   render: {}               # ray casting and texture settings (motionhint.synthetic.render)
   orbslam2:                # the error model of the simulated monocular ORB-SLAM2 keyframe trajectories

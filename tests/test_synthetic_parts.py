@@ -37,6 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
     ({"min_length_m": {"9": 100.0}}, "synthesize.min_length_m"),
     ({"png_compression": 10}, "synthesize.png_compression"),
     ({"vehicle": {"max_speed": -1.0}}, "synthesize.vehicle.max_speed"),
+    ({"vehicle": {"accel_noise": -0.1}}, "synthesize.vehicle.accel_noise"),
+    ({"vehicle": {"roughness_length_m": 0.0}}, "synthesize.vehicle.roughness_length_m"),
+    ({"extend_factor": 0.5}, "synthesize.extend_factor"),
     ({"render": {"box_layers": 0}}, "synthesize.render.box_layers"),
     ({"render": {"texture_size": 1000}}, "synthesize.render.texture_size"),
     ({"world": {"building_gap": 2.0}}, "synthesize.world.building_gap"),
@@ -78,7 +81,8 @@ def test_smoke_test_sequences_are_long_enough_for_segment_metrics():
     for name in ("09", "10"):
         _, drive, _ = plan_sequence(plans[name], p, seed=0)
         assert drive.path_length >= 120.0, (name, drive.path_length)
-        assert len(drive) <= 2 * plans[name].frames
+        assert len(drive) <= plans[name].max_frames == int(np.ceil(p.extend_factor * plans[name].frames))
+        assert len(drive) <= 3 * plans[name].frames                # the smoke profile stays small
 
 
 # --- vehicle motion -------------------------------------------------------------------------------------------------

@@ -7,5 +7,5 @@ synthesize:
   min_frames: 60
   max_frames: 140
   min_length_m: {"09": 120.0, "10": 120.0}
-  extend_factor: 2.0
+  extend_factor: 3.0
   world: {view_distance: 120.0}

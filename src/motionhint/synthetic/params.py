@@ -31,8 +31,8 @@ class SynthesizeParams:
     min_frames: int = 150
     max_frames: int = 420
     frames: int = 0
-    min_length_m: dict[str, float] = field(default_factory=lambda: {"09": 400.0, "10": 400.0})
-    extend_factor: float = 2.0      # a sequence of min_length_m gets at most this many times its frame count
+    min_length_m: dict[str, float] = field(default_factory=lambda: {"09": 850.0, "10": 850.0})
+    extend_factor: float = 8.0      # a sequence of min_length_m gets at most this many times its frame count
     stereo: bool = False
     depth: bool = True
     png_compression: int = 1
