@@ -123,9 +123,15 @@ def test_default_drives_turn_stop_and_change_speed(default_drives):
 
 
 def test_test_sequences_are_long_enough_for_every_kitti_segment_length(default_drives):
+    from motionhint.evaluation import segment_errors
+
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    lengths = params["evaluate"]["segment_lengths"]
+    step = params["evaluate"]["step_size"]
+    assert max(lengths) == 800
     for name in ("09", "10"):
-        drive, G = default_drives[name]
-        c = G[:, :3, 3]
-        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
-        # KITTI's 800 m segments need a path longer than 800 m from some first frame
-        assert along[-1] >= 800.0 + 20.0, (name, along[-1])
+        _, G = default_drives[name]
+        seg = segment_errors(G, G, lengths=lengths, step_size=step)
+        for length in lengths:
+            # several start frames for every length, 800 m included
+            assert np.sum(seg.length == length) >= 3, (name, length, int(np.sum(seg.length == length)))

@@ -62,8 +62,8 @@ class VehicleParams:
     def validate(self, where: str) -> None:
         from motionhint.config import require
 
-        for name in ("wheelbase", "max_steer_deg", "speed_gain", "steer_rate_deg", "accel", "brake", "lat_accel", "max_speed",
-                     "camera_height", "suspension_hz", "suspension_damping"):
+        for name in ("wheelbase", "max_steer_deg", "steer_rate_deg", "accel", "brake", "lat_accel", "max_speed",
+                     "camera_height", "suspension_hz", "suspension_damping", "speed_gain"):
             require(getattr(self, name) > 0, f"{where}.{name}", f"must be > 0, got {getattr(self, name)}")
         for name in ("roughness_length_m", "accel_noise_s", "steer_noise_s", "bump_spacing_m", "track_m"):
             require(getattr(self, name) > 0, f"{where}.{name}", f"must be > 0, got {getattr(self, name)}")
@@ -207,7 +207,7 @@ def _road_surface(rng: np.random.Generator, length: float, vp: VehicleParams) ->
 def _road_at(road: np.ndarray, driven: float) -> tuple[float, float, float]:
     f = driven / ROAD_STEP
     i = min(int(f), len(road) - 2)
-    w = f - i
+    w = min(f - i, 1.0)
     a, b = road[i], road[i + 1]
     return (float(a[0] + w * (b[0] - a[0])), float(a[1] + w * (b[1] - a[1])), float(a[2] + w * (b[2] - a[2])))
 
