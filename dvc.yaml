@@ -159,17 +159,18 @@ stages:
         - plots/eval/${key}:
             cache: false
 
-  # One stage per table. The v1..v8 slots list the rows' metrics files (the same rows as params report.tables;
+  # One stage per table. The v1..v9 slots list the rows' metrics files (the same rows as params report.tables;
   # tests/test_dag.py checks that both agree). A table with fewer rows repeats its last file.
   report:
     foreach:
       table1: {v1: monodepth2-baseline, v2: monodepth2-ground_truth, v3: monodepth2-paired, v4: monodepth2-unpaired,
-               v5: monodepth2-unpaired, v6: monodepth2-unpaired, v7: monodepth2-unpaired, v8: monodepth2-unpaired}
+               v5: monodepth2-unpaired, v6: monodepth2-unpaired, v7: monodepth2-unpaired, v8: monodepth2-unpaired,
+               v9: monodepth2-unpaired}
       table2: {v1: scdepth-baseline, v2: scdepth-ground_truth, v3: scdepth-paired, v4: scdepth-unpaired,
-               v5: scdepth-unpaired, v6: scdepth-unpaired, v7: scdepth-unpaired, v8: scdepth-unpaired}
+               v5: scdepth-cv_hint, v6: scdepth-cv_hint, v7: scdepth-cv_hint, v8: scdepth-cv_hint, v9: scdepth-cv_hint}
       table3: {v1: monodepth2-baseline, v2: monodepth2-no_centralization, v3: monodepth2-no_scale_aug,
                v4: monodepth2-no_uncertainty, v5: monodepth2-no_threshold, v6: monodepth2-no_ppnet,
-               v7: monodepth2-no_mlra, v8: monodepth2-unpaired}
+               v7: monodepth2-no_mlra, v8: monodepth2-unpaired, v9: monodepth2-cv_hint}
     do:
       cmd: python stages/report.py --table ${key}
       deps:
@@ -184,6 +185,7 @@ stages:
         - metrics/eval/${item.v6}.json
         - metrics/eval/${item.v7}.json
         - metrics/eval/${item.v8}.json
+        - metrics/eval/${item.v9}.json
       params:
         - report
       outs:

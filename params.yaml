@@ -207,8 +207,9 @@ finetune:
 # ---- ablations: one block per fine-tuned row of Tables I-III (each a DVC stage finetune@<name>) ------------------
 ablations:
   # keys: system, ppnet (variant), motion_loss (false = baseline), use_uncertainty (false: c = 1),
-  # use_threshold (false: keep every label, weighted by c), label_source (ppnet | ground_truth: w/o PPnet),
-  # mlra (false: w1 = w2 = 1), threshold on the confidence (0.825 ground truth / unpaired, 0.85 paired)
+  # use_threshold (false: keep every label, weighted by c), label_source (ppnet | ground_truth: w/o PPnet |
+  # constant_velocity: the previous predicted motion, confidence 1, ppnet unused), mlra (false: w1 = w2 = 1),
+  # threshold on the confidence (0.825 ground truth / unpaired, 0.85 paired)
   monodepth2-baseline: {system: monodepth2, ppnet: unpaired, motion_loss: false}
   monodepth2-ground_truth: {system: monodepth2, ppnet: ground_truth, threshold: 0.825}
   monodepth2-paired: {system: monodepth2, ppnet: paired, threshold: 0.85}
@@ -223,6 +224,9 @@ ablations:
   scdepth-ground_truth: {system: scdepth, ppnet: ground_truth, threshold: 0.825}
   scdepth-paired: {system: scdepth, ppnet: paired, threshold: 0.85}
   scdepth-unpaired: {system: scdepth, ppnet: unpaired, threshold: 0.825}
+  # beyond the paper: a constant-velocity hint in place of PPnet (what PPnet adds over the simplest motion model)
+  monodepth2-cv_hint: {system: monodepth2, ppnet: unpaired, label_source: constant_velocity}
+  scdepth-cv_hint: {system: scdepth, ppnet: unpaired, label_source: constant_velocity}
 
 # ---- evaluate: KITTI odometry metrics on the test sequences --------------------------------------------------------
 evaluate:
@@ -239,12 +243,14 @@ report:
   out: reports
   metrics_dir: metrics/eval
   profile: default      # named in the tables' captions (the smoke and paper profiles set their own)
-  # rows of each table, in the paper's order (dvc.yaml's report stage lists the same files as deps)
+  # rows of each table, in the paper's order (dvc.yaml's report stage lists the same files as deps); a row the
+  # paper does not have (the cv_hint rows) is shown after the paper's, marked as an addition and not ranked
   tables:
     table1: [monodepth2-baseline, monodepth2-ground_truth, monodepth2-paired, monodepth2-unpaired]
-    table2: [scdepth-baseline, scdepth-ground_truth, scdepth-paired, scdepth-unpaired]
+    table2: [scdepth-baseline, scdepth-ground_truth, scdepth-paired, scdepth-unpaired, scdepth-cv_hint]
     table3: [monodepth2-baseline, monodepth2-no_centralization, monodepth2-no_scale_aug, monodepth2-no_uncertainty,
-             monodepth2-no_threshold, monodepth2-no_ppnet, monodepth2-no_mlra, monodepth2-unpaired]
+             monodepth2-no_threshold, monodepth2-no_ppnet, monodepth2-no_mlra, monodepth2-unpaired,
+             monodepth2-cv_hint]
 
 # ---- tracking: MLflow ----------------------------------------------------------------------------------------------
 tracking:

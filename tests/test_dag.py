@@ -21,7 +21,7 @@ def test_report_slots_match_params_tables():
     tables = params["report"]["tables"]
     assert set(slots) == set(tables)
     for name, rows in tables.items():
-        listed = [slots[name][f"v{i}"] for i in range(1, 9)]
+        listed = [slots[name][f"v{i}"] for i in range(1, len(slots[name]) + 1)]
         # the slots are the table's rows, padded by repeating the last one
         assert listed[: len(rows)] == rows
         assert all(v == rows[-1] for v in listed[len(rows):])

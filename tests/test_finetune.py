@@ -313,11 +313,12 @@ def test_mlra_averages_each_loss_over_its_own_samples():
 def test_params_ablations_and_finetune_section_parse():
     params = load_params(ROOT / "params.yaml")
     names = list(params["ablations"])
-    assert len(names) == 14
+    assert len(names) == 16
     rows = {n: from_dict(AblationConfig, params["ablations"][n], f"ablations.{n}") for n in names}
     assert not rows["monodepth2-baseline"].motion_loss and not rows["scdepth-baseline"].motion_loss
     assert rows["monodepth2-paired"].threshold == 0.85 and rows["monodepth2-unpaired"].threshold == 0.825
     assert rows["monodepth2-no_ppnet"].label_source == "ground_truth"
+    assert rows["monodepth2-cv_hint"].label_source == rows["scdepth-cv_hint"].label_source == "constant_velocity"
     assert not rows["monodepth2-no_mlra"].mlra
     assert not rows["monodepth2-no_uncertainty"].use_uncertainty
     assert not rows["monodepth2-no_threshold"].use_threshold

@@ -68,7 +68,7 @@ from motionhint.errors import DatasetError, FormatError, ParamsError
 
 __all__ = [
     "AblationConfig", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
-    "centred_last_pose", "ground_truth_labels", "gt_target_in_centre", "confidence_from_uncertainty",
+    "centred_last_pose", "ground_truth_labels", "constant_velocity_labels", "CV_CONFIDENCE", "gt_target_in_centre", "confidence_from_uncertainty",
     "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update",
     "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
     "write_predictions", "ground_truth_poses", "folder_digest", "dataset_digest", "save_pose_manager",
@@ -81,6 +81,7 @@ MIRROR = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0], dtype=np.float32)
 
 PAPER_THRESHOLD_PAIRED = 0.85
 PAPER_THRESHOLD = 0.825
+CV_CONFIDENCE = 1.0  # the constant-velocity hint's fixed confidence: every full-window pair passes any threshold < 1
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -95,7 +96,11 @@ class AblationConfig:
     false`` sets the confidence ``c = 1``; ``use_threshold: false`` keeps every label, still weighted by ``c``.
     ``label_source: ground_truth`` is the paper's "w/o PPnet" row: ``p_t^m`` in Eqn 3 is replaced by the
     ground-truth pose of the target in the centred frame (metric, so its scale disagrees with the SSM-VO's);
-    there is no uncertainty then (``c = 1``). ``mlra: false`` sums both losses (``w1 = w2 = 1``).
+    there is no uncertainty then (``c = 1``). ``label_source: constant_velocity`` (a row beyond the paper) labels
+    the motion ``T-1 -> T`` with the previous predicted motion ``T-2 -> T-1`` from the same Pose Manager
+    (:func:`constant_velocity_labels`), at the fixed confidence :data:`CV_CONFIDENCE` = 1 on every pair with a
+    full window, so it isolates what PPnet adds over the simplest motion model; ``ppnet`` is then unused.
+    ``mlra: false`` sums both losses (``w1 = w2 = 1``).
     ``threshold`` on the confidence: 0.825 for the ground-truth and unpaired setups, 0.85 for the paired one.
     """
 
@@ -104,7 +109,7 @@ class AblationConfig:
     motion_loss: bool = True
     use_uncertainty: bool = True
     use_threshold: bool = True
-    label_source: Literal["ppnet", "ground_truth"] = "ppnet"
+    label_source: Literal["ppnet", "ground_truth", "constant_velocity"] = "ppnet"
     mlra: bool = True
     threshold: float = PAPER_THRESHOLD
 
@@ -482,6 +487,17 @@ def ground_truth_labels(rel_window: Any, target_in_centre: Any) -> np.ndarray:
     return geometry.se3_to_vec(geometry.invert_se3(prev) @ tgt)
 
 
+def constant_velocity_labels(rel_window: Any) -> np.ndarray:
+    """The constant-velocity hint: the label of the motion ``T-1 -> T`` is the previous motion ``T-2 -> T-1``,
+    the last of the window's 19 stored motions (``rel_window[B, 19, 6]``, entries ``T-19 .. T-1``), ``[B, 6]``
+    float64. Only the last entry is read; the full window is still required so that exactly the pairs a PPnet
+    could label get one."""
+    rel = _as_numpy(rel_window, np.float64)
+    if rel.ndim != 3 or rel.shape[1:] != (WINDOW - 1, 6):
+        raise ValueError(f"constant_velocity_labels: expected [B, {WINDOW - 1}, 6], got {list(rel.shape)}")
+    return rel[:, -1].copy()
+
+
 # --------------------------------------------------------------------------------------------------------------
 # the motion loss (torch)
 # --------------------------------------------------------------------------------------------------------------
@@ -750,6 +766,9 @@ class MotionHint:
                 c = confidence_from_uncertainty(u, self.ablation.use_uncertainty)
             label[idx] = lab.float().cpu().numpy()
             conf[idx] = c.float().cpu().numpy()
+        elif self.ablation.label_source == "constant_velocity":
+            label[idx] = constant_velocity_labels(rel[idx]).astype(np.float32)
+            conf[idx] = CV_CONFIDENCE
         else:
             tgt = np.stack([gt_target_in_centre(self.gt[int(s)], [int(t)])[0]
                             for s, t in zip(seqs[idx], targets[idx])])

@@ -2,6 +2,16 @@
 
 Pure functions build a :class:`Table` (numbers, ranks, relative ATE changes); ``to_markdown`` and ``to_latex``
 render it. File reading lives in :func:`load_table_inputs`; stages/report.py only wires them together.
+
+Several seeds. Where a row's evaluation holds ``over_seeds`` (``finetune.seeds`` with more than one seed), a
+cell shows ``mean ± std`` over the seeds (:func:`seed_statistics`: the sample standard deviation, ``ddof=1``),
+ranks and the relative ATE change use the means, and a change is marked ``*`` when it exceeds the seed-to-seed
+spread: ``|mean_row - mean_baseline| > std_row + std_baseline`` (the two ``mean ± std`` intervals do not
+overlap). With one seed the tables are as before.
+
+Additions. A row the paper's table does not list (e.g. ``monodepth2-cv_hint``, the constant-velocity hint) is
+shown after the paper's rows, labelled from :data:`ADDED_ROWS` and marked as an addition; it is not ranked
+(the ranks stay those among the paper's rows) and has no line in the paper's block.
 """
 
 from __future__ import annotations
@@ -20,6 +30,13 @@ METRICS = ("t_err_pct", "r_err_deg_per_100m", "ate_m")
 METRIC_HEADERS = {"t_err_pct": "t_err (%)", "r_err_deg_per_100m": "r_err (°/100m)", "ate_m": "ATE (m)"}
 METRIC_LATEX = {"t_err_pct": r"$t_{err}(\%)$", "r_err_deg_per_100m": r"$r_{err}(^\circ/100m)$", "ate_m": "ATE(m)"}
 
+# rows beyond the paper: their labels (a row not listed here is labelled by its key)
+ADDED_ROWS = {
+    "monodepth2-cv_hint": "MonoDepth2 + constant-velocity hint (no PPnet)",
+    "scdepth-cv_hint": "SC-Depth + constant-velocity hint (no PPnet)",
+}
+ADDITION_MARK = "[addition]"
+
 
 @dataclasses.dataclass
 class Row:
@@ -29,6 +46,10 @@ class Row:
     values: dict[str, list[float | None]]       # sequence -> [t_err, r_err, ate]
     rank: dict[str, list[int | None]]            # sequence -> rank per metric (1 = best), None if missing
     ate_change_pct: dict[str, float | None]      # sequence -> relative ATE change vs the baseline row
+    added: bool = False                          # not in the paper's table (shown marked, not ranked)
+    std: dict[str, list[float | None]] = dataclasses.field(default_factory=dict)   # seq -> std over seeds
+    n_seeds: int = 1
+    exceeds_spread: dict[str, bool | None] = dataclasses.field(default_factory=dict)  # seq -> ATE change > spread
 
 
 @dataclasses.dataclass
@@ -46,14 +67,27 @@ def paper_numbers() -> dict[str, Any]:
     return yaml.safe_load(text)
 
 
+def seed_statistics(values: Sequence[float | None]) -> dict[str, Any]:
+    """``{"mean", "std", "n"}`` of one metric over seeds: the values that exist (None, NaN and inf are left
+    out); ``std`` is the sample standard deviation (``ddof=1``), None below two values; ``mean`` None for none."""
+    vals = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    n = len(vals)
+    if n == 0:
+        return {"mean": None, "std": None, "n": 0}
+    mean = math.fsum(vals) / n
+    std = math.sqrt(math.fsum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else None
+    return {"mean": mean, "std": std, "n": n}
+
+
 def _ranks(rows: list[Row], sequences: Sequence[str]) -> None:
+    ranked = [r for r in rows if not r.added]
     for seq in sequences:
         for m in range(len(METRICS)):
-            vals = sorted({r.values[seq][m] for r in rows if r.values.get(seq) and r.values[seq][m] is not None})
+            vals = sorted({r.values[seq][m] for r in ranked if r.values.get(seq) and r.values[seq][m] is not None})
             for r in rows:
                 v = r.values.get(seq, [None] * 3)[m] if r.values.get(seq) else None
                 r.rank.setdefault(seq, [None] * len(METRICS))
-                r.rank[seq][m] = None if v is None else vals.index(v) + 1
+                r.rank[seq][m] = None if v is None or r.added else vals.index(v) + 1
 
 
 def _changes(rows: list[Row], sequences: Sequence[str]) -> None:
@@ -66,27 +100,39 @@ def _changes(rows: list[Row], sequences: Sequence[str]) -> None:
             v = r.values.get(seq)
             if r is base or not b or not v or b[2] in (None, 0) or v[2] is None:
                 r.ate_change_pct[seq] = None if r is not base else 0.0
+                r.exceeds_spread[seq] = None
             else:
                 r.ate_change_pct[seq] = 100.0 * (v[2] - b[2]) / b[2]
+                sb, sr = (base.std.get(seq) or [None] * 3)[2], (r.std.get(seq) or [None] * 3)[2]
+                r.exceeds_spread[seq] = None if sb is None or sr is None else abs(v[2] - b[2]) > sb + sr
 
 
 def build_table(name: str, row_keys: Sequence[str], measured: dict[str, dict[str, dict[str, Any]]],
                 sequences: Sequence[str] = ("09", "10"), caption: str = "",
                 paper: dict[str, Any] | None = None) -> Table:
-    """``measured[row][seq]`` holds an evaluation's metrics (``t_err_pct``, ``r_err_deg_per_100m``, ``ate_m``).
+    """``measured[row][seq]`` holds an evaluation's metrics (``t_err_pct``, ``r_err_deg_per_100m``, ``ate_m``),
+    over several seeds their means, with ``std`` (a mapping metric -> std) and ``n_seeds`` beside them.
 
-    The first row is the baseline of the relative ATE change. Ranks are per column (lower is better).
+    The first row is the baseline of the relative ATE change. Ranks are per column (lower is better) among
+    the paper's rows; rows the paper lacks come after them as additions.
     """
     paper = paper or paper_numbers()
     spec = paper["tables"].get(name, {"title": name, "rows": {}})
+    keys = [k for k in row_keys if k in spec["rows"]] + [k for k in row_keys if k not in spec["rows"]]
     rows, prow = [], []
-    for key in row_keys:
-        meta = spec["rows"].get(key, {"label": key, "mh": "baseline" not in key})
-        vals = {}
+    for key in keys:
+        added = key not in spec["rows"]
+        meta = spec["rows"].get(key) or {"label": ADDED_ROWS.get(key, key), "mh": "baseline" not in key}
+        vals, std, n_seeds = {}, {}, 1
         for seq in sequences:
             m = (measured.get(key) or {}).get(seq)
             vals[seq] = None if m is None else [_num(m.get(k)) for k in METRICS]
-        rows.append(Row(key, meta["label"], bool(meta.get("mh")), vals, {}, {}))
+            if m is not None and isinstance(m.get("std"), dict):
+                std[seq] = [_num(m["std"].get(k)) for k in METRICS]
+                n_seeds = max(n_seeds, int(m.get("n_seeds") or 1))
+        rows.append(Row(key, meta["label"], bool(meta.get("mh")), vals, {}, {}, added, std, n_seeds))
+        if added:
+            continue
         pvals = {seq: (list(meta[seq]) if meta.get(seq) else [None, None, None]) for seq in sequences}
         prow.append(Row(key, meta["label"], bool(meta.get("mh")), pvals, {}, {}))
     for group in (rows, prow):
@@ -106,17 +152,25 @@ def _fmt(v: float | None, digits: int = 3) -> str:
     return "×" if v is None else f"{v:.{digits}f}"
 
 
-def _pct(v: float | None) -> str:
-    return "–" if v is None else f"{v:+.1f}%"
+def _pct(v: float | None, exceeds: bool | None = None) -> str:
+    return "–" if v is None else f"{v:+.1f}%" + ("*" if exceeds else "")
 
 
-def _md_cell(v: float | None, rank: int | None) -> str:
+def _md_cell(v: float | None, rank: int | None, sd: float | None = None) -> str:
     s = _fmt(v)
     if rank == 1:
-        return f"**{s}**"
-    if rank == 2:
-        return f"<u>{s}</u>"
-    return s
+        s = f"**{s}**"
+    elif rank == 2:
+        s = f"<u>{s}</u>"
+    return s if sd is None or v is None else f"{s} ± {sd:.3f}"
+
+
+def _label(r: Row) -> str:
+    return f"{r.label} {ADDITION_MARK}" if r.added else r.label
+
+
+def _seeds_of(rows: list[Row]) -> int:
+    return max((r.n_seeds for r in rows), default=1)
 
 
 def _md_block(table: Table, rows: list[Row], heading: str) -> list[str]:
@@ -125,14 +179,28 @@ def _md_block(table: Table, rows: list[Row], heading: str) -> list[str]:
            [f"{s} ΔATE" for s in seqs]
     lines = [f"#### {heading}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
-        cells = [r.label, "✓" if r.mh else ""]
+        cells = [_label(r), "✓" if r.mh else ""]
         for s in seqs:
             vals = r.values.get(s) or [None] * 3
             ranks = r.rank.get(s) or [None] * 3
-            cells += [_md_cell(v, k) for v, k in zip(vals, ranks)]
-        cells += [_pct(r.ate_change_pct.get(s)) for s in seqs]
+            sds = r.std.get(s) or [None] * 3
+            cells += [_md_cell(v, k, d) for v, k, d in zip(vals, ranks, sds)]
+        cells += [_pct(r.ate_change_pct.get(s), r.exceeds_spread.get(s)) for s in seqs]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
+
+
+def _notes(table: Table) -> list[str]:
+    """The sentences under a table about seeds and additions (none for a single-seed table of paper rows)."""
+    notes = []
+    n = _seeds_of(table.rows)
+    if n > 1:
+        notes.append(f"This pipeline's cells are mean ± std over {n} fine-tuning seeds (sample std); ranks and "
+                     "ΔATE use the means; * = the ATE change exceeds the seed-to-seed spread (|mean - "
+                     "baseline mean| > std + baseline std).")
+    if any(r.added for r in table.rows):
+        notes.append(f"{ADDITION_MARK} = a row beyond the paper (not ranked; the paper has no number for it).")
+    return notes
 
 
 def to_markdown(table: Table, source_note: str = "") -> str:
@@ -144,18 +212,19 @@ def to_markdown(table: Table, source_note: str = "") -> str:
     out += _md_block(table, table.paper_rows, "The paper (KITTI)")
     out += ["", "Best of each column in **bold**, second <u>underlined</u>; × = no number (the paper: did not "
                 "converge); ΔATE = relative ATE change against the first row (negative = better)."]
+    out += [line for note in _notes(table) for line in ("", note)]
     if table.caption:
         out += ["", table.caption]
     return "\n".join(out) + "\n"
 
 
-def _tex_cell(v: float | None, rank: int | None) -> str:
+def _tex_cell(v: float | None, rank: int | None, sd: float | None = None) -> str:
     s = r"$\times$" if v is None else f"{v:.3f}"
     if rank == 1:
-        return rf"\textbf{{{s}}}"
-    if rank == 2:
-        return rf"\underline{{{s}}}"
-    return s
+        s = rf"\textbf{{{s}}}"
+    elif rank == 2:
+        s = rf"\underline{{{s}}}"
+    return s if sd is None or v is None else rf"{s}{{\scriptsize$\pm${sd:.3f}}}"
 
 
 def _tex_escape(s: str) -> str:
@@ -165,8 +234,10 @@ def _tex_escape(s: str) -> str:
 def to_latex(table: Table, source_note: str = "") -> str:
     seqs = table.sequences
     ncol = 2 + 3 * len(seqs) + len(seqs)
+    notes = " ".join(_notes(table)).replace("±", "$\\pm$").replace("|", "$|$")
     lines = [r"\begin{table*}[t]", r"\centering",
-             rf"\caption{{{_tex_escape(table.title)}. {_tex_escape(source_note)}}}",
+             rf"\caption{{{_tex_escape(table.title)}. {_tex_escape(source_note)}"
+             + (f" {_tex_escape(notes)}" if notes else "") + "}",
              r"\resizebox{\textwidth}{!}{",
              r"\begin{tabular}{l|c|" + "|".join(["ccc"] * len(seqs)) + "|" + "c" * len(seqs) + "}", r"\hline",
              r"\multirow{2}{*}{Methods} & \multirow{2}{*}{MH} & " +
@@ -177,12 +248,13 @@ def to_latex(table: Table, source_note: str = "") -> str:
     for heading, rows in (("This pipeline", table.rows), ("The paper (KITTI)", table.paper_rows)):
         lines.append(rf"\multicolumn{{{ncol}}}{{l}}{{\emph{{{heading}}}}} \\ \hline")
         for r in rows:
-            cells = [_tex_escape(r.label), r"$\surd$" if r.mh else ""]
+            cells = [_tex_escape(_label(r)), r"$\surd$" if r.mh else ""]
             for s in seqs:
                 vals = r.values.get(s) or [None] * 3
                 ranks = r.rank.get(s) or [None] * 3
-                cells += [_tex_cell(v, k) for v, k in zip(vals, ranks)]
-            cells += [_tex_escape(_pct(r.ate_change_pct.get(s))) for s in seqs]
+                sds = r.std.get(s) or [None] * 3
+                cells += [_tex_cell(v, k, d) for v, k, d in zip(vals, ranks, sds)]
+            cells += [_tex_escape(_pct(r.ate_change_pct.get(s), r.exceeds_spread.get(s))) for s in seqs]
             lines.append(" & ".join(cells) + r" \\")
         lines.append(r"\hline")
     lines += [r"\end{tabular}", "}", rf"\label{{tab:{table.name}}}", r"\end{table*}"]
@@ -190,7 +262,12 @@ def to_latex(table: Table, source_note: str = "") -> str:
 
 
 def load_table_inputs(metrics_dir: Path, row_keys: Sequence[str]) -> dict[str, dict[str, dict[str, Any]]]:
-    """Read ``metrics_dir/<row>.json`` (the evaluate stage's output) for every row."""
+    """Read ``metrics_dir/<row>.json`` (the evaluate stage's output) for every row.
+
+    An evaluation of several seeds (``over_seeds``: ``{"seeds": [...], "sequences": {seq: {metric: {"mean",
+    "std", "n"}}}}``) gives each sequence the means with ``std`` and ``n_seeds`` beside them; otherwise the
+    sequence's metrics as they are.
+    """
     import json
 
     out = {}
@@ -205,7 +282,28 @@ def load_table_inputs(metrics_dir: Path, row_keys: Sequence[str]) -> dict[str, d
         seqs = data.get("sequences")
         if not isinstance(seqs, dict):
             raise FormatError("expected a 'sequences' mapping of per-sequence metrics", path)
+        over = data.get("over_seeds")
+        if over is not None:
+            seqs = _over_seeds(over, path)
         out[key] = seqs
+    return out
+
+
+def _over_seeds(over: Any, path: Path) -> dict[str, dict[str, Any]]:
+    if not isinstance(over, dict) or not isinstance(over.get("sequences"), dict) \
+            or not isinstance(over.get("seeds"), list):
+        raise FormatError("'over_seeds' must hold 'seeds' (a list) and 'sequences' (per-sequence statistics)", path)
+    out: dict[str, dict[str, Any]] = {}
+    for seq, stats in over["sequences"].items():
+        if not isinstance(stats, dict):
+            raise FormatError(f"over_seeds.sequences.{seq}: expected a mapping of metric statistics", path)
+        row: dict[str, Any] = {"std": {}, "n_seeds": len(over["seeds"])}
+        for m in METRICS:
+            st = stats.get(m)
+            if not isinstance(st, dict) or "mean" not in st or "std" not in st:
+                raise FormatError(f"over_seeds.sequences.{seq}.{m}: expected {{mean, std, n}}", path)
+            row[m], row["std"][m] = st["mean"], st["std"]
+        out[seq] = row
     return out
 
 
