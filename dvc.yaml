@@ -116,6 +116,9 @@ stages:
         - ablations.${key}
       outs:
         - models/finetune/${key}
+      metrics:
+        - metrics/finetune/${key}.json:
+            cache: false
 
   evaluate_pretrain:
     foreach: [monodepth2, scdepth]

@@ -6,7 +6,10 @@ Fills the Pose Manager with one pass of the pre-trained system, fine-tunes with 
 + MLRA as its loss hook, the Pose Manager update as its step callback), predicts the test sequences and writes
 models/finetune/<ablation>/ atomically: the native checkpoint (+ system.json, train_history.json),
 trajectories/NN.txt (KITTI, every frame), depth/NN.npz ("depth" float16 [N, H, W], "frames"),
-history.json (per-step curves, MLRA weights and events) and summary.json.
+history.json (per-step curves, MLRA weights and events) and summary.json; metrics/finetune/<ablation>.json holds
+the labelled share and the label diagnostics (:class:`motionhint.finetune.LabelDiagnostics`: the pseudo labels'
+and the SSM-VO's own predictions' errors against the ground truth on the same training pairs, after a
+per-sequence least-squares scale alignment), also logged to MLflow as finetune.diag.<subset>.<figure>.
 
 Resume state lives outside the DVC output, in models/.resume/finetune-<ablation>-<hash>/ (the hash covers the
 row, the finetune settings, the dataset, the seed and the pre-trained model's files); an interrupted run
@@ -48,6 +51,23 @@ def _int(params: dict, key: str, default: int, path: str) -> int:
     return v
 
 
+# the summary's figures that metrics/finetune/<ablation>.json carries (DVC metrics; the rest is in summary.json)
+METRIC_KEYS = ("global_step", "labelled_share", "labelled_pair_share", "mean_confidence", "loss_origin",
+               "loss_motion", "motion_loss_share", "mlra_weights", "mlra_updates", "pose_manager_filled",
+               "fill_seconds", "train_seconds")
+
+
+def finetune_metrics(ablation: str, seed: int, summary: dict) -> dict:
+    """One fine-tune's metrics record: the labelled share and the label diagnostics beside the loss figures
+    (the per-sequence scales of the diagnostics stay in summary.json)."""
+    diag = summary.get("label_diagnostics")
+    if diag:
+        diag = {k: ({kk: vv for kk, vv in v.items() if kk != "sequences"} if isinstance(v, dict) else v)
+                for k, v in diag.items()}
+    return {"ablation": ablation, "seed": seed, **{k: summary.get(k) for k in METRIC_KEYS},
+            "label_diagnostics": diag}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ablation", required=True, help="row name under params ablations")
@@ -55,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pretrain", default="models/pretrain", help="folder of the pre-trained systems")
     ap.add_argument("--ppnet", default="models/ppnet", help="folder of the PPnet variants")
     ap.add_argument("--out", default="models/finetune", help="output folder (one sub-folder per row)")
+    ap.add_argument("--metrics", default="metrics/finetune", help="folder of the per-row metrics files")
     ap.add_argument("--resume-root", default="models/.resume", help="where interrupted runs keep their state")
     ap.add_argument("--cache-root", default="models/.cache", help="where the shared Pose Manager fills are kept")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -94,8 +115,10 @@ def main(argv: list[str] | None = None) -> int:
             ppnet_dir = Path(args.ppnet) / row.ppnet
             ppnet_model = load_ppnet(ppnet_dir)
             centralize = bool(read_ppnet_info(ppnet_dir).get("centralize", True))
-        gt = (ft.ground_truth_poses(root, train_seqs)
-              if row.motion_loss and row.label_source == "ground_truth" else None)
+        # the ground-truth row needs every training sequence's poses; the others use those that exist for the
+        # label diagnostics (labels and predictions against the ground truth)
+        gt = (ft.ground_truth_poses(root, train_seqs, required=row.label_source == "ground_truth")
+              if row.motion_loss else None)
         dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache, seed=seed)
 
         pre_digest = ft.folder_digest(pre_dir)
@@ -132,6 +155,11 @@ def main(argv: list[str] | None = None) -> int:
             scalars = {k: v for k, v in res.summary.items()
                        if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None}
             run.log_metrics({f"finetune.{k}": v for k, v in scalars.items()})
+            metrics = finetune_metrics(args.ablation, seed, res.summary)
+            write_json(Path(args.metrics) / f"{args.ablation}.json", metrics)
+            if metrics["label_diagnostics"]:
+                run.log_metrics({"finetune.diag": {k: v for k, v in metrics["label_diagnostics"].items()
+                                                   if isinstance(v, dict)}})
             for i, w in enumerate(res.summary["mlra_weights"]):
                 run.log_metrics({f"finetune.mlra_w{i + 1}": w})
             run.log_artifact(out_dir / "history.json", "finetune")
@@ -144,6 +172,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{'-' if conf is None else f'{conf:.3f}'}, MLRA weights "
               f"{', '.join(f'{w:.4g}' for w in s['mlra_weights'])} ({s['mlra_updates']} update(s)); "
               f"fill {s['fill_seconds']:.1f} s, training {s['train_seconds']:.1f} s")
+        lab = (s.get("label_diagnostics") or {}).get("labelled") or {}
+        if lab.get("pairs"):
+            print(f"finetune@{args.ablation}: on {lab['pairs']} labelled pairs, after scale alignment: labels "
+                  f"{lab['label_t_rmse_m']:.4g} m / {lab['label_r_rmse_deg']:.4g} deg, predictions "
+                  f"{lab['pred_t_rmse_m']:.4g} m / {lab['pred_r_rmse_deg']:.4g} deg (RMSE against the ground truth)")
     except TrainingInterrupted as e:
         print(f"error: {e}", file=sys.stderr)
         return e.exit_code

@@ -480,7 +480,7 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
     cache = tmp_path / "models" / ".cache"
     rc = stage.main(["--ablation", "md-unpaired", "--params", str(pfile), "--pretrain", str(pre),
                      "--ppnet", str(ppn), "--out", str(out), "--resume-root", str(resume), "--cache-root", str(cache),
-                     "--no-progress"])
+                     "--metrics", str(tmp_path / "metrics"), "--no-progress"])
     assert rc == 0
     d = out / "md-unpaired"
     for f in ("encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth", "system.json", "history.json",
@@ -495,6 +495,9 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
 
     hist = json.loads((d / "history.json").read_text())
     summary = json.loads((d / "summary.json").read_text())
+    metrics = json.loads((tmp_path / "metrics" / "md-unpaired.json").read_text())
+    assert metrics["labelled_share"] > 0 and metrics["label_diagnostics"]["labelled"]["pairs"] > 0
+    assert metrics["label_diagnostics"]["labelled"]["label_t_rmse_m"] > 0
     assert len(hist["step"]) == 3 and summary["global_step"] == 3
     assert sum(hist["labelled_pairs"]) > 0 and summary["labelled_share"] > 0      # the motion loss was applied
     assert all(v > 0 for v, n in zip(hist["loss_motion"], hist["labelled_pairs"]) if n > 0)
