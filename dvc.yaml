@@ -381,3 +381,23 @@ plots:
       title: scdepth-unpaired, errors per segment length
       x: length
       y: {plots/eval/scdepth-unpaired/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-cv_hint/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-cv_hint, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-cv_hint/trajectory_09.csv: x, plots/eval/monodepth2-cv_hint/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-cv_hint/trajectory_09.csv: z, plots/eval/monodepth2-cv_hint/trajectory_10.csv: z}
+  - eval/monodepth2-cv_hint/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-cv_hint, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-cv_hint/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/scdepth-cv_hint/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: scdepth-cv_hint, aligned trajectories (x-z)
+      x: {plots/eval/scdepth-cv_hint/trajectory_09.csv: x, plots/eval/scdepth-cv_hint/trajectory_10.csv: x}
+      y: {plots/eval/scdepth-cv_hint/trajectory_09.csv: z, plots/eval/scdepth-cv_hint/trajectory_10.csv: z}
+  - eval/scdepth-cv_hint/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: scdepth-cv_hint, errors per segment length
+      x: length
+      y: {plots/eval/scdepth-cv_hint/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}

@@ -203,6 +203,8 @@ finetune:
   mlra_mode: once                 # once (paper) | periodic (lambda rule every period)
   mlra_lambda: 1.0
   mlra_initial: [0.5, 0.5]
+  seeds: null                     # fine-tuning seeds of every row (null: [seed]); several: models/finetune/<row>/ is
+                                  # the first seed's, seed-<s>/ the others'; the reports show mean +- std (study: 3)
 
 # ---- ablations: one block per fine-tuned row of Tables I-III (each a DVC stage finetune@<name>) ------------------
 ablations:

@@ -12,13 +12,21 @@ Outputs (each written atomically):
   plots/eval/<name>/             trajectory_NN.csv (source, frame, x, z: aligned ground truth and prediction),
                                  trajectory_NN.png (x-z view), segment_errors.csv (errors per length)
 Metrics and both outputs are also logged to MLflow (tag ``ablation=<name>``).
+
+Several seeds: where the model folder holds ``seeds.json`` (finetune.seeds with more than one seed), every
+seed's folder is evaluated (one MLflow run each, tag ``seed``). The record keeps the first seed's figures where a
+single-seed record has them and adds ``seeds`` (each seed's ``sequences``, ``mean``, ``pooled``) and
+``over_seeds`` (mean, sample std and count over the seeds, :func:`motionhint.reporting.over_seeds`), which the
+reports show as mean +- std; the plots folder has the first seed's plots and a ``seed-<s>/`` folder for each other.
 """
 
 from __future__ import annotations
 
 import argparse
 import io
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -132,6 +140,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model-dir", required=True, help="model folder holding trajectories/NN.txt (and depth/NN.npz)")
     ap.add_argument("--name", required=True, help="name of the outputs (metrics/eval/<name>.json, plots/eval/<name>/)")
     ap.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
+    # internal: one seed of a several-seed row, evaluated into a scratch place (see the module doc)
+    for flag in ("--metrics-out", "--plots-out", "--seed-tag"):
+        ap.add_argument(flag, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--one-seed", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     try:
         from motionhint.evaluation import EvaluateParams, evaluate_odometry, mean_of_sequences, pooled_summary
@@ -152,8 +164,12 @@ def main(argv: list[str] | None = None) -> int:
         if system is None and name.startswith("pretrain-"):
             system = name[len("pretrain-"):]
         dataset = KittiOdometry(root)
+        seed_dirs, seed_records, scratch = _evaluate_other_seeds(args, model_dir)
+        if seed_records is None:
+            return 2
+        seed_tag = args.seed_tag if args.seed_tag is not None else (seed_dirs[0][0] if seed_dirs else None)
 
-        with stage_run("evaluate", params=cfg, tags={"ablation": name, "system": system},
+        with stage_run("evaluate", params=cfg, tags={"ablation": name, "system": system, "seed": seed_tag},
                        all_params=params) as run:
             results, summaries = {}, {}
             for seq in sequences:
@@ -189,8 +205,12 @@ def main(argv: list[str] | None = None) -> int:
             pooled = pooled_summary(list(results.values()))
             record["pooled"] = {k: pooled[k] for k in ("t_err_pct", "r_err_deg_per_100m", "n_segments")}
 
-            plots_dir = Path("plots") / "eval" / name
+            if seed_dirs:
+                record = _with_seeds(record, seed_dirs[0][0], seed_records)
+            plots_dir = Path(args.plots_out) if args.plots_out else Path("plots") / "eval" / name
             with atomic_dir(plots_dir) as tmp:
+                for seed in seed_records:
+                    shutil.copytree(Path(scratch.name) / f"plots-{seed}", tmp / f"seed-{seed}")
                 for seq, res in results.items():
                     (tmp / f"trajectory_{seq}.csv").write_text(trajectory_csv(res), encoding="utf-8")
                     s = summaries[seq]
@@ -198,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
                              f"r_err {_num(s['r_err_deg_per_100m'])} deg/100 m, ATE {_num(s['ate_m'])} m")
                     save_figure(trajectory_figure(res.gt, res.pred, title), tmp / f"trajectory_{seq}.png")
                 (tmp / "segment_errors.csv").write_text(segment_errors_csv(summaries), encoding="utf-8")
-            metrics_path = Path("metrics") / "eval" / f"{name}.json"
+            metrics_path = Path(args.metrics_out) if args.metrics_out else Path("metrics") / "eval" / f"{name}.json"
             write_json(metrics_path, record)
 
             flat: dict[str, Any] = {}
@@ -217,10 +237,45 @@ def main(argv: list[str] | None = None) -> int:
                       f"({s['n_segments']} segments, {s['n_frames']} frames)"
                       + (f"  depth abs_rel {s['depth']['abs_rel']:.4f}" if "depth" in s else ""))
             print(f"wrote {metrics_path} and {plots_dir}/")
+        if scratch is not None:
+            scratch.cleanup()
     except MotionHintError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def _evaluate_other_seeds(args: argparse.Namespace, model_dir: Path) -> tuple[list, dict | None, Any]:
+    """Evaluate the seeds after the first of a several-seed row (``seeds.json``) into a scratch folder:
+    ``(seed folders, {seed: record}, scratch)``; the records are None when one of them failed (its error is
+    printed)."""
+    from motionhint.fileio import read_json
+    from motionhint.finetune import read_seed_folders
+
+    seed_dirs = [] if args.one_seed else read_seed_folders(model_dir)
+    if len(seed_dirs) < 2:
+        return seed_dirs, {}, None
+    scratch = tempfile.TemporaryDirectory(prefix="motionhint-eval-seeds-")
+    records: dict[int, Any] = {}
+    for seed, folder in seed_dirs[1:]:
+        out = Path(scratch.name) / f"{seed}.json"
+        rc = main(["--model-dir", str(folder), "--name", args.name, "--params", args.params, "--one-seed",
+                   "--seed-tag", str(seed), "--metrics-out", str(out),
+                   "--plots-out", str(Path(scratch.name) / f"plots-{seed}")])
+        if rc != 0:
+            scratch.cleanup()
+            return seed_dirs, None, None
+        records[seed] = read_json(out)
+    return seed_dirs, records, scratch
+
+
+def _with_seeds(record: dict[str, Any], first_seed: int, others: dict[int, Any]) -> dict[str, Any]:
+    """The first seed's record with ``seeds`` and ``over_seeds`` beside it."""
+    from motionhint.reporting import over_seeds
+
+    every = {int(first_seed): record, **{int(s): r for s, r in others.items()}}
+    return {**record, "seeds": {str(s): {k: r[k] for k in ("sequences", "mean", "pooled")} for s, r in every.items()},
+            "over_seeds": over_seeds(every)}
 
 
 def _num(v: Any) -> str:

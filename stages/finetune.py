@@ -11,10 +11,16 @@ the labelled share and the label diagnostics (:class:`motionhint.finetune.LabelD
 and the SSM-VO's own predictions' errors against the ground truth on the same training pairs, after a
 per-sequence least-squares scale alignment), also logged to MLflow as finetune.diag.<subset>.<figure>.
 
+Seeds (finetune.seeds; null = the top-level seed): each seed is one fine-tune from the same pre-trained model,
+with its own MLflow run (tag seed). The first seed writes models/finetune/<ablation>/ exactly as a single-seed
+run does; each further seed s writes the same files under models/finetune/<ablation>/seed-<s>/, and
+models/finetune/<ablation>/seeds.json lists them (only when there are several). metrics/finetune/<ablation>.json
+is the first seed's record, with "seeds" (every seed's) and "over_seeds" (mean, std, n) beside it for several.
+
 Resume state lives outside the DVC output, in models/.resume/finetune-<ablation>-<hash>/ (the hash covers the
 row, the finetune settings, the dataset, the seed and the pre-trained model's files); an interrupted run
-(SIGTERM) resumes from it (unless the library's source changed since: the trainer then starts afresh), a
-finished one deletes it. With finetune.fill_cache the Pose Manager
+(SIGTERM) resumes from it (unless the library's source changed since: the trainer then starts afresh); the
+states of all seeds are deleted once every seed has finished. With finetune.fill_cache the Pose Manager
 fill, which depends only on the pre-trained model, the training frames and the fill settings, is kept in
 models/.cache/finetune-fill/<system>-<hash of exactly those>.npz and shared by the rows of that system.
 """
@@ -68,6 +74,38 @@ def finetune_metrics(ablation: str, seed: int, summary: dict) -> dict:
             "label_diagnostics": diag}
 
 
+def seeds_metrics(records: dict[int, dict]) -> dict:
+    """metrics/finetune/<ablation>.json: the first seed's record as it is (the single-seed file); with several
+    seeds also ``seeds`` (each seed's record) and ``over_seeds`` (mean, std and count of every number)."""
+    from motionhint.config import flatten
+    from motionhint.reporting import seed_statistics
+
+    first = next(iter(records.values()))
+    if len(records) == 1:
+        return first
+    flat = {s: flatten({k: v for k, v in r.items() if k not in ("ablation", "seed")}) for s, r in records.items()}
+    keys = [k for k, v in flatten(first).items() if k in flat[next(iter(flat))]
+            and isinstance(v, (int, float)) and not isinstance(v, bool)]
+    return {**first, "seeds": {str(s): r for s, r in records.items()},
+            "over_seeds": {k: seed_statistics([f.get(k) for f in flat.values()]) for k in keys}}
+
+
+def _print_summary(ablation: str, seed: int | None, s: dict) -> None:
+    name = f"finetune@{ablation}" + ("" if seed is None else f" (seed {seed})")
+    share = s["labelled_share"]
+    conf = s["mean_confidence"]
+    print(f"{name}: {s['global_step']} steps, samples with a motion loss "
+          f"{'-' if share is None else f'{share:.3f}'}, mean confidence "
+          f"{'-' if conf is None else f'{conf:.3f}'}, MLRA weights "
+          f"{', '.join(f'{w:.4g}' for w in s['mlra_weights'])} ({s['mlra_updates']} update(s)); "
+          f"fill {s['fill_seconds']:.1f} s, training {s['train_seconds']:.1f} s")
+    lab = (s.get("label_diagnostics") or {}).get("labelled") or {}
+    if lab.get("pairs"):
+        print(f"{name}: on {lab['pairs']} labelled pairs, after scale alignment: labels "
+              f"{lab['label_t_rmse_m']:.4g} m / {lab['label_r_rmse_deg']:.4g} deg, predictions "
+              f"{lab['pred_t_rmse_m']:.4g} m / {lab['pred_r_rmse_deg']:.4g} deg (RMSE against the ground truth)")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ablation", required=True, help="row name under params ablations")
@@ -94,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         row = from_dict(ft.AblationConfig, get_section(params, f"ablations.{args.ablation}"),
                         f"ablations.{args.ablation}")
         cfg = from_dict(ft.FinetuneConfig, params.get("finetune"), "finetune")
-        seed = _int(params, "seed", 0, args.params)
+        seeds = cfg.seed_list(_int(params, "seed", 0, args.params))
         configure_threads(_int(params, "num_threads", 0, args.params))
         device = resolve_device(str(params.get("device", "auto")))
         root, train_seqs, test_seqs = _dataset(params, args.params)
@@ -119,64 +157,67 @@ def main(argv: list[str] | None = None) -> int:
         # label diagnostics (labels and predictions against the ground truth)
         gt = (ft.ground_truth_poses(root, train_seqs, required=row.label_source == "ground_truth")
               if row.motion_loss else None)
-        dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache, seed=seed)
-
         pre_digest = ft.folder_digest(pre_dir)
-        settings = cfg.resolved(seed)         # train resolved over the fine-tuning defaults
-        key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
-                           "seed": seed, "pretrain": pre_digest, "device": device.type})
-        resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
-        fill_cache = None
-        if row.motion_loss and cfg.fill_cache:
-            fill_key = params_hash({"pretrain": pre_digest, "frames": ft.dataset_digest(root, train_seqs),
-                                    "sequences": train_seqs, "fill": cfg.fill, "batch": cfg.predict_batch,
-                                    "size": [height, width], "seed": seed, "device": device.type})
-            fill_cache = Path(args.cache_root) / "finetune-fill" / f"{row.system}-{fill_key}.npz"
+        frames_digest = ft.dataset_digest(root, train_seqs) if row.motion_loss and cfg.fill_cache else ""
         tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
                 "label_source": row.label_source, "motion_loss": row.motion_loss}
-        logged = {"finetune": settings, "ablation": to_dict(row)}
         out_dir = Path(args.out) / args.ablation
-        with stage_run("finetune", params=logged, tags=tags, all_params=params) as run:
-            run.log_params({"seed": seed, "dataset.root": root, "dataset.train_sequences": train_seqs,
-                            "height": height, "width": width, "centralize": centralize})
-            with atomic_dir(out_dir) as tmp:
-                res = ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize,
-                                      gt_poses=gt, out_dir=tmp, resume_dir=resume, device=device, tracker=run,
-                                      progress=not args.no_progress, fill_cache=fill_cache)
-                with torch.no_grad():
-                    predicted = ft.write_predictions(system, root, test_seqs, tmp, height, width,
-                                                     cfg.predict_batch, device, cfg.depth_stride)
-                summary = {"ablation": args.ablation, "row": to_dict(row), "finetune": settings,
-                           "seed": seed, "height": height, "width": width, "centralize": centralize,
-                           "pretrain": str(pre_dir), "test_sequences": predicted, **res.summary}
-                write_json(tmp / "history.json", res.history)
-                write_json(tmp / "summary.json", summary)
+        records: dict[int, dict] = {}
+        resumes: list[Path] = []
+        # every seed runs from the same pre-trained model; the first keeps the single-seed layout, the others
+        # write models/finetune/<ablation>/seed-<s>/ (motionhint.finetune.seed_folder), all in one atomic folder
+        with atomic_dir(out_dir) as tmp:
+            for index, seed in enumerate(seeds):
+                if index > 0:
+                    system = load_system(pre_dir, row.system)
+                dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache,
+                                         seed=seed)
+                settings = cfg.resolved(seed)         # train resolved over the fine-tuning defaults
+                key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
+                                   "seed": seed, "pretrain": pre_digest, "device": device.type})
+                resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
+                resumes.append(resume)
+                fill_cache = None
+                if row.motion_loss and cfg.fill_cache:
+                    fill_key = params_hash({"pretrain": pre_digest, "frames": frames_digest,
+                                            "sequences": train_seqs, "fill": cfg.fill, "batch": cfg.predict_batch,
+                                            "size": [height, width], "seed": seed, "device": device.type})
+                    fill_cache = Path(args.cache_root) / "finetune-fill" / f"{row.system}-{fill_key}.npz"
+                sub = ft.seed_folder(tmp, index, seed)
+                sub.mkdir(parents=True, exist_ok=True)
+                logged = {"finetune": settings, "ablation": to_dict(row)}
+                with stage_run("finetune", params=logged, tags={**tags, "seed": seed}, all_params=params) as run:
+                    run.log_params({"seed": seed, "seeds": seeds, "dataset.root": root,
+                                    "dataset.train_sequences": train_seqs, "height": height, "width": width,
+                                    "centralize": centralize})
+                    res = ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model,
+                                          centralize=centralize, gt_poses=gt, out_dir=sub, resume_dir=resume,
+                                          device=device, tracker=run, progress=not args.no_progress,
+                                          fill_cache=fill_cache)
+                    with torch.no_grad():
+                        predicted = ft.write_predictions(system, root, test_seqs, sub, height, width,
+                                                         cfg.predict_batch, device, cfg.depth_stride)
+                    summary = {"ablation": args.ablation, "row": to_dict(row), "finetune": settings,
+                               "seed": seed, "height": height, "width": width, "centralize": centralize,
+                               "pretrain": str(pre_dir), "test_sequences": predicted, **res.summary}
+                    write_json(sub / "history.json", res.history)
+                    write_json(sub / "summary.json", summary)
+                    scalars = {k: v for k, v in res.summary.items()
+                               if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None}
+                    run.log_metrics({f"finetune.{k}": v for k, v in scalars.items()})
+                    records[seed] = finetune_metrics(args.ablation, seed, res.summary)
+                    if records[seed]["label_diagnostics"]:
+                        run.log_metrics({"finetune.diag": {k: v for k, v in records[seed]["label_diagnostics"].items()
+                                                           if isinstance(v, dict)}})
+                    for i, w in enumerate(res.summary["mlra_weights"]):
+                        run.log_metrics({f"finetune.mlra_w{i + 1}": w})
+                    run.log_artifact(sub / "history.json", "finetune")
+                    run.log_artifact(sub / "summary.json", "finetune")
+                _print_summary(args.ablation, seed if len(seeds) > 1 else None, res.summary)
+            ft.write_seed_index(tmp, seeds)
+        write_json(Path(args.metrics) / f"{args.ablation}.json", seeds_metrics(records))
+        for resume in resumes:
             shutil.rmtree(resume, ignore_errors=True)
-            scalars = {k: v for k, v in res.summary.items()
-                       if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None}
-            run.log_metrics({f"finetune.{k}": v for k, v in scalars.items()})
-            metrics = finetune_metrics(args.ablation, seed, res.summary)
-            write_json(Path(args.metrics) / f"{args.ablation}.json", metrics)
-            if metrics["label_diagnostics"]:
-                run.log_metrics({"finetune.diag": {k: v for k, v in metrics["label_diagnostics"].items()
-                                                   if isinstance(v, dict)}})
-            for i, w in enumerate(res.summary["mlra_weights"]):
-                run.log_metrics({f"finetune.mlra_w{i + 1}": w})
-            run.log_artifact(out_dir / "history.json", "finetune")
-            run.log_artifact(out_dir / "summary.json", "finetune")
-        s = res.summary
-        share = s["labelled_share"]
-        conf = s["mean_confidence"]
-        print(f"finetune@{args.ablation}: {s['global_step']} steps, samples with a motion loss "
-              f"{'-' if share is None else f'{share:.3f}'}, mean confidence "
-              f"{'-' if conf is None else f'{conf:.3f}'}, MLRA weights "
-              f"{', '.join(f'{w:.4g}' for w in s['mlra_weights'])} ({s['mlra_updates']} update(s)); "
-              f"fill {s['fill_seconds']:.1f} s, training {s['train_seconds']:.1f} s")
-        lab = (s.get("label_diagnostics") or {}).get("labelled") or {}
-        if lab.get("pairs"):
-            print(f"finetune@{args.ablation}: on {lab['pairs']} labelled pairs, after scale alignment: labels "
-                  f"{lab['label_t_rmse_m']:.4g} m / {lab['label_r_rmse_deg']:.4g} deg, predictions "
-                  f"{lab['pred_t_rmse_m']:.4g} m / {lab['pred_r_rmse_deg']:.4g} deg (RMSE against the ground truth)")
     except TrainingInterrupted as e:
         print(f"error: {e}", file=sys.stderr)
         return e.exit_code

@@ -58,6 +58,9 @@ def main(argv: list[str] | None = None) -> int:
                     for m, v in zip(("t_err_pct", "r_err_deg_per_100m", "ate_m"), r.values.get(s) or []):
                         if v is not None:
                             run.log_metrics({f"{r.key}.{s}.{m}": v})
+                    for m, v in zip(("t_err_pct", "r_err_deg_per_100m", "ate_m"), r.std.get(s) or []):
+                        if v is not None:                     # several seeds: the std beside the mean
+                            run.log_metrics({f"{r.key}.{s}.{m}_std": v})
             print(to_markdown(table, note))
     except MotionHintError as e:
         print(f"error: {e}", file=sys.stderr)

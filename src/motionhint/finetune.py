@@ -73,7 +73,7 @@ __all__ = [
     "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
     "write_predictions", "ground_truth_poses", "folder_digest", "dataset_digest", "save_pose_manager",
     "load_pose_manager", "LabelDiagnostics", "ground_truth_steps", "rotation_errors_deg", "DIAG_FIELDS",
-    "diagnostics_from_sums",
+    "diagnostics_from_sums", "SEEDS_FILE", "seed_folder", "read_seed_folders", "write_seed_index",
 ]
 
 WINDOW = 20          # poses PPnet sees
@@ -149,6 +149,8 @@ class FinetuneConfig:
     test-sequence depth maps are written for every ``depth_stride``-th frame (``frames`` in the archive says
     which). The trajectories always cover every frame. ``mlra_*``: MLRA's period in training samples, ``once`` (the
     paper) or ``periodic`` (lambda rule every period), lambda, and the starting weights.
+    ``seeds``: the seeds every row is fine-tuned with (null: the top-level ``seed`` alone); with several, the
+    first seed's outputs keep the single-seed layout and each further seed gets a sub-folder (:func:`seed_folder`).
     """
 
     train: dict[str, Any] = field(default_factory=dict)
@@ -163,8 +165,13 @@ class FinetuneConfig:
     mlra_mode: Literal["once", "periodic"] = "once"
     mlra_lambda: float = 1.0
     mlra_initial: list[float] = field(default_factory=lambda: [0.5, 0.5])
+    seeds: list[int] | None = None
 
     def validate(self, where: str) -> None:
+        if self.seeds is not None:
+            require(len(self.seeds) >= 1, f"{where}.seeds", "must list at least one seed (or be null)")
+            require(len(set(self.seeds)) == len(self.seeds), f"{where}.seeds", f"seeds must differ, got {self.seeds}")
+            require(all(s >= 0 for s in self.seeds), f"{where}.seeds", f"seeds must be >= 0, got {self.seeds}")
         if "seed" in self.train:
             raise ParamsError(f"{where}.train.seed: every fine-tune uses the top-level seed; set that instead",
                               "params.yaml")
@@ -176,6 +183,10 @@ class FinetuneConfig:
         require(self.mlra_lambda >= 0, f"{where}.mlra_lambda", "must be >= 0")
         require(len(self.mlra_initial) == 2 and all(w > 0 for w in self.mlra_initial),
                 f"{where}.mlra_initial", "must be two positive weights")
+
+    def seed_list(self, default_seed: int) -> list[int]:
+        """The seeds of every row's fine-tunes: ``seeds``, or the top-level seed alone."""
+        return [int(default_seed)] if self.seeds is None else [int(v) for v in self.seeds]
 
     def train_config(self, seed: int, where: str = "finetune") -> Any:
         """The shared trainer's :class:`~motionhint.ssmvo.trainer.TrainConfig`: ``train`` over
@@ -1158,6 +1169,55 @@ def fill_pose_manager(pm: PoseManager, system: Any, dataset: Any, batch_size: in
         written += n - 1
     return {"mode": mode, "entries_written": written, "filled_fraction": pm.filled_fraction(),
             "seconds": time.perf_counter() - t0}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# several seeds: the layout of a row's outputs
+# --------------------------------------------------------------------------------------------------------------
+
+SEEDS_FILE = "seeds.json"
+
+
+def seed_folder(row_dir: str | Path, index: int, seed: int) -> Path:
+    """Where the ``index``-th seed of a row writes: the first seed in ``row_dir`` itself (the single-seed
+    layout, which the figures and every single-seed reader keep using), seed ``s`` after it in
+    ``row_dir/seed-<s>/``."""
+    return Path(row_dir) if index == 0 else Path(row_dir) / f"seed-{int(seed)}"
+
+
+def write_seed_index(row_dir: str | Path, seeds: Sequence[int]) -> None:
+    """``row_dir/seeds.json``: ``{"seeds": [...], "folders": {"<seed>": "<folder relative to row_dir>"}}``,
+    written only for several seeds (a single-seed row's outputs are exactly those of before)."""
+    from motionhint.fileio import write_json
+
+    if len(seeds) > 1:
+        write_json(Path(row_dir) / SEEDS_FILE, {
+            "seeds": [int(s) for s in seeds],
+            "folders": {str(s): str(seed_folder(".", i, s)) for i, s in enumerate(seeds)}})
+
+
+def read_seed_folders(row_dir: str | Path) -> list[tuple[int, Path]]:
+    """``[(seed, folder)]`` of a row's fine-tunes in order, from ``seeds.json``; ``[]`` where there is none (one
+    seed: the row folder holds that fine-tune, as before)."""
+    import json
+
+    row_dir = Path(row_dir)
+    path = row_dir / SEEDS_FILE
+    if not path.is_file():
+        return []
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        seeds = [int(s) for s in data["seeds"]]
+        folders = [row_dir / data["folders"][str(s)] for s in seeds]
+    except json.JSONDecodeError as e:
+        raise FormatError(f"invalid JSON: {e.msg}", path, e.lineno) from None
+    except (KeyError, TypeError, ValueError) as e:
+        raise FormatError(f"expected {{'seeds': [...], 'folders': {{seed: folder}}}} ({type(e).__name__}: {e})",
+                          path) from None
+    for f in folders:
+        if not f.is_dir():
+            raise FormatError(f"lists the folder {f.name}, which does not exist", path)
+    return list(zip(seeds, folders))
 
 
 def save_pose_manager(pm: PoseManager, path: str | Path, stats: Mapping[str, Any]) -> None:

@@ -79,6 +79,24 @@ def seed_statistics(values: Sequence[float | None]) -> dict[str, Any]:
     return {"mean": mean, "std": std, "n": n}
 
 
+SEED_METRICS = ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg")
+
+
+def over_seeds(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """``over_seeds`` of an evaluation of several seeds: ``records[seed]`` is one seed's evaluation record
+    (``sequences`` and ``mean``); returns ``{"seeds": [...], "sequences": {seq: {metric: {"mean", "std", "n"}}},
+    "mean": {metric: {...}}}`` (:func:`seed_statistics` of :data:`SEED_METRICS`)."""
+    seeds = list(records)
+    seqs = list(next(iter(records.values()))["sequences"]) if records else []
+    out: dict[str, Any] = {"seeds": seeds, "sequences": {}, "mean": {}}
+    for seq in seqs:
+        out["sequences"][seq] = {m: seed_statistics([(r["sequences"].get(seq) or {}).get(m)
+                                                     for r in records.values()]) for m in SEED_METRICS}
+    out["mean"] = {m: seed_statistics([(r.get("mean") or {}).get(m) for r in records.values()])
+                   for m in SEED_METRICS}
+    return out
+
+
 def _ranks(rows: list[Row], sequences: Sequence[str]) -> None:
     ranked = [r for r in rows if not r.added]
     for seq in sequences:
@@ -234,7 +252,9 @@ def _tex_escape(s: str) -> str:
 def to_latex(table: Table, source_note: str = "") -> str:
     seqs = table.sequences
     ncol = 2 + 3 * len(seqs) + len(seqs)
-    notes = " ".join(_notes(table)).replace("±", "$\\pm$").replace("|", "$|$")
+    notes = " ".join(_notes(table))
+    for a, b in (("±", r"$\pm$"), ("|", "$|$"), (">", "$>$"), ("Δ", r"$\Delta$")):
+        notes = notes.replace(a, b)
     lines = [r"\begin{table*}[t]", r"\centering",
              rf"\caption{{{_tex_escape(table.title)}. {_tex_escape(source_note)}"
              + (f" {_tex_escape(notes)}" if notes else "") + "}",
