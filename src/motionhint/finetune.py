@@ -788,7 +788,9 @@ class LabelDiagnostics:
     """
 
     def __init__(self, gt_poses: Mapping[int, np.ndarray] | None):
-        self.gt = {int(k): np.asarray(v, dtype=np.float64) for k, v in (gt_poses or {}).items()}
+        # the true motions of every sequence, once: steps[q][T - 1] is the motion T-1 -> T
+        self.steps = {int(k): ground_truth_steps(v, np.arange(1, len(v))) for k, v in (gt_poses or {}).items()
+                      if len(v) > 1}
         self.sums: dict[str, dict[int, np.ndarray]] = {s: {} for s in DIAG_SUBSETS}
         self.without_gt = 0
 
@@ -817,14 +819,14 @@ class LabelDiagnostics:
         targets = _as_numpy(targets, np.int64).reshape(-1)
         valid = _as_numpy(valid, bool).reshape(-1)
         gate = _as_numpy(gate, bool).reshape(-1) & valid
-        has_gt = np.array([int(q) in self.gt and 1 <= t < len(self.gt[int(q)]) for q, t in zip(seqs, targets)],
-                          dtype=bool)
+        has_gt = np.array([int(q) in self.steps and 1 <= t <= len(self.steps[int(q)])
+                           for q, t in zip(seqs, targets)], dtype=bool)
         self.without_gt += int((valid & ~has_gt).sum())
         use = valid & has_gt
         if not use.any():
             return
         idx = np.flatnonzero(use)
-        gt = np.stack([ground_truth_steps(self.gt[int(seqs[i])], [targets[i]])[0] for i in idx])
+        gt = np.stack([self.steps[int(seqs[i])][targets[i] - 1] for i in idx])
         lab = _as_numpy(label, np.float64).reshape(-1, 6)[idx]
         prd = _as_numpy(pred, np.float64).reshape(-1, 6)[idx]
         self.add("valid", seqs[idx], lab, prd, gt)
