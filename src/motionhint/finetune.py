@@ -51,6 +51,9 @@ Conventions
 * **PPnet runs on the CPU** whatever the training device: it is tiny, and the window chaining and LSTM would
   cost more in kernel launches on a GPU than in arithmetic on the CPU.
 * **Multi-process training** is not supported by the fine-tuner: each process would keep its own Pose Manager.
+* **Label diagnostics** (:class:`LabelDiagnostics`): every step's labelled (and full-window) pairs are compared,
+  label and prediction alike, with the true motion after a per-sequence least-squares scale fitted on the
+  predictions; the sums stream over the whole fine-tune and land in the summary (``label_diagnostics``).
 """
 
 from __future__ import annotations
@@ -870,7 +873,8 @@ class MotionHint:
 
     ``ppnet``: the frozen PPnet (labels from ``label_source="ppnet"``), run in eval mode without gradients;
     ``centralize``: whether that PPnet was trained on centred windows (``ppnet.json``). ``gt_poses``:
-    ``{sequence number: [N, 4, 4] ground-truth poses}`` for ``label_source="ground_truth"``.
+    ``{sequence number: [N, 4, 4] ground-truth poses}`` for ``label_source="ground_truth"``, and for the label
+    diagnostics of every motion row (sequences without ground truth are left out of them).
     With ``ablation.motion_loss`` off (the baseline) the hook returns ``output.loss`` unchanged and only logs.
 
     ``unlabelled="keep"``: ``L_origin = output.loss`` over the whole batch and ``L_motion`` the batch mean of
