@@ -116,6 +116,9 @@ stages:
         - ablations.${key}
       outs:
         - models/finetune/${key}
+      metrics:
+        - metrics/finetune/${key}.json:
+            cache: false
 
   evaluate_pretrain:
     foreach: [monodepth2, scdepth]
@@ -159,17 +162,18 @@ stages:
         - plots/eval/${key}:
             cache: false
 
-  # One stage per table. The v1..v8 slots list the rows' metrics files (the same rows as params report.tables;
+  # One stage per table. The v1..v9 slots list the rows' metrics files (the same rows as params report.tables;
   # tests/test_dag.py checks that both agree). A table with fewer rows repeats its last file.
   report:
     foreach:
       table1: {v1: monodepth2-baseline, v2: monodepth2-ground_truth, v3: monodepth2-paired, v4: monodepth2-unpaired,
-               v5: monodepth2-unpaired, v6: monodepth2-unpaired, v7: monodepth2-unpaired, v8: monodepth2-unpaired}
+               v5: monodepth2-unpaired, v6: monodepth2-unpaired, v7: monodepth2-unpaired, v8: monodepth2-unpaired,
+               v9: monodepth2-unpaired}
       table2: {v1: scdepth-baseline, v2: scdepth-ground_truth, v3: scdepth-paired, v4: scdepth-unpaired,
-               v5: scdepth-unpaired, v6: scdepth-unpaired, v7: scdepth-unpaired, v8: scdepth-unpaired}
+               v5: scdepth-cv_hint, v6: scdepth-cv_hint, v7: scdepth-cv_hint, v8: scdepth-cv_hint, v9: scdepth-cv_hint}
       table3: {v1: monodepth2-baseline, v2: monodepth2-no_centralization, v3: monodepth2-no_scale_aug,
                v4: monodepth2-no_uncertainty, v5: monodepth2-no_threshold, v6: monodepth2-no_ppnet,
-               v7: monodepth2-no_mlra, v8: monodepth2-unpaired}
+               v7: monodepth2-no_mlra, v8: monodepth2-unpaired, v9: monodepth2-cv_hint}
     do:
       cmd: python stages/report.py --table ${key}
       deps:
@@ -184,6 +188,7 @@ stages:
         - metrics/eval/${item.v6}.json
         - metrics/eval/${item.v7}.json
         - metrics/eval/${item.v8}.json
+        - metrics/eval/${item.v9}.json
       params:
         - report
       outs:
@@ -376,3 +381,23 @@ plots:
       title: scdepth-unpaired, errors per segment length
       x: length
       y: {plots/eval/scdepth-unpaired/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/monodepth2-cv_hint/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: monodepth2-cv_hint, aligned trajectories (x-z)
+      x: {plots/eval/monodepth2-cv_hint/trajectory_09.csv: x, plots/eval/monodepth2-cv_hint/trajectory_10.csv: x}
+      y: {plots/eval/monodepth2-cv_hint/trajectory_09.csv: z, plots/eval/monodepth2-cv_hint/trajectory_10.csv: z}
+  - eval/monodepth2-cv_hint/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: monodepth2-cv_hint, errors per segment length
+      x: length
+      y: {plots/eval/monodepth2-cv_hint/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}
+  - eval/scdepth-cv_hint/trajectories:
+      template: stages/plot_templates/trajectory_xz.json
+      title: scdepth-cv_hint, aligned trajectories (x-z)
+      x: {plots/eval/scdepth-cv_hint/trajectory_09.csv: x, plots/eval/scdepth-cv_hint/trajectory_10.csv: x}
+      y: {plots/eval/scdepth-cv_hint/trajectory_09.csv: z, plots/eval/scdepth-cv_hint/trajectory_10.csv: z}
+  - eval/scdepth-cv_hint/segment_errors:
+      template: stages/plot_templates/segment_errors.json
+      title: scdepth-cv_hint, errors per segment length
+      x: length
+      y: {plots/eval/scdepth-cv_hint/segment_errors.csv: [t_err_pct, r_err_deg_per_100m]}

@@ -313,11 +313,12 @@ def test_mlra_averages_each_loss_over_its_own_samples():
 def test_params_ablations_and_finetune_section_parse():
     params = load_params(ROOT / "params.yaml")
     names = list(params["ablations"])
-    assert len(names) == 14
+    assert len(names) == 16
     rows = {n: from_dict(AblationConfig, params["ablations"][n], f"ablations.{n}") for n in names}
     assert not rows["monodepth2-baseline"].motion_loss and not rows["scdepth-baseline"].motion_loss
     assert rows["monodepth2-paired"].threshold == 0.85 and rows["monodepth2-unpaired"].threshold == 0.825
     assert rows["monodepth2-no_ppnet"].label_source == "ground_truth"
+    assert rows["monodepth2-cv_hint"].label_source == rows["scdepth-cv_hint"].label_source == "constant_velocity"
     assert not rows["monodepth2-no_mlra"].mlra
     assert not rows["monodepth2-no_uncertainty"].use_uncertainty
     assert not rows["monodepth2-no_threshold"].use_threshold
@@ -479,7 +480,7 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
     cache = tmp_path / "models" / ".cache"
     rc = stage.main(["--ablation", "md-unpaired", "--params", str(pfile), "--pretrain", str(pre),
                      "--ppnet", str(ppn), "--out", str(out), "--resume-root", str(resume), "--cache-root", str(cache),
-                     "--no-progress"])
+                     "--metrics", str(tmp_path / "metrics"), "--no-progress"])
     assert rc == 0
     d = out / "md-unpaired"
     for f in ("encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth", "system.json", "history.json",
@@ -494,6 +495,9 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
 
     hist = json.loads((d / "history.json").read_text())
     summary = json.loads((d / "summary.json").read_text())
+    metrics = json.loads((tmp_path / "metrics" / "md-unpaired.json").read_text())
+    assert metrics["labelled_share"] > 0 and metrics["label_diagnostics"]["labelled"]["pairs"] > 0
+    assert metrics["label_diagnostics"]["labelled"]["label_t_rmse_m"] > 0
     assert len(hist["step"]) == 3 and summary["global_step"] == 3
     assert sum(hist["labelled_pairs"]) > 0 and summary["labelled_share"] > 0      # the motion loss was applied
     assert all(v > 0 for v, n in zip(hist["loss_motion"], hist["labelled_pairs"]) if n > 0)

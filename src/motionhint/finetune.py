@@ -51,6 +51,9 @@ Conventions
 * **PPnet runs on the CPU** whatever the training device: it is tiny, and the window chaining and LSTM would
   cost more in kernel launches on a GPU than in arithmetic on the CPU.
 * **Multi-process training** is not supported by the fine-tuner: each process would keep its own Pose Manager.
+* **Label diagnostics** (:class:`LabelDiagnostics`): every step's labelled (and full-window) pairs are compared,
+  label and prediction alike, with the true motion after a per-sequence least-squares scale fitted on the
+  predictions; the sums stream over the whole fine-tune and land in the summary (``label_diagnostics``).
 """
 
 from __future__ import annotations
@@ -68,11 +71,12 @@ from motionhint.errors import DatasetError, FormatError, ParamsError
 
 __all__ = [
     "AblationConfig", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
-    "centred_last_pose", "ground_truth_labels", "gt_target_in_centre", "confidence_from_uncertainty",
+    "centred_last_pose", "ground_truth_labels", "constant_velocity_labels", "CV_CONFIDENCE", "gt_target_in_centre", "confidence_from_uncertainty",
     "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update",
     "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
     "write_predictions", "ground_truth_poses", "folder_digest", "dataset_digest", "save_pose_manager",
-    "load_pose_manager",
+    "load_pose_manager", "LabelDiagnostics", "ground_truth_steps", "rotation_errors_deg", "DIAG_FIELDS",
+    "diagnostics_from_sums", "SEEDS_FILE", "seed_folder", "read_seed_folders", "write_seed_index",
 ]
 
 WINDOW = 20          # poses PPnet sees
@@ -81,6 +85,7 @@ MIRROR = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0], dtype=np.float32)
 
 PAPER_THRESHOLD_PAIRED = 0.85
 PAPER_THRESHOLD = 0.825
+CV_CONFIDENCE = 1.0  # the constant-velocity hint's fixed confidence: every full-window pair passes any threshold < 1
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -95,7 +100,11 @@ class AblationConfig:
     false`` sets the confidence ``c = 1``; ``use_threshold: false`` keeps every label, still weighted by ``c``.
     ``label_source: ground_truth`` is the paper's "w/o PPnet" row: ``p_t^m`` in Eqn 3 is replaced by the
     ground-truth pose of the target in the centred frame (metric, so its scale disagrees with the SSM-VO's);
-    there is no uncertainty then (``c = 1``). ``mlra: false`` sums both losses (``w1 = w2 = 1``).
+    there is no uncertainty then (``c = 1``). ``label_source: constant_velocity`` (a row beyond the paper) labels
+    the motion ``T-1 -> T`` with the previous predicted motion ``T-2 -> T-1`` from the same Pose Manager
+    (:func:`constant_velocity_labels`), at the fixed confidence :data:`CV_CONFIDENCE` = 1 on every pair with a
+    full window, so it isolates what PPnet adds over the simplest motion model; ``ppnet`` is then unused.
+    ``mlra: false`` sums both losses (``w1 = w2 = 1``).
     ``threshold`` on the confidence: 0.825 for the ground-truth and unpaired setups, 0.85 for the paired one.
     """
 
@@ -104,7 +113,7 @@ class AblationConfig:
     motion_loss: bool = True
     use_uncertainty: bool = True
     use_threshold: bool = True
-    label_source: Literal["ppnet", "ground_truth"] = "ppnet"
+    label_source: Literal["ppnet", "ground_truth", "constant_velocity"] = "ppnet"
     mlra: bool = True
     threshold: float = PAPER_THRESHOLD
 
@@ -143,6 +152,8 @@ class FinetuneConfig:
     test-sequence depth maps are written for every ``depth_stride``-th frame (``frames`` in the archive says
     which). The trajectories always cover every frame. ``mlra_*``: MLRA's period in training samples, ``once`` (the
     paper) or ``periodic`` (lambda rule every period), lambda, and the starting weights.
+    ``seeds``: the seeds every row is fine-tuned with (null: the top-level ``seed`` alone); with several, the
+    first seed's outputs keep the single-seed layout and each further seed gets a sub-folder (:func:`seed_folder`).
     """
 
     train: dict[str, Any] = field(default_factory=dict)
@@ -157,8 +168,13 @@ class FinetuneConfig:
     mlra_mode: Literal["once", "periodic"] = "once"
     mlra_lambda: float = 1.0
     mlra_initial: list[float] = field(default_factory=lambda: [0.5, 0.5])
+    seeds: list[int] | None = None
 
     def validate(self, where: str) -> None:
+        if self.seeds is not None:
+            require(len(self.seeds) >= 1, f"{where}.seeds", "must list at least one seed (or be null)")
+            require(len(set(self.seeds)) == len(self.seeds), f"{where}.seeds", f"seeds must differ, got {self.seeds}")
+            require(all(s >= 0 for s in self.seeds), f"{where}.seeds", f"seeds must be >= 0, got {self.seeds}")
         if "seed" in self.train:
             raise ParamsError(f"{where}.train.seed: every fine-tune uses the top-level seed; set that instead",
                               "params.yaml")
@@ -170,6 +186,10 @@ class FinetuneConfig:
         require(self.mlra_lambda >= 0, f"{where}.mlra_lambda", "must be >= 0")
         require(len(self.mlra_initial) == 2 and all(w > 0 for w in self.mlra_initial),
                 f"{where}.mlra_initial", "must be two positive weights")
+
+    def seed_list(self, default_seed: int) -> list[int]:
+        """The seeds of every row's fine-tunes: ``seeds``, or the top-level seed alone."""
+        return [int(default_seed)] if self.seeds is None else [int(v) for v in self.seeds]
 
     def train_config(self, seed: int, where: str = "finetune") -> Any:
         """The shared trainer's :class:`~motionhint.ssmvo.trainer.TrainConfig`: ``train`` over
@@ -482,6 +502,17 @@ def ground_truth_labels(rel_window: Any, target_in_centre: Any) -> np.ndarray:
     return geometry.se3_to_vec(geometry.invert_se3(prev) @ tgt)
 
 
+def constant_velocity_labels(rel_window: Any) -> np.ndarray:
+    """The constant-velocity hint: the label of the motion ``T-1 -> T`` is the previous motion ``T-2 -> T-1``,
+    the last of the window's 19 stored motions (``rel_window[B, 19, 6]``, entries ``T-19 .. T-1``), ``[B, 6]``
+    float64. Only the last entry is read; the full window is still required so that exactly the pairs a PPnet
+    could label get one."""
+    rel = _as_numpy(rel_window, np.float64)
+    if rel.ndim != 3 or rel.shape[1:] != (WINDOW - 1, 6):
+        raise ValueError(f"constant_velocity_labels: expected [B, {WINDOW - 1}, 6], got {list(rel.shape)}")
+    return rel[:, -1].copy()
+
+
 # --------------------------------------------------------------------------------------------------------------
 # the motion loss (torch)
 # --------------------------------------------------------------------------------------------------------------
@@ -666,6 +697,162 @@ class MLRA:
 
 
 # --------------------------------------------------------------------------------------------------------------
+# diagnostics: the pseudo labels' error against the SSM-VO's own predictions, both against the ground truth
+# --------------------------------------------------------------------------------------------------------------
+
+# streamed sums per (subset, sequence): pair count; dot products of the step translations p (prediction),
+# l (label), g (ground truth); sum and sum of squares of the rotation errors of the prediction and the label (deg)
+DIAG_FIELDS = ("n", "pp", "pg", "gg", "ll", "lg", "lp", "rp", "rp2", "rl", "rl2")
+DIAG_SUBSETS = ("labelled", "valid")
+
+
+def ground_truth_steps(gt_poses: Any, targets: Any) -> np.ndarray:
+    """The true motions ``target-1 -> target``, ``se(inv(G_{T-1}) @ G_T)`` ``[B, 6]`` float64 (``gt_poses[N, 4,
+    4]`` camera-to-world, the Pose Manager's convention)."""
+    from motionhint import geometry
+
+    G = _as_numpy(gt_poses, np.float64)
+    t = _as_numpy(targets, np.int64).reshape(-1)
+    if np.any(t < 1) or np.any(t >= len(G)):
+        raise ValueError(f"ground_truth_steps: targets must be in [1, {len(G) - 1}]")
+    return geometry.se3_to_vec(geometry.invert_se3(G[t - 1]) @ G[t])
+
+
+def rotation_errors_deg(a: Any, b: Any) -> np.ndarray:
+    """Geodesic angle in degrees between the rotations of 6-vectors ``a[B, 6]`` and ``b[B, 6]``,
+    ``angle(R_a^T R_b)`` (scale-free)."""
+    from motionhint import geometry
+
+    Ra = geometry.axis_angle_to_matrix(_as_numpy(a, np.float64)[:, 3:])
+    Rb = geometry.axis_angle_to_matrix(_as_numpy(b, np.float64)[:, 3:])
+    return np.degrees(geometry.rotation_angle(np.swapaxes(Ra, -1, -2) @ Rb))
+
+
+def diagnostics_from_sums(per_sequence: Mapping[int, np.ndarray]) -> dict[str, Any]:
+    """The label-vs-prediction figures of one subset of pairs from its per-sequence sums (:data:`DIAG_FIELDS`).
+
+    Scale alignment: the SSM-VO's steps are in its own scale, so each sequence ``q`` gets the least-squares
+    scale of the *predicted* step translations onto the ground-truth ones, ``s_q = sum p.g / sum p.p`` over
+    that sequence's pairs, and the same ``s_q`` is applied to the labels (they are meant to be in the
+    prediction's scale: the motion loss compares them unscaled). Translation errors are root mean squares over
+    all pairs: ``pred_t_rmse_m = sqrt(sum_q sum_i |s_q p_i - g_i|^2 / N)`` and ``label_t_rmse_m`` with ``l_i``
+    in place of ``p_i``; ``label_t_rmse_own_scale_m`` fits the label's own scale instead (``sum l.g / sum l.l``:
+    a label right in shape but wrong in scale, like the ground-truth row's metric labels, is small there only);
+    ``*_t_rel`` divide by the root mean square true step. Rotation errors are the geodesic angles of
+    ``R_x^T R_g`` (mean and root mean square, degrees; no scale). ``label_to_pred_t`` / ``label_to_pred_r`` are
+    the label's RMSE over the prediction's: below 1 the label is more accurate than the prediction it pulls
+    on. ``label_pred_t_rms`` is the unscaled RMS distance of label and prediction translations (what the motion
+    loss sees, in the SSM-VO's units). The errors come from streamed sums (``|s p - g|^2 = s^2 p.p - 2 s p.g +
+    g.g``), which resolve an error down to about ``1e-8`` times the step length.
+    """
+    keys = sorted(per_sequence)
+    tot = np.zeros(len(DIAG_FIELDS))
+    err_p = err_l = err_own = 0.0
+    seqs: dict[str, Any] = {}
+    f = {k: i for i, k in enumerate(DIAG_FIELDS)}
+    for q in keys:
+        v = np.asarray(per_sequence[q], dtype=np.float64)
+        tot += v
+        pp, pg, gg, ll, lg = v[f["pp"]], v[f["pg"]], v[f["gg"]], v[f["ll"]], v[f["lg"]]
+        sc = pg / pp if pp > 0 else 0.0
+        err_p += max(gg - 2.0 * sc * pg + sc * sc * pp, 0.0)
+        err_l += max(gg - 2.0 * sc * lg + sc * sc * ll, 0.0)
+        err_own += max(gg - (lg * lg / ll if ll > 0 else 0.0), 0.0)
+        seqs[f"{q:02d}"] = {"pairs": int(v[f["n"]]), "scale": float(sc)}
+    n = int(tot[f["n"]])
+    if n == 0:
+        return {"pairs": 0}
+
+    def ratio(a: float, b: float) -> float | None:
+        return a / b if b > 0 else None
+
+    g_rms = math.sqrt(tot[f["gg"]] / n)
+    p_t, l_t = math.sqrt(err_p / n), math.sqrt(err_l / n)
+    p_r2, l_r2 = math.sqrt(tot[f["rp2"]] / n), math.sqrt(tot[f["rl2"]] / n)
+    return {"pairs": n, "pred_t_rmse_m": p_t, "label_t_rmse_m": l_t,
+            "label_t_rmse_own_scale_m": math.sqrt(err_own / n), "gt_step_rms_m": g_rms,
+            "pred_t_rel": ratio(p_t, g_rms), "label_t_rel": ratio(l_t, g_rms),
+            "pred_r_mean_deg": tot[f["rp"]] / n, "pred_r_rmse_deg": p_r2,
+            "label_r_mean_deg": tot[f["rl"]] / n, "label_r_rmse_deg": l_r2,
+            "label_to_pred_t": ratio(l_t, p_t), "label_to_pred_r": ratio(l_r2, p_r2),
+            "label_pred_t_rms": math.sqrt(max(tot[f["ll"]] - 2.0 * tot[f["lp"]] + tot[f["pp"]], 0.0) / n),
+            "sequences": seqs}
+
+
+class LabelDiagnostics:
+    """Streams, over a whole fine-tune, how accurate the pseudo labels are compared with the SSM-VO's own
+    predictions of the same pairs, both against the ground truth (:func:`diagnostics_from_sums`).
+
+    Two subsets of pairs: ``labelled`` (the pairs that got a motion loss) and ``valid`` (every pair with a full
+    window, labelled or not: what the labels would be without the threshold). Each training step adds its
+    pairs with the predictions the step made (before its update), so a pair seen in several steps counts
+    every time. Pairs of a sequence without ground truth are counted in ``pairs_without_ground_truth`` only.
+    Memory is constant (sums per sequence), and the state survives a resume.
+    """
+
+    def __init__(self, gt_poses: Mapping[int, np.ndarray] | None):
+        # the true motions of every sequence, once: steps[q][T - 1] is the motion T-1 -> T
+        self.steps = {int(k): ground_truth_steps(v, np.arange(1, len(v))) for k, v in (gt_poses or {}).items()
+                      if len(v) > 1}
+        self.sums: dict[str, dict[int, np.ndarray]] = {s: {} for s in DIAG_SUBSETS}
+        self.without_gt = 0
+
+    def add(self, subset: str, seqs: Any, label: Any, pred: Any, gt: Any) -> None:
+        """Add pairs ``label[B, 6]``, ``pred[B, 6]``, ``gt[B, 6]`` (one frame convention) of sequences
+        ``seqs[B]`` to ``subset``."""
+        seqs = _as_numpy(seqs, np.int64).reshape(-1)
+        lab, prd, tru = (_as_numpy(x, np.float64).reshape(-1, 6) for x in (label, pred, gt))
+        if not (len(seqs) == len(lab) == len(prd) == len(tru)):
+            raise ValueError("LabelDiagnostics.add: the arrays differ in length")
+        if len(seqs) == 0:
+            return
+        rp, rl = rotation_errors_deg(prd, tru), rotation_errors_deg(lab, tru)
+        p, l, g = prd[:, :3], lab[:, :3], tru[:, :3]
+        dots = np.stack([np.ones(len(seqs)), (p * p).sum(1), (p * g).sum(1), (g * g).sum(1), (l * l).sum(1),
+                         (l * g).sum(1), (l * p).sum(1), rp, rp * rp, rl, rl * rl], 1)
+        store = self.sums[subset]
+        for q in np.unique(seqs):
+            acc = store.setdefault(int(q), np.zeros(len(DIAG_FIELDS)))
+            acc += dots[seqs == q].sum(0)
+
+    def observe(self, seqs: Any, targets: Any, label: Any, pred: Any, valid: Any, gate: Any) -> None:
+        """One step's pairs: targets ``targets[B]`` of sequences ``seqs[B]``, labels and predictions in the
+        unflipped frame, ``valid`` (full window) and ``gate`` (labelled) masks."""
+        seqs = _as_numpy(seqs, np.int64).reshape(-1)
+        targets = _as_numpy(targets, np.int64).reshape(-1)
+        valid = _as_numpy(valid, bool).reshape(-1)
+        gate = _as_numpy(gate, bool).reshape(-1) & valid
+        has_gt = np.array([int(q) in self.steps and 1 <= t <= len(self.steps[int(q)])
+                           for q, t in zip(seqs, targets)], dtype=bool)
+        self.without_gt += int((valid & ~has_gt).sum())
+        use = valid & has_gt
+        if not use.any():
+            return
+        idx = np.flatnonzero(use)
+        gt = np.stack([self.steps[int(seqs[i])][targets[i] - 1] for i in idx])
+        lab = _as_numpy(label, np.float64).reshape(-1, 6)[idx]
+        prd = _as_numpy(pred, np.float64).reshape(-1, 6)[idx]
+        self.add("valid", seqs[idx], lab, prd, gt)
+        g = gate[idx]
+        self.add("labelled", seqs[idx][g], lab[g], prd[g], gt[g])
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {s: diagnostics_from_sums(self.sums[s]) for s in DIAG_SUBSETS}
+        out.update(pairs_without_ground_truth=self.without_gt,
+                   scale_alignment="per-sequence least-squares scale of the predicted step translations")
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"sums": {s: {str(q): v.tolist() for q, v in self.sums[s].items()} for s in DIAG_SUBSETS},
+                "without_gt": self.without_gt}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.sums = {s: {int(q): np.asarray(v, dtype=np.float64) for q, v in (state["sums"].get(s) or {}).items()}
+                     for s in DIAG_SUBSETS}
+        self.without_gt = int(state["without_gt"])
+
+
+# --------------------------------------------------------------------------------------------------------------
 # the fine-tuning objective: loss hook + step callback for the shared trainer
 # --------------------------------------------------------------------------------------------------------------
 
@@ -686,7 +873,8 @@ class MotionHint:
 
     ``ppnet``: the frozen PPnet (labels from ``label_source="ppnet"``), run in eval mode without gradients;
     ``centralize``: whether that PPnet was trained on centred windows (``ppnet.json``). ``gt_poses``:
-    ``{sequence number: [N, 4, 4] ground-truth poses}`` for ``label_source="ground_truth"``.
+    ``{sequence number: [N, 4, 4] ground-truth poses}`` for ``label_source="ground_truth"``, and for the label
+    diagnostics of every motion row (sequences without ground truth are left out of them).
     With ``ablation.motion_loss`` off (the baseline) the hook returns ``output.loss`` unchanged and only logs.
 
     ``unlabelled="keep"``: ``L_origin = output.loss`` over the whole batch and ``L_motion`` the batch mean of
@@ -723,6 +911,9 @@ class MotionHint:
             for p in ppnet.parameters():
                 p.requires_grad_(False)
         self.history: dict[str, list[Any]] = {"step": [], **{k: [] for k in LOG_KEYS}}
+        # label-vs-prediction errors against the ground truth, where the training sequences have it
+        self.diagnostics = LabelDiagnostics(self.gt) if ablation.motion_loss else None
+        self._pending: tuple[np.ndarray, ...] | None = None
 
     # -- labels ----------------------------------------------------------------------------------------------------
     def labels(self, seqs: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -750,6 +941,9 @@ class MotionHint:
                 c = confidence_from_uncertainty(u, self.ablation.use_uncertainty)
             label[idx] = lab.float().cpu().numpy()
             conf[idx] = c.float().cpu().numpy()
+        elif self.ablation.label_source == "constant_velocity":
+            label[idx] = constant_velocity_labels(rel[idx]).astype(np.float32)
+            conf[idx] = CV_CONFIDENCE
         else:
             tgt = np.stack([gt_target_in_centre(self.gt[int(s)], [int(t)])[0]
                             for s, t in zip(seqs[idx], targets[idx])])
@@ -782,6 +976,7 @@ class MotionHint:
         # the gate is decided on the CPU; one transfer carries labels, confidences and gates to the device
         gate = label_gate(torch.from_numpy(conf), torch.from_numpy(valid), self.ablation.threshold,
                           self.ablation.use_threshold).numpy()
+        self._pending = (seqs, frames, flips, label, valid, gate)     # for the diagnostics in step_callback
         pred = output.rel_prev
         packed = torch.from_numpy(np.concatenate([label, conf[:, None], gate[:, None]], 1).astype(np.float32))
         packed = packed.to(device=pred.device, dtype=pred.dtype)
@@ -831,6 +1026,21 @@ class MotionHint:
                           output.sample_loss.detach().reshape(b, 1).to(output.rel_prev.dtype)], 1).cpu().numpy()
         self.pm.update(batch["sequence"], batch["frame"], both[:, :6], both[:, 6:12], both[:, 12],
                        batch.get("flip"), side=self.side)
+        self._diagnose(both[:, :12])
+
+    def _diagnose(self, pred: np.ndarray) -> None:
+        """Add the last loss hook's pairs to the diagnostics, with this step's predictions ``[B, 12]``
+        (``rel_prev | rel_next``, already on the CPU for the Pose Manager), both unmirrored."""
+        pending, self._pending = self._pending, None
+        if self.diagnostics is None or pending is None:
+            return
+        seqs, frames, flips, label, valid, gate = pending
+        if len(frames) != len(pred):
+            return
+        fl = np.concatenate([flips, flips])[:, None]
+        p = np.concatenate([pred[:, :6], pred[:, 6:12]])
+        self.diagnostics.observe(np.concatenate([seqs, seqs]), np.concatenate([frames, frames + 1]),
+                                 np.where(fl, label * MIRROR, label), np.where(fl, p * MIRROR, p), valid, gate)
 
     def _record(self, step: int, logs: Mapping[str, float]) -> None:
         self.history["step"].append(int(step))
@@ -850,7 +1060,8 @@ class MotionHint:
                 "loss_motion": mean("loss_motion"), "motion_loss_share": mean("motion_loss_share"),
                 "mlra_weights": [float(v) for v in self.mlra.weights], "mlra_updates": self.mlra.updates,
                 "mlra_events": list(self.mlra.history),
-                "pose_manager_filled": None if self.pm is None else self.pm.filled_fraction()}
+                "pose_manager_filled": None if self.pm is None else self.pm.filled_fraction(),
+                "label_diagnostics": None if self.diagnostics is None else self.diagnostics.summary()}
 
     # -- extra_state for the trainer's checkpoint --------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -858,13 +1069,16 @@ class MotionHint:
 
         pm = {} if self.pm is None else {k: torch.from_numpy(v) for k, v in self.pm.state_dict().items()}
         return {"pose_manager": pm, "mlra": self.mlra.state_dict(),
-                "history": {k: list(v) for k, v in self.history.items()}}
+                "history": {k: list(v) for k, v in self.history.items()},
+                "diagnostics": None if self.diagnostics is None else self.diagnostics.state_dict()}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         if self.pm is not None and state.get("pose_manager"):
             self.pm.load_state_dict({k: _as_numpy(v) for k, v in state["pose_manager"].items()})
         self.mlra.load_state_dict(state["mlra"])
         self.history = {k: list(v) for k, v in state["history"].items()}
+        if self.diagnostics is not None and state.get("diagnostics"):
+            self.diagnostics.load_state_dict(state["diagnostics"])
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -963,6 +1177,55 @@ def fill_pose_manager(pm: PoseManager, system: Any, dataset: Any, batch_size: in
             "seconds": time.perf_counter() - t0}
 
 
+# --------------------------------------------------------------------------------------------------------------
+# several seeds: the layout of a row's outputs
+# --------------------------------------------------------------------------------------------------------------
+
+SEEDS_FILE = "seeds.json"
+
+
+def seed_folder(row_dir: str | Path, index: int, seed: int) -> Path:
+    """Where the ``index``-th seed of a row writes: the first seed in ``row_dir`` itself (the single-seed
+    layout, which the figures and every single-seed reader keep using), seed ``s`` after it in
+    ``row_dir/seed-<s>/``."""
+    return Path(row_dir) if index == 0 else Path(row_dir) / f"seed-{int(seed)}"
+
+
+def write_seed_index(row_dir: str | Path, seeds: Sequence[int]) -> None:
+    """``row_dir/seeds.json``: ``{"seeds": [...], "folders": {"<seed>": "<folder relative to row_dir>"}}``,
+    written only for several seeds (a single-seed row's outputs are exactly those of before)."""
+    from motionhint.fileio import write_json
+
+    if len(seeds) > 1:
+        write_json(Path(row_dir) / SEEDS_FILE, {
+            "seeds": [int(s) for s in seeds],
+            "folders": {str(s): str(seed_folder(".", i, s)) for i, s in enumerate(seeds)}})
+
+
+def read_seed_folders(row_dir: str | Path) -> list[tuple[int, Path]]:
+    """``[(seed, folder)]`` of a row's fine-tunes in order, from ``seeds.json``; ``[]`` where there is none (one
+    seed: the row folder holds that fine-tune, as before)."""
+    import json
+
+    row_dir = Path(row_dir)
+    path = row_dir / SEEDS_FILE
+    if not path.is_file():
+        return []
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        seeds = [int(s) for s in data["seeds"]]
+        folders = [row_dir / data["folders"][str(s)] for s in seeds]
+    except json.JSONDecodeError as e:
+        raise FormatError(f"invalid JSON: {e.msg}", path, e.lineno) from None
+    except (KeyError, TypeError, ValueError) as e:
+        raise FormatError(f"expected {{'seeds': [...], 'folders': {{seed: folder}}}} ({type(e).__name__}: {e})",
+                          path) from None
+    for f in folders:
+        if not f.is_dir():
+            raise FormatError(f"lists the folder {f.name}, which does not exist", path)
+    return list(zip(seeds, folders))
+
+
 def save_pose_manager(pm: PoseManager, path: str | Path, stats: Mapping[str, Any]) -> None:
     """Write the Pose Manager's arrays and the fill statistics to ``path`` (``.npz``, atomically)."""
     import json
@@ -1036,14 +1299,18 @@ def write_predictions(system: Any, dataset_root: str | Path, sequences: Sequence
     return info
 
 
-def ground_truth_poses(dataset_root: str | Path, sequences: Sequence[str]) -> dict[int, np.ndarray]:
-    """``{sequence number: [N, 4, 4]}`` ground truth of the training sequences (the "w/o PPnet" labels)."""
+def ground_truth_poses(dataset_root: str | Path, sequences: Sequence[str],
+                       required: bool = True) -> dict[int, np.ndarray]:
+    """``{sequence number: [N, 4, 4]}`` ground truth of the training sequences (the "w/o PPnet" labels; with
+    ``required=False`` those that have it, for the label diagnostics)."""
     from motionhint.kitti import KittiOdometry
 
     kitti = KittiOdometry(dataset_root)
     out = {}
     for name in sequences:
         traj = kitti.ground_truth(name)
+        if traj is None and not required:
+            continue
         if traj is None:
             raise DatasetError(f"label_source 'ground_truth' needs the ground truth of training sequence {name}",
                                kitti.pose_path(name))
