@@ -200,8 +200,11 @@ finetune:
   predict_batch: 16               # batch of the fill pass and of the test-sequence inference
   depth_stride: 5                 # test-sequence depth maps of every 5th frame (trajectories: every frame)
   mlra_samples: 20                # MLRA period in training samples: after 5 of the 20 steps (paper: 1250)
-  mlra_mode: once                 # once (paper) | periodic (lambda rule every period)
-  mlra_lambda: 1.0
+  mlra_mode: once                 # once (the paper's text) | periodic (the authors' scripts: lambda rule every period)
+  mlra_lambda: 1.0                # lambda in epoch e: max(mlra_lambda + mlra_lambda_slope * e, mlra_lambda_end)
+  mlra_lambda_slope: 0.0          # (authors' scripts: 1, -1, -2)
+  mlra_lambda_end: null           # null: no floor
+  mlra_normalise: true            # rescale the weights to sum 1 after each update (the authors' code does not)
   mlra_initial: [0.5, 0.5]
 
 # ---- ablations: one block per fine-tuned row of Tables I-III (each a DVC stage finetune@<name>) ------------------

@@ -117,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
             "world_size": info.world_size,
             "final_loss": final.get("loss"),
             "final_terms": {k: v for k, v in final.items()
-                            if k not in ("epoch", "lr", "steps", "loss", "seconds", "samples_per_s")},
+                            if k not in ("epoch", "lr", "steps", "loss", "seconds", "samples_per_s",
+                                         "skipped_batches")},
             "first_epoch_loss": epochs[0]["loss"] if epochs else None,
             "throughput_samples_per_s": (samples / seconds) if seconds > 0 else None,
             "train_seconds": train_s,

@@ -1,7 +1,9 @@
 # Paper profile (the authors' fine-tuning script): Adam at lr 1e-7 on the pre-trained model, batch 12, 20 epochs
-# with a x0.1 step at epoch 15, MLRA once after 1250 training samples (lambda 1), the Pose Manager filled by a
-# full forward pass of the pre-trained model (each entry with its photometric loss), and samples without a
-# confident label skipped altogether ("If not, we skip this training sample").
+# with a x0.1 step at epoch 15, MLRA every 1250 labelled samples as the authors' scripts run it (--update_once
+# left commented out: equalise first, then the clipped lambda rule with lambda = max(1 - epoch, -2), weights not
+# renormalised), the Pose Manager filled by a full forward pass of the pre-trained model (each entry with its
+# photometric loss), and samples without a confident label skipped altogether ("If not, we skip this training
+# sample"; a batch without any takes no optimizer step). docs/paper-profile.md cites every number.
 finetune:
   train:
     epochs: 20
@@ -19,5 +21,8 @@ finetune:
   predict_batch: 16
   depth_stride: 1
   mlra_samples: 1250
-  mlra_mode: once
+  mlra_mode: periodic
   mlra_lambda: 1.0
+  mlra_lambda_slope: -1.0
+  mlra_lambda_end: -2.0
+  mlra_normalise: false

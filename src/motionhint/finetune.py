@@ -34,7 +34,8 @@ Conventions
   motion loss. ``finetune.unlabelled: keep`` keeps their original loss: ``L_origin`` is the system's batch loss
   and ``L_motion`` the batch mean of the per-sample motion losses (0 for the unlabelled ones), so every row
   differs from the baseline only by the motion term. ``skip`` follows the paper ("we skip this training
-  sample") and the authors' script: both terms are means over the labelled samples only.
+  sample") and the authors' script: both terms are means over the labelled samples only, and a batch without
+  any labelled sample takes no optimizer step at all (counted as a skipped batch).
 * **Window validity.** The label for target ``T`` needs the 19 motions of frames ``T-20 .. T-1`` (entries
   ``T-19 .. T-1``), all filled; entry 0 never exists (no motion into frame 0), so ``T >= 20``. The two pairs of
   a sample at frame ``f`` (targets ``f`` and ``f + 1``) are gated separately.
@@ -69,7 +70,7 @@ from motionhint.errors import DatasetError, FormatError, ParamsError
 __all__ = [
     "AblationConfig", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
     "centred_last_pose", "ground_truth_labels", "gt_target_in_centre", "confidence_from_uncertainty",
-    "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update",
+    "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update", "lambda_at",
     "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
     "write_predictions", "ground_truth_poses", "folder_digest", "dataset_digest", "save_pose_manager",
     "load_pose_manager",
@@ -141,8 +142,12 @@ class FinetuneConfig:
     DVC outputs, named by a hash of the pre-trained model, the training frames and the fill settings).
     ``predict_batch``: batch size of the fill pass and of the test-sequence inference; ``depth_stride``: the
     test-sequence depth maps are written for every ``depth_stride``-th frame (``frames`` in the archive says
-    which). The trajectories always cover every frame. ``mlra_*``: MLRA's period in training samples, ``once`` (the
-    paper) or ``periodic`` (lambda rule every period), lambda, and the starting weights.
+    which). The trajectories always cover every frame. ``mlra_*``: MLRA's period in training samples (with
+    ``unlabelled: skip`` the labelled samples, as the authors count), ``once`` (the paper's text: one
+    equalising update) or ``periodic`` (the authors' scripts: the lambda rule every period after the
+    equalising first one), lambda in epoch ``e`` = ``max(mlra_lambda + mlra_lambda_slope * e, mlra_lambda_end)``
+    (``mlra_lambda_end`` null: no floor), ``mlra_normalise`` (rescale the weights to sum 1 after each update;
+    the authors do not), and the starting weights.
     """
 
     train: dict[str, Any] = field(default_factory=dict)
@@ -156,6 +161,9 @@ class FinetuneConfig:
     mlra_samples: int = 1250
     mlra_mode: Literal["once", "periodic"] = "once"
     mlra_lambda: float = 1.0
+    mlra_lambda_slope: float = 0.0
+    mlra_lambda_end: float | None = None
+    mlra_normalise: bool = True
     mlra_initial: list[float] = field(default_factory=lambda: [0.5, 0.5])
 
     def validate(self, where: str) -> None:
@@ -167,7 +175,9 @@ class FinetuneConfig:
         require(self.predict_batch >= 1, f"{where}.predict_batch", "must be >= 1")
         require(self.depth_stride >= 1, f"{where}.depth_stride", "must be >= 1")
         require(self.mlra_samples >= 1, f"{where}.mlra_samples", "must be >= 1")
-        require(self.mlra_lambda >= 0, f"{where}.mlra_lambda", "must be >= 0")
+        for key in ("mlra_lambda", "mlra_lambda_slope", "mlra_lambda_end"):
+            v = getattr(self, key)
+            require(v is None or math.isfinite(v), f"{where}.{key}", f"must be a finite number, got {v}")
         require(len(self.mlra_initial) == 2 and all(w > 0 for w in self.mlra_initial),
                 f"{where}.mlra_initial", "must be two positive weights")
 
@@ -187,7 +197,8 @@ class FinetuneConfig:
 
     def make_mlra(self, ablation: AblationConfig) -> MLRA:
         return MLRA(samples=self.mlra_samples, mode=self.mlra_mode, lam=self.mlra_lambda,
-                    initial=self.mlra_initial, enabled=ablation.mlra and ablation.motion_loss)
+                    initial=self.mlra_initial, enabled=ablation.mlra and ablation.motion_loss,
+                    lam_slope=self.mlra_lambda_slope, lam_end=self.mlra_lambda_end, normalise=self.mlra_normalise)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -541,41 +552,55 @@ def normalise_weights(w: Any) -> np.ndarray:
     return w / w.sum()
 
 
-def equalise_weights(weights: Any, means: Any) -> np.ndarray:
-    """The first MLRA update: ``w_i <- (sum_j w_j L_j) * w_i / L_i``, normalised to sum 1.
+def equalise_weights(weights: Any, means: Any, normalise: bool = True) -> np.ndarray:
+    """The first MLRA update: ``w_i <- (sum_j w_j L_j) * w_i / L_i``, normalised to sum 1 when ``normalise``
+    (the authors' ``multilossmanager.py`` does not normalise).
 
     With equal starting weights every weighted loss ``w_i * L_i`` is then the same.
     """
     w = np.asarray(weights, dtype=np.float64)
     L = np.asarray(means, dtype=np.float64)
     total = float(np.sum(w * L))
-    return normalise_weights(total * w / L)
+    new = total * w / L
+    return normalise_weights(new) if normalise else new
 
 
-def lambda_update(weights: Any, means: Any, prev_means: Any, prev_total: float, lam: float) -> np.ndarray:
+def lambda_update(weights: Any, means: Any, prev_means: Any, prev_total: float, lam: float,
+                  normalise: bool = True) -> np.ndarray:
     """A periodic MLRA update: ``w_i <- w_i * clip(1 + lam * ((T / T_prev) * (L_i_prev / L_i) - 1), 0.5, 2)``,
-    normalised to sum 1; ``T = sum_j w_j L_j`` now, ``T_prev`` the same sum at the previous update."""
+    normalised to sum 1 when ``normalise``; ``T = sum_j w_j L_j`` with the weights before the update,
+    ``T_prev`` the same sum with the weights set by the previous update and that period's means."""
     w = np.asarray(weights, dtype=np.float64)
     L = np.asarray(means, dtype=np.float64)
     Lp = np.asarray(prev_means, dtype=np.float64)
     total = float(np.sum(w * L))
     factor = np.clip(1.0 + lam * ((total / prev_total) * (Lp / L) - 1.0), 0.5, 2.0)
-    return normalise_weights(w * factor)
+    return normalise_weights(w * factor) if normalise else w * factor
+
+
+def lambda_at(epoch: int, start: float, slope: float = 0.0, end: float | None = None) -> float:
+    """MLRA's lambda in ``epoch`` (0-based): ``max(start + slope * epoch, end)`` (no floor when ``end`` is None);
+    the authors' scripts run ``start 1, slope -1, end -2``, i.e. 1, 0, -1, then -2 from the fourth epoch."""
+    lam = float(start) + float(slope) * int(epoch)
+    return lam if end is None else max(lam, float(end))
 
 
 class MLRA:
     """Multi-Loss Rebalancing (Lee et al., ECCV 2020) as MotionHint uses it.
 
-    ``observe(losses, n)`` records one batch's mean losses for ``n`` samples; once ``samples`` samples have
-    been seen since the last update, the weights change: the first time by :func:`equalise_weights`, later
-    (``mode="periodic"``) by :func:`lambda_update`. ``enabled=False`` keeps ``fixed`` weights forever. An update
-    is skipped (and recorded as such) when a mean loss is not positive and finite: a loss that never occurred
-    cannot be balanced.
+    ``observe(losses, n, epoch)`` records one batch's mean losses for ``n`` samples; once ``samples`` samples
+    have been seen since the last update, the weights change: the first time by :func:`equalise_weights`, later
+    (``mode="periodic"``) by :func:`lambda_update` with the lambda of the current epoch (:func:`lambda_at`:
+    ``max(lam + lam_slope * epoch, lam_end)``). ``normalise=False`` leaves the weights as the rules give them
+    (the authors' ``multilossmanager.py``); with ``True`` they are rescaled to sum 1 after every update.
+    ``enabled=False`` keeps ``fixed`` weights forever. An update is skipped (and recorded as such) when a mean
+    loss is not positive and finite: a loss that never occurred cannot be balanced.
     """
 
     def __init__(self, samples: int = 1250, mode: str = "once", lam: float = 1.0,
                  initial: Sequence[float] = (0.5, 0.5), enabled: bool = True,
-                 fixed: Sequence[float] = (1.0, 1.0)):
+                 fixed: Sequence[float] = (1.0, 1.0), lam_slope: float = 0.0, lam_end: float | None = None,
+                 normalise: bool = True):
         if mode not in ("once", "periodic"):
             raise ValueError(f"MLRA: mode must be 'once' or 'periodic', got {mode!r}")
         if samples < 1:
@@ -583,6 +608,9 @@ class MLRA:
         self.samples = int(samples)
         self.mode = mode
         self.lam = float(lam)
+        self.lam_slope = float(lam_slope)
+        self.lam_end = None if lam_end is None else float(lam_end)
+        self.normalise = bool(normalise)
         self.enabled = bool(enabled)
         self.weights = np.asarray(initial if enabled else fixed, dtype=np.float64).copy()
         self.n = len(self.weights)
@@ -595,12 +623,12 @@ class MLRA:
         self.prev_total: float | None = None
         self.history: list[dict[str, Any]] = []
 
-    def observe(self, losses: Sequence[float], n: int | Sequence[int] = 1) -> bool:
+    def observe(self, losses: Sequence[float], n: int | Sequence[int] = 1, epoch: int = 0) -> bool:
         """Record a batch's mean losses; returns True when the weights changed.
 
         ``n``: the number of samples each mean is over, one count for all or one per loss (a loss defined on
         only some samples, like the motion loss, is averaged over those). The period counts the samples of
-        the first loss.
+        the first loss. ``epoch`` (0-based) selects the lambda of a periodic update.
         """
         losses = np.asarray(losses, dtype=np.float64)
         if losses.shape != (self.n,):
@@ -620,7 +648,8 @@ class MLRA:
         with np.errstate(invalid="ignore", divide="ignore"):
             means = np.where(self._counts > 0, self._sum / np.maximum(self._counts, 1), np.nan)
         self._reset()
-        event: dict[str, Any] = {"samples_seen": self._seen,
+        lam = lambda_at(epoch, self.lam, self.lam_slope, self.lam_end)
+        event: dict[str, Any] = {"samples_seen": self._seen, "epoch": int(epoch), "lambda": lam,
                                  "means": [float(v) if math.isfinite(v) else None for v in means],
                                  "before": self.weights.tolist()}
         if not np.all(np.isfinite(means)) or np.any(means <= 0):
@@ -628,9 +657,9 @@ class MLRA:
             self.history.append(event)
             return False
         if self.updates == 0:
-            new = equalise_weights(self.weights, means)
+            new = equalise_weights(self.weights, means, self.normalise)
         elif self.prev_total is not None and self.prev_total > 0 and self.prev_means is not None:
-            new = lambda_update(self.weights, means, self.prev_means, self.prev_total, self.lam)
+            new = lambda_update(self.weights, means, self.prev_means, self.prev_total, lam, self.normalise)
         else:  # pragma: no cover - prev_total is positive after a successful update
             new = self.weights.copy()
         self.weights = new
@@ -688,20 +717,25 @@ class MotionHint:
     ``centralize``: whether that PPnet was trained on centred windows (``ppnet.json``). ``gt_poses``:
     ``{sequence number: [N, 4, 4] ground-truth poses}`` for ``label_source="ground_truth"``.
     With ``ablation.motion_loss`` off (the baseline) the hook returns ``output.loss`` unchanged and only logs.
+    ``steps_per_epoch``: the trainer's steps per epoch, so that MLRA knows the epoch of a step (its lambda
+    schedule); None = every step is in epoch 0.
 
     ``unlabelled="keep"``: ``L_origin = output.loss`` over the whole batch and ``L_motion`` the batch mean of
     the per-sample motion losses (0 for unlabelled samples); MLRA counts every sample. ``"skip"``: both terms
     are means over the labelled samples only (``output.sample_losses``, the differentiable per-sample original
-    loss; a fully labelled batch uses ``output.loss`` itself) and MLRA counts only those; a batch without any label contributes a zero loss (the shared trainer
-    still takes its optimizer step, where the authors' script skips it).
+    loss; a fully labelled batch uses ``output.loss`` itself) and MLRA counts only those; for a batch without
+    any label the hook returns ``None``, so the shared trainer skips it altogether (no ``zero_grad``, no
+    backward, no optimizer step: Adam's moments stay where they are), as the authors' script does; the Pose
+    Manager still takes its predictions, and ``history["skipped"]`` / ``summary()["skipped_batches"]`` count it.
     """
 
     def __init__(self, ablation: AblationConfig, pose_manager: PoseManager | None, mlra: MLRA,
                  ppnet: Any = None, centralize: bool = True, gt_poses: Mapping[int, np.ndarray] | None = None,
-                 side: int = 2, unlabelled: str = "keep"):
+                 side: int = 2, unlabelled: str = "keep", steps_per_epoch: int | None = None):
         if unlabelled not in ("keep", "skip"):
             raise ValueError(f"MotionHint: unlabelled must be 'keep' or 'skip', got {unlabelled!r}")
         self.unlabelled = unlabelled
+        self.steps_per_epoch = None if steps_per_epoch is None else max(1, int(steps_per_epoch))
         self.ablation = ablation
         self.pm = pose_manager
         self.mlra = mlra
@@ -722,7 +756,7 @@ class MotionHint:
             ppnet.eval()
             for p in ppnet.parameters():
                 p.requires_grad_(False)
-        self.history: dict[str, list[Any]] = {"step": [], **{k: [] for k in LOG_KEYS}}
+        self.history: dict[str, list[Any]] = {"step": [], "skipped": [], **{k: [] for k in LOG_KEYS}}
 
     # -- labels ----------------------------------------------------------------------------------------------------
     def labels(self, seqs: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -791,6 +825,17 @@ class MotionHint:
         per_sample = combine_sources(err_prev, err_next, output.source_weights)
         has_label = gate[:b] | gate[b:]
         n_lab = int(has_label.sum())
+        if self.unlabelled == "skip" and n_lab == 0:
+            # no sample of the batch has a label: the trainer skips the batch (no optimizer step), as the
+            # authors' script does; the Pose Manager still takes its predictions (step_callback)
+            lo = float(origin.detach())
+            logs = {"loss_origin": lo, "loss_motion": 0.0, "weighted_origin": 0.0, "weighted_motion": 0.0,
+                    "w_origin": float(self.mlra.weights[0]), "w_motion": float(self.mlra.weights[1]),
+                    "labelled_share": 0.0, "labelled_pair_share": 0.0, "labelled_pairs": 0.0,
+                    "valid_pairs": float(valid.sum()),
+                    "mean_confidence": float(conf[valid].mean()) if valid.any() else nan, "motion_loss_share": 0.0}
+            self._record(step, logs, skipped=True)
+            return None, logs
         if self.unlabelled == "keep" or n_lab == b:
             motion = per_sample.mean()
             counted = [b, n_lab]
@@ -818,7 +863,8 @@ class MotionHint:
         if self.ablation.mlra and counted[0] > 0:
             # MLRA sees the motion loss per labelled sample: the zeros of unlabelled ones would lower its mean and
             # inflate its weight in proportion (rare labels, a photometric weight near zero)
-            self.mlra.observe([lo, lm * counted[0] / n_lab if n_lab else 0.0], counted)
+            epoch = step // self.steps_per_epoch if self.steps_per_epoch else 0
+            self.mlra.observe([lo, lm * counted[0] / n_lab if n_lab else 0.0], counted, epoch=epoch)
         return total, logs
 
     def step_callback(self, batch: Mapping[str, Any], output: Any, step: int) -> None:
@@ -832,8 +878,9 @@ class MotionHint:
         self.pm.update(batch["sequence"], batch["frame"], both[:, :6], both[:, 6:12], both[:, 12],
                        batch.get("flip"), side=self.side)
 
-    def _record(self, step: int, logs: Mapping[str, float]) -> None:
+    def _record(self, step: int, logs: Mapping[str, float], skipped: bool = False) -> None:
         self.history["step"].append(int(step))
+        self.history.setdefault("skipped", []).append(bool(skipped))
         for k in LOG_KEYS:
             v = float(logs[k])
             self.history[k].append(v if math.isfinite(v) else None)
@@ -844,7 +891,8 @@ class MotionHint:
             vals = [v for v in self.history[key] if v is not None]
             return float(np.mean(vals)) if vals else None
 
-        return {"steps": len(self.history["step"]), "labelled_share": mean("labelled_share"),
+        return {"steps": len(self.history["step"]), "skipped_batches": int(sum(self.history.get("skipped", []))),
+                "labelled_share": mean("labelled_share"),
                 "labelled_pair_share": mean("labelled_pair_share"),
                 "mean_confidence": mean("mean_confidence"), "loss_origin": mean("loss_origin"),
                 "loss_motion": mean("loss_motion"), "motion_loss_share": mean("motion_loss_share"),
@@ -920,11 +968,16 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
                 fill_stats = {**fill_stats, "cached_to": str(cache)}
     if ppnet is not None:
         ppnet.cpu()          # tiny: on the CPU it costs less than the kernel launches it would need on a GPU
+    train_cfg = cfg.train_config(seed)
+    from motionhint.ssmvo.trainer import EpochBatchSampler, dist_info
+
+    info = dist_info()
+    steps_per_epoch = EpochBatchSampler(len(dataset), train_cfg.batch_size, seed, info.world_size, info.rank,
+                                        train_cfg.max_steps_per_epoch).steps_per_epoch
     mh = MotionHint(ablation, pm, cfg.make_mlra(ablation),
                     ppnet=ppnet if ablation.label_source == "ppnet" else None, centralize=centralize,
-                    gt_poses=gt_poses, side=side, unlabelled=cfg.unlabelled)
+                    gt_poses=gt_poses, side=side, unlabelled=cfg.unlabelled, steps_per_epoch=steps_per_epoch)
     t1 = time.perf_counter()
-    train_cfg = cfg.train_config(seed)
     train_history = train(system, dataset, train_cfg, out_dir=out_dir, resume_dir=resume_dir,
                           device=device, tracker=tracker, loss_hook=mh.loss_hook, step_callback=mh.step_callback,
                           progress=progress, extra_state=mh)

@@ -22,7 +22,12 @@ starts afresh.
 
 Hooks: ``loss_hook(batch, output, step) -> (total_loss, logs)`` replaces the default total (``output.loss``),
 e.g. to add MotionHint's motion loss; ``step_callback(batch, output, step)`` runs after each optimizer step
-(the Pose Manager update). ``step`` is the 0-based global step.
+(the Pose Manager update). ``step`` is the 0-based global step. A hook that returns ``None`` as the total
+skips the batch: no ``zero_grad``, no backward pass, no ``optimizer.step()`` (Adam's moments do not move);
+the step callback still runs, the global step still advances, the batch's loss is NaN in ``history["loss"]``
+and it is counted in ``history["skipped_batches"]``, in each epoch's ``skipped_batches`` and in the logged
+``skipped`` metric. Under DDP a batch is skipped when every rank skips it; a rank that skips alone takes part
+in the gradient exchange with a zero loss.
 
 Multi-process training: launched by ``torchrun`` (``WORLD_SIZE > 1``), :func:`train` joins the process
 group (gloo on the CPU, NCCL on CUDA), wraps the whole System in ``DistributedDataParallel`` (so that
@@ -442,7 +447,7 @@ def _resolve(device: Any) -> torch.device:
 
 
 def _new_epoch_acc() -> dict[str, Any]:
-    return {"steps": 0, "loss_sum": 0.0, "terms_sum": {}, "seconds": 0.0, "samples": 0}
+    return {"steps": 0, "loss_sum": 0.0, "terms_sum": {}, "seconds": 0.0, "samples": 0, "skipped": 0}
 
 
 def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str | Path | None = None,
@@ -487,7 +492,7 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
         fingerprint = shared[0]
     history: dict[str, Any] = {"loss": [], "logs": [], "epochs": [], "resumed_at": [],
                                "world_size": info.world_size, "samples": n,
-                               "steps_per_epoch": sampler.steps_per_epoch}
+                               "steps_per_epoch": sampler.steps_per_epoch, "skipped_batches": 0}
     start_epoch, start_step, global_step = 0, 0, 0
     acc = _new_epoch_acc()
     ckpt_path = Path(resume_dir) / CHECKPOINT_NAME if resume_dir is not None else None
@@ -575,19 +580,31 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
                         total, hook_logs = loss_hook(batch, output, global_step)
                     else:
                         total, hook_logs = output.loss, {}
-                    if not torch.isfinite(total.detach()).all():
+                    skip = total is None
+                    if info.distributed:      # skipped only where every rank skips (DDP needs every backward)
+                        flag = torch.tensor([0.0 if skip else 1.0], dtype=torch.float64)
+                        keep.append(flag)
+                        dist.all_reduce(flag)
+                        if skip and float(flag[0]) > 0:
+                            total, skip = output.loss * 0.0, False
+                    if not skip and not torch.isfinite(total.detach()).all():
                         raise MotionHintError(f"the training loss became {float(total.detach())} at epoch "
                                               f"{epoch + 1}, step {step_in_epoch} (global step {global_step})")
-                    optimizer.zero_grad(set_to_none=True)
-                    total.backward()
-                    if cfg.grad_clip > 0:
-                        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                    optimizer.step()
+                    if not skip:
+                        optimizer.zero_grad(set_to_none=True)
+                        total.backward()
+                        if cfg.grad_clip > 0:
+                            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                        optimizer.step()
+                    elif info.distributed:    # every rank skips: release DDP's pending reduction, no step
+                        optimizer.zero_grad(set_to_none=True)
+                        (output.loss * 0.0).backward()
                     if step_callback is not None:
                         step_callback(batch, output, global_step)
 
                     # one collective per step: the losses (averaged over ranks) and the stop flag
-                    values = {"loss": float(total.detach().float().cpu())}
+                    values = {"loss": 0.0 if skip else float(total.detach().float().cpu()),
+                              "skipped": 1.0 if skip else 0.0}
                     for k, v in dict(getattr(output, "terms", {}) or {}).items():
                         s = _scalar(v)
                         if s is not None:
@@ -611,14 +628,18 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
                     dt = now - t_prev
                     t_prev = now
                     acc["steps"] += 1
-                    acc["loss_sum"] += reduced["loss"]
+                    if skip:
+                        acc["skipped"] = acc.get("skipped", 0) + 1
+                        history["skipped_batches"] = history.get("skipped_batches", 0) + 1
+                    else:
+                        acc["loss_sum"] += reduced["loss"]
                     for k, v in reduced.items():
-                        if k != "loss":
+                        if k not in ("loss", "skipped"):
                             acc["terms_sum"][k] = acc["terms_sum"].get(k, 0.0) + v
                     if step_in_epoch > first:        # the first step of a segment waits for worker start-up
                         acc["seconds"] += dt
                         acc["samples"] += cfg.batch_size * info.world_size
-                    history["loss"].append(reduced["loss"])
+                    history["loss"].append(float("nan") if skip else reduced["loss"])
                     global_step += 1
                     bar.update(1)
                     if main:
@@ -646,7 +667,10 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
                 bar.close()
 
                 steps = max(1, acc["steps"])
-                summary = {"epoch": epoch, "lr": lr, "steps": acc["steps"], "loss": acc["loss_sum"] / steps,
+                skipped = int(acc.get("skipped", 0))
+                summary = {"epoch": epoch, "lr": lr, "steps": acc["steps"], "skipped_batches": skipped,
+                           "loss": (acc["loss_sum"] / (acc["steps"] - skipped)) if acc["steps"] > skipped
+                           else None,
                            **{k: v / steps for k, v in sorted(acc["terms_sum"].items())},
                            "seconds": acc["seconds"],
                            "samples_per_s": (acc["samples"] / acc["seconds"]) if acc["seconds"] > 0 else None}
@@ -656,7 +680,9 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
                                          if k != "epoch" and v is not None}, step=global_step)
                 if main and progress:
                     sps = summary["samples_per_s"]
-                    print(f"epoch {epoch + 1}/{cfg.epochs}: loss {summary['loss']:.5f}, lr {lr:.2e}"
+                    loss_txt = "-" if summary["loss"] is None else f"{summary['loss']:.5f}"
+                    print(f"epoch {epoch + 1}/{cfg.epochs}: loss {loss_txt}, lr {lr:.2e}"
+                          + (f", {skipped} batch(es) skipped" if skipped else "")
                           + (f", {sps:.2f} samples/s" if sps else ""), file=sys.stderr)
                 acc = _new_epoch_acc()
                 checkpoint(epoch + 1, 0)

@@ -1,0 +1,221 @@
+"""The paper profile as the authors ran it: skipped unlabelled batches, MLRA's schedule, starting models,
+the "w/o pose centralization" inputs and the resolved profile against docs/paper-profile.md."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from motionhint.finetune import MLRA, AblationConfig, MotionHint, PoseManager
+
+ROOT = Path(__file__).resolve().parents[1]
+S = 64
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+class Recorder:
+    """A tracker with the stage-run API that keeps what it is given."""
+
+    def __init__(self):
+        self.metrics = []
+
+    def log_metrics(self, metrics, step=None):
+        self.metrics.append((step, dict(metrics)))
+
+    def log_image(self, image, name):
+        pass
+
+
+def _system(name="monodepth2", seed=0, size=(S, S)):
+    from motionhint.runtime import seed_everything
+    from motionhint.ssmvo.systems import SystemConfig, build_system
+
+    seed_everything(seed)
+    return build_system(name, SystemConfig(height=size[0], width=size[1]))
+
+
+# --------------------------------------------------------------------------------------------------------------
+# item 3: a batch without any label takes no optimizer step
+# --------------------------------------------------------------------------------------------------------------
+
+def test_trainer_skips_the_step_of_a_batch_the_hook_drops(tmp_kitti):
+    from motionhint.ssmvo.data import TripletDataset
+    from motionhint.ssmvo.trainer import TrainConfig, train
+
+    root = tmp_kitti(sequences={"00": 4, "01": 4}, size=(S, 2 * S))
+    ds = TripletDataset(root, ["00", "01"], S, S, augment=False, seed=0)
+    system = _system()
+    after_first: dict = {}
+
+    def hook(batch, output, step):
+        return (output.loss if step == 0 else None), {"labelled_share": 1.0 if step == 0 else 0.0}
+
+    def callback(batch, output, step):
+        if step == 0:
+            after_first.update({k: v.detach().clone() for k, v in system.named_parameters()})
+
+    rec = Recorder()
+    cfg = TrainConfig(epochs=2, batch_size=2, lr=1e-3, num_workers=0, log_every=1, disp_image_every=0, seed=0)
+    hist = train(system, ds, cfg, device="cpu", tracker=rec, loss_hook=hook, step_callback=callback,
+                 progress=False)
+    assert hist["global_step"] == 4 and hist["skipped_batches"] == 3
+    # Adam took one step: with a step on the second batch its momentum would have moved every weight again
+    # (the batch-norm statistics follow every forward pass in training mode, as in the authors' code)
+    changed = [k for k, v in system.named_parameters() if not torch.equal(v.detach(), after_first[k])]
+    assert not changed, changed[:3]
+    assert not math.isnan(hist["loss"][0]) and all(math.isnan(v) for v in hist["loss"][1:])
+    assert [e["skipped_batches"] for e in hist["epochs"]] == [1, 2]
+    assert hist["epochs"][0]["loss"] == pytest.approx(hist["loss"][0]) and hist["epochs"][1]["loss"] is None
+    logged = {step: m for step, m in rec.metrics if "train/skipped" in m}
+    assert [logged[s]["train/skipped"] for s in (1, 2, 3, 4)] == [0.0, 1.0, 1.0, 1.0]
+    assert [m["epoch/skipped_batches"] for _, m in rec.metrics if "epoch/skipped_batches" in m] == [1, 2]
+
+
+def test_skip_mode_drops_a_batch_without_labels(tmp_kitti):
+    from test_finetune import confident_ppnet, random_motions, tiny_batch
+
+    root = tmp_kitti({"00": 30}, size=(S, S))
+    system = _system(size=(S, S))
+    pm = PoseManager({(0, 2): 30})
+    pm.set_motions(0, random_motions(29, seed=7), np.full(29, 1.0))
+    row = AblationConfig(system="monodepth2", ppnet="unpaired")
+    mlra = MLRA(samples=4)
+    mh = MotionHint(row, pm, mlra, ppnet=confident_ppnet(), unlabelled="skip")
+    early = tiny_batch(root, [5, 6])                 # targets 5..7: no 20-frame window, no label
+    total, logs = mh.loss_hook(early, system(early), 0)
+    assert total is None and logs["labelled_pairs"] == 0
+    assert mlra._count == 0                           # MLRA saw no sample
+    late = tiny_batch(root, [22, 23])
+    total, logs = mh.loss_hook(late, system(late), 1)
+    assert torch.is_tensor(total) and logs["labelled_share"] == 1.0
+    assert mh.history["skipped"] == [True, False] and mh.summary()["skipped_batches"] == 1
+    # keep: the same unlabelled batch keeps its original loss and takes its step
+    keep = MotionHint(row, pm, MLRA(samples=4), ppnet=confident_ppnet(), unlabelled="keep")
+    out = system(early)
+    total, _ = keep.loss_hook(early, out, 0)
+    torch.testing.assert_close(total, 0.5 * out.loss)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# item 4: MLRA as the authors' scripts run it
+# --------------------------------------------------------------------------------------------------------------
+
+class AuthorsRule:
+    """A transcription of the authors' re-balancing (``multilossmanager.py`` with ``trainer.py``'s epoch loop,
+    ``--update_once`` off): a buffer of per-sample losses of the labelled samples, re-balanced once it holds
+    ``period`` samples; lambda ``max(start + slope * epoch, end)``; no normalisation."""
+
+    def __init__(self, period, start=1.0, slope=-1.0, end=-2.0, once=False):
+        self.period, self.start, self.slope, self.end, self.once = period, start, slope, end, once
+        self.w = [0.5, 0.5]
+        self.buffer = []
+        self.initialised = False
+        self.prev_total = None
+        self.prev_loss = None
+
+    def batch(self, origin, motion, epoch):
+        """One batch's per-sample losses of its labelled samples (lists of equal length)."""
+        for a, b in zip(origin, motion):
+            self.buffer.append((a, b))
+        if len(self.buffer) < self.period:
+            return
+        k = len(self.buffer)
+        mean = [sum(r[0] for r in self.buffer) / k, sum(r[1] for r in self.buffer) / k]
+        total = self.w[0] * mean[0] + self.w[1] * mean[1]
+        lam = max(self.start + epoch * self.slope, self.end)
+        if not self.initialised:
+            self.w = [total * self.w[i] / mean[i] for i in range(2)]
+            self.initialised = True
+            self.prev_total = self.w[0] * mean[0] + self.w[1] * mean[1]
+            self.prev_loss = mean
+        elif not self.once:
+            if self.prev_total > 0:
+                for i in range(2):
+                    term = 1 + lam * ((total / self.prev_total) * (self.prev_loss[i] / mean[i]) - 1)
+                    self.w[i] = self.w[i] * min(max(term, 0.5), 2.0)
+            self.prev_total = self.w[0] * mean[0] + self.w[1] * mean[1]
+            self.prev_loss = mean
+        self.buffer = []
+
+
+def recorded_sequence():
+    """Per-batch losses of the labelled samples over 5 epochs of 30 batches of 12 (0-12 labelled a batch):
+    the photometric loss falls slowly, the motion loss fast and then rises, with jumps that hit both clips."""
+    rng = np.random.default_rng(20220523)
+    out = []
+    for epoch in range(5):
+        for b in range(30):
+            t = epoch * 30 + b
+            n = int(rng.integers(0, 13))
+            origin = (0.13 - 0.0002 * t) * (1 + 0.05 * rng.standard_normal(n))
+            motion = (0.02 * math.exp(-t / 25) + 0.001 + 0.0001 * max(0, t - 90)) * rng.uniform(0.2, 3.0, n)
+            if t in (12, 13, 100, 101):
+                motion = motion * 30.0                  # a burst of bad labels
+            out.append((epoch, origin.tolist(), motion.tolist()))
+    return out
+
+
+def test_mlra_replays_the_authors_rule():
+    from motionhint.config import from_dict
+    from motionhint.finetune import FinetuneConfig
+
+    cfg = from_dict(FinetuneConfig, {"mlra_samples": 50, "mlra_mode": "periodic", "mlra_lambda": 1.0,
+                                     "mlra_lambda_slope": -1.0, "mlra_lambda_end": -2.0, "mlra_normalise": False},
+                    "finetune")
+    ours = cfg.make_mlra(AblationConfig(system="monodepth2", ppnet="unpaired"))
+    ref = AuthorsRule(50)
+    trace_ours, trace_ref = [], []
+    for epoch, origin, motion in recorded_sequence():
+        ref.batch(origin, motion, epoch)
+        if origin:       # a batch without labelled samples is skipped: MLRA does not see it
+            ours.observe([float(np.mean(origin)), float(np.mean(motion))], len(origin), epoch=epoch)
+        trace_ours.append(ours.weights.tolist())
+        trace_ref.append(list(ref.w))
+    np.testing.assert_allclose(trace_ours, trace_ref, rtol=1e-12, atol=0)
+    lambdas = [e["lambda"] for e in ours.history]
+    assert ours.updates == len(ours.history) >= 12
+    assert sorted(set(lambdas)) == [-2.0, -1.0, 0.0, 1.0]        # every stage of the schedule was exercised
+    # not renormalised: the weights no longer sum to 1, and the clip bounded some factors at 0.5 and 2
+    assert abs(sum(ours.weights) - 1.0) > 1e-3
+    ratios = [np.asarray(e["after"]) / np.asarray(e["before"]) for e in ours.history[1:]]
+    assert any(np.isclose(r, 2.0).any() for r in ratios) and any(np.isclose(r, 0.5).any() for r in ratios)
+    # the first update equalises the weighted losses
+    first = ours.history[0]
+    assert math.isclose(first["after"][0] * first["means"][0], first["after"][1] * first["means"][1], rel_tol=1e-12)
+    # once (the paper's text) is the authors' --update_once: the equalising update and nothing after it
+    once = MLRA(samples=50, mode="once", normalise=False)
+    ref_once = AuthorsRule(50, once=True)
+    for epoch, origin, motion in recorded_sequence():
+        ref_once.batch(origin, motion, epoch)
+        if origin:
+            once.observe([float(np.mean(origin)), float(np.mean(motion))], len(origin), epoch=epoch)
+    np.testing.assert_allclose(once.weights, ref_once.w, rtol=1e-12)
+    assert once.updates == 1
+
+
+def test_motion_hint_gives_mlra_the_epoch_of_each_step(tmp_kitti):
+    from test_finetune import confident_ppnet, random_motions, tiny_batch
+
+    root = tmp_kitti({"00": 30}, size=(S, S))
+    system = _system(size=(S, S))
+    pm = PoseManager({(0, 2): 30})
+    pm.set_motions(0, random_motions(29, seed=7), np.full(29, 1.0))
+    mlra = MLRA(samples=2, mode="periodic", lam=1.0, lam_slope=-1.0, lam_end=-2.0, normalise=False)
+    mh = MotionHint(AblationConfig(system="monodepth2", ppnet="unpaired"), pm, mlra, ppnet=confident_ppnet(),
+                    unlabelled="skip", steps_per_epoch=2)
+    batch = tiny_batch(root, [22, 23])
+    for step in range(8):
+        mh.loss_hook(batch, system(batch), step)
+    assert [e["epoch"] for e in mlra.history] == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert [e["lambda"] for e in mlra.history] == [1.0, 1.0, 0.0, 0.0, -1.0, -1.0, -2.0, -2.0]
