@@ -147,6 +147,7 @@ pretrain:
     inference_batch_size: 16
     step_stride: 2              # median_step_m samples the motions k -> k+1 for k = 0, 2, 4, ... of every
                                 # training sequence
+    init_epochs: null           # epochs of a system started from init_from (null: train.epochs; 0: import only)
     train:
       epochs: 2
       batch_size: 8
@@ -191,6 +192,8 @@ finetune:
     log_every: 1
     checkpoint_every: 0           # steps between resume checkpoints (0: end of epoch; models/.resume/finetune-*/)
     disp_image_every: 0
+  baseline_train: {}              # train keys overriding the above for the baseline rows (motion_loss: false);
+                                  # the paper's baseline trains ~80 epochs (profiles/paper/finetune.yaml)
   augment: true                   # flips + colour jitter (flipped motions are mirrored back in the Pose Manager)
   cache: true                     # decode a frame when a sample first needs it (20 steps touch few frames)
   fill: pose                      # Pose Manager fill: pose (pose network over every frame pair, cheap) |

@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache, seed=seed)
 
         pre_digest = ft.folder_digest(pre_dir)
-        settings = cfg.resolved(seed)         # train resolved over the fine-tuning defaults
+        settings = cfg.resolved(seed, baseline=not row.motion_loss)   # train resolved over the defaults
         key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
                            "seed": seed, "pretrain": pre_digest, "device": device.type})
         resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"

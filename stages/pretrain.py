@@ -10,6 +10,10 @@ Reads params.yaml (``seed``, ``device``, ``num_threads``, ``dataset``, ``pretrai
   sequences (``median_step_m``) beside the ground truth's (``gt_median_step_m``), depth metrics of the test
   sequences where the dataset has depth.
 
+With ``pretrain.<system>.init_from`` the system starts from that published checkpoint folder and trains
+``pretrain.common.init_epochs`` epochs when that is set (the paper profile: 0, so the stage only converts the
+published weights to the native layout, unchanged, and evaluates them; ``imported: true`` in the metrics).
+
 The resume state lives in ``models/.resume/pretrain-<system>/`` (outside DVC's outputs, which DVC deletes
 before a run) and is removed after success; a run stopped by SIGTERM resumes from it. Under
 ``torchrun --nproc_per_node N stages/pretrain.py ...`` training is data-parallel and rank 0 writes everything.
@@ -123,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
             "throughput_samples_per_s": (samples / seconds) if seconds > 0 else None,
             "train_seconds": train_s,
             "init_from": st.init_from or None,
+            "imported": bool(st.init_from) and history.get("global_step", 0) == 0,
             **scale,
         }
         if depth_metrics:

@@ -219,3 +219,77 @@ def test_motion_hint_gives_mlra_the_epoch_of_each_step(tmp_kitti):
         mh.loss_hook(batch, system(batch), step)
     assert [e["epoch"] for e in mlra.history] == [0, 0, 1, 1, 2, 2, 3, 3]
     assert [e["lambda"] for e in mlra.history] == [1.0, 1.0, 0.0, 0.0, -1.0, -1.0, -2.0, -2.0]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# item 2: starting models -- with init_from and init_epochs 0 the published weights are imported unchanged
+# --------------------------------------------------------------------------------------------------------------
+
+PUBLISHED_FILES = {"monodepth2": ["encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth"],
+                   "scdepth": ["dispnet_model_best.pth.tar", "exp_pose_model_best.pth.tar"]}
+
+
+def _tensors(obj, prefix=""):
+    """Every tensor of a (nested) checkpoint object, by dotted key."""
+    out = {}
+    if torch.is_tensor(obj):
+        out[prefix] = obj
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            out.update(_tensors(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+@pytest.mark.parametrize("name", ["monodepth2", "scdepth"])
+def test_pretrain_imports_published_weights_unchanged(tmp_kitti, tmp_path, name):
+    import json
+    import subprocess
+    import sys
+
+    import yaml
+    from test_inference import _project
+
+    proj = _project(tmp_kitti, tmp_path)
+    published = tmp_path / "published"
+    _system(name, seed=11).save(published)
+    (published / "system.json").unlink()              # a published folder has only the native files
+    params = yaml.safe_load((proj / "params.yaml").read_text())
+    params["pretrain"]["common"]["init_epochs"] = 0
+    params["pretrain"][name]["init_from"] = str(published)
+    (proj / "params.yaml").write_text(yaml.safe_dump(params))
+    env = {**__import__("os").environ, "MOTIONHINT_TRACKING": "0", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, str(ROOT / "stages" / "pretrain.py"), "--system", name, "--no-progress"],
+                          cwd=proj, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    model = proj / "models" / "pretrain" / name
+    for f in PUBLISHED_FILES[name]:
+        a = _tensors(torch.load(published / f, weights_only=True))
+        b = _tensors(torch.load(model / f, weights_only=True))
+        assert a.keys() == b.keys() and a
+        assert not [k for k in a if not torch.equal(a[k], b[k])], f
+    m = json.loads((proj / "metrics" / "pretrain" / f"{name}.json").read_text())
+    assert m["steps"] == 0 and m["epochs"] == 0 and m["imported"] is True and m["init_from"] == str(published)
+    assert (model / "trajectories" / "09.txt").is_file() and "abs_rel" in m["depth"]["mean"]   # evaluated
+    # without init_from, init_epochs does not apply: the system trains its epochs
+    from motionhint.ssmvo.trainer import load_pretrain_settings
+
+    params["pretrain"][name]["init_from"] = ""
+    assert load_pretrain_settings(params, name).train.epochs == 1
+
+
+def test_baseline_rows_train_the_baseline_length():
+    from motionhint.config import from_dict
+    from motionhint.errors import ParamsError
+    from motionhint.finetune import FinetuneConfig
+
+    cfg = from_dict(FinetuneConfig, {"train": {"epochs": 20, "lr": 1e-7, "lr_milestones": [14]},
+                                     "baseline_train": {"epochs": 80, "lr_milestones": [14, 29, 44, 59, 74]}},
+                    "finetune")
+    row, base = cfg.train_config(0), cfg.train_config(0, baseline=True)
+    assert (row.epochs, row.lr, row.lr_milestones) == (20, 1e-7, [14])
+    assert (base.epochs, base.lr, base.lr_milestones) == (80, 1e-7, [14, 29, 44, 59, 74])
+    assert cfg.resolved(0, baseline=True)["train"]["epochs"] == 80 and cfg.resolved(0)["train"]["epochs"] == 20
+    with pytest.raises(ParamsError, match=r"finetune\.baseline_train: unknown key 'epoch'"):
+        from_dict(FinetuneConfig, {"baseline_train": {"epoch": 80}}, "finetune")
+    with pytest.raises(ParamsError, match=r"finetune\.baseline_train\.seed"):
+        from_dict(FinetuneConfig, {"baseline_train": {"seed": 1}}, "finetune")

@@ -10,11 +10,14 @@ finetune:
     max_steps_per_epoch: null
     batch_size: 12
     lr: 1.0e-7
-    lr_milestones: [15]
+    lr_milestones: [14]         # StepLR(15) stepped at the start of every epoch: x0.1 from the 15th epoch on
     lr_gamma: 0.1
     num_workers: 4
     log_every: 10
     checkpoint_every: 1000
+  baseline_train:               # the paper's baseline: the published model trained on for ~80 epochs
+    epochs: 80
+    lr_milestones: [14, 29, 44, 59, 74]
   cache: true
   fill: forward
   unlabelled: skip

@@ -126,7 +126,9 @@ class FinetuneConfig:
 
     ``train`` holds the shared trainer's settings, the keys of :class:`motionhint.ssmvo.trainer.TrainConfig`
     as in ``pretrain.common.train``, over the fine-tuning defaults :data:`TRAIN_DEFAULTS` (one short epoch,
-    batch 4, lr 1e-5); the seed is the top-level ``seed``. The embedded default is
+    batch 4, lr 1e-5); the seed is the top-level ``seed``. ``baseline_train`` overrides ``train`` key by key
+    for the baseline rows (``motion_loss: false``): the paper's baseline is the published model trained on
+    for ~80 epochs at the fine-tuning rate (the authors, MotionHint issue 1), longer than the rows' 20. The embedded default is
     sized so that the 14 fine-tunes fit the ~34-minute pipeline on two CPU cores (see params.yaml); the paper
     profile sets the authors' values (lr 1e-7, batch 12, 20 epochs, x0.1 at epoch 15, MLRA after 1250
     samples).
@@ -151,6 +153,7 @@ class FinetuneConfig:
     """
 
     train: dict[str, Any] = field(default_factory=dict)
+    baseline_train: dict[str, Any] = field(default_factory=dict)
     augment: bool = True
     cache: Any = "memory"
     fill: Literal["forward", "pose"] = "forward"
@@ -167,10 +170,13 @@ class FinetuneConfig:
     mlra_initial: list[float] = field(default_factory=lambda: [0.5, 0.5])
 
     def validate(self, where: str) -> None:
-        if "seed" in self.train:
-            raise ParamsError(f"{where}.train.seed: every fine-tune uses the top-level seed; set that instead",
-                              "params.yaml")
+        for key in ("train", "baseline_train"):
+            if "seed" in getattr(self, key):
+                raise ParamsError(f"{where}.{key}.seed: every fine-tune uses the top-level seed; set that instead",
+                                  "params.yaml")
         require(self.train_config(0, where).epochs >= 1, f"{where}.train.epochs", "must be >= 1")
+        require(self.train_config(0, where, baseline=True).epochs >= 1, f"{where}.baseline_train.epochs",
+                "must be >= 1")
         require(self.cache in (False, True, "memory"), f"{where}.cache", "must be false, true or 'memory'")
         require(self.predict_batch >= 1, f"{where}.predict_batch", "must be >= 1")
         require(self.depth_stride >= 1, f"{where}.depth_stride", "must be >= 1")
@@ -181,19 +187,22 @@ class FinetuneConfig:
         require(len(self.mlra_initial) == 2 and all(w > 0 for w in self.mlra_initial),
                 f"{where}.mlra_initial", "must be two positive weights")
 
-    def train_config(self, seed: int, where: str = "finetune") -> Any:
+    def train_config(self, seed: int, where: str = "finetune", baseline: bool = False) -> Any:
         """The shared trainer's :class:`~motionhint.ssmvo.trainer.TrainConfig`: ``train`` over
-        :data:`TRAIN_DEFAULTS`, with ``seed``."""
+        :data:`TRAIN_DEFAULTS`, with ``seed``; for a baseline row (``baseline``) ``baseline_train`` over that."""
         from motionhint.config import from_dict
         from motionhint.ssmvo.trainer import TrainConfig
 
-        return from_dict(TrainConfig, {**TRAIN_DEFAULTS, **self.train, "seed": int(seed)}, f"{where}.train")
+        over = {**self.train, **self.baseline_train} if baseline else self.train
+        return from_dict(TrainConfig, {**TRAIN_DEFAULTS, **over, "seed": int(seed)},
+                         f"{where}.{'baseline_train' if baseline and self.baseline_train else 'train'}")
 
-    def resolved(self, seed: int) -> dict[str, Any]:
-        """These settings as plain data, ``train`` resolved (what runs are logged and hashed with)."""
+    def resolved(self, seed: int, baseline: bool = False) -> dict[str, Any]:
+        """These settings as plain data, ``train`` resolved for a MotionHint row or, with ``baseline``, a
+        baseline row (what runs are logged and hashed with)."""
         from motionhint.config import to_dict
 
-        return {**to_dict(self), "train": to_dict(self.train_config(seed))}
+        return {**to_dict(self), "train": to_dict(self.train_config(seed, baseline=baseline))}
 
     def make_mlra(self, ablation: AblationConfig) -> MLRA:
         return MLRA(samples=self.mlra_samples, mode=self.mlra_mode, lam=self.mlra_lambda,
@@ -968,7 +977,7 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
                 fill_stats = {**fill_stats, "cached_to": str(cache)}
     if ppnet is not None:
         ppnet.cpu()          # tiny: on the CPU it costs less than the kernel launches it would need on a GPU
-    train_cfg = cfg.train_config(seed)
+    train_cfg = cfg.train_config(seed, baseline=not ablation.motion_loss)
     from motionhint.ssmvo.trainer import EpochBatchSampler, dist_info
 
     info = dist_info()

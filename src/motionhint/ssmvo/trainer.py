@@ -125,8 +125,11 @@ class PretrainCommon:
     inference_batch_size: int = 16
     step_stride: int = 1           # median_step_m uses the motions k -> k + 1 for k = 0, stride, 2 stride, ...
     train: dict[str, Any] = field(default_factory=dict)   # TrainConfig keys
+    # epochs of a system started from init_from (null: train.epochs); 0 imports the published weights unchanged
+    init_epochs: int | None = None
 
     def validate(self, where: str) -> None:
+        require(self.init_epochs is None or self.init_epochs >= 0, f"{where}.init_epochs", "must be >= 0 or null")
         for k in ("height", "width"):
             v = getattr(self, k)
             require(v >= 64 and v % 32 == 0, f"{where}.{k}", f"must be a multiple of 32 and at least 64 (the "
@@ -174,7 +177,9 @@ def load_pretrain_settings(params: dict[str, Any], system: str) -> PretrainSetti
 
     The training seed defaults to the top-level ``seed``; the model's height and width are
     ``pretrain.<system>.height/width`` when set, else ``pretrain.common``'s (setting them under ``model`` is
-    an error). The fine-tuner reads the same settings.
+    an error). A system with ``init_from`` trains ``pretrain.common.init_epochs`` epochs when that is set (0:
+    the published weights are imported unchanged, as the authors fine-tune the published model directly).
+    The fine-tuner reads the same settings.
     """
     from motionhint.config import get_section
     from motionhint.errors import ParamsError
@@ -192,7 +197,10 @@ def load_pretrain_settings(params: dict[str, Any], system: str) -> PretrainSetti
     width = own.width if own.width is not None else common.width
     model = from_dict(SystemConfig, {**own.model, "height": height, "width": width}, f"pretrain.{system}.model")
     seed = params.get("seed", 0)
-    train_cfg = from_dict(TrainConfig, {"seed": seed, **common.train, **own.train}, f"pretrain.{system}.train")
+    train_over = {"seed": seed, **common.train, **own.train}
+    if own.init_from and common.init_epochs is not None:
+        train_over["epochs"] = common.init_epochs
+    train_cfg = from_dict(TrainConfig, train_over, f"pretrain.{system}.train")
     return PretrainSettings(system=system, height=height, width=width, augment=common.augment,
                             cache=common.cache, inference_batch_size=common.inference_batch_size,
                             step_stride=common.step_stride, init_from=own.init_from, model=model,
