@@ -87,13 +87,14 @@ def main(argv: list[str] | None = None) -> int:
         pre_dir = Path(args.pretrain) / row.system
         system = load_system(pre_dir, row.system)
         height, width = system.cfg.height, system.cfg.width
-        ppnet_model, centralize = None, True
+        ppnet_model, centralize = None, "middle"
         if row.motion_loss and row.label_source == "ppnet":
-            from motionhint.ppnet import load_ppnet, read_ppnet_info
+            from motionhint.ppnet import centralize_mode, load_ppnet, read_ppnet_info
 
             ppnet_dir = Path(args.ppnet) / row.ppnet
             ppnet_model = load_ppnet(ppnet_dir)
-            centralize = bool(read_ppnet_info(ppnet_dir).get("centralize", True))
+            info = read_ppnet_info(ppnet_dir)
+            centralize = centralize_mode(info.get("centralize_mode", info.get("centralize", True)))
         gt = (ft.ground_truth_poses(root, train_seqs)
               if row.motion_loss and row.label_source == "ground_truth" else None)
         dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache, seed=seed)

@@ -293,3 +293,105 @@ def test_baseline_rows_train_the_baseline_length():
         from_dict(FinetuneConfig, {"baseline_train": {"epoch": 80}}, "finetune")
     with pytest.raises(ParamsError, match=r"finetune\.baseline_train\.seed"):
         from_dict(FinetuneConfig, {"baseline_train": {"seed": 1}}, "finetune")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# item 1: "w/o pose centralization" feeds PPnet the poses measured from the start of the sequence
+# --------------------------------------------------------------------------------------------------------------
+
+class RecordingPPNet(torch.nn.Module):
+    """A real PPNet that keeps the poses it was given."""
+
+    def __init__(self):
+        super().__init__()
+        from motionhint.ppnet import PPNet
+
+        torch.manual_seed(0)
+        self.net = PPNet()
+        self.seq_len = self.net.seq_len
+        self.seen = []
+
+    def forward(self, poses):
+        self.seen.append(poses.detach().clone())
+        return self.net(poses)
+
+
+def test_training_windows_without_centralization_start_at_the_sequence_start():
+    from test_ppnet import car_poses
+
+    from motionhint import geometry as geo
+    from motionhint import ppnet
+
+    G = car_poses(80, seed=5)
+    G = np.linalg.inv(G[7])[None] @ G                 # frame 0 is not the identity
+    seg = ppnet.Segment("s", "00", G)
+    start = ppnet.make_windows([seg], 20, centralize=False)
+    first = ppnet.make_windows([seg], 20, centralize="first")
+    middle = ppnet.make_windows([seg], 20, centralize=True)
+    for s in (0, 13, len(start) - 1):
+        from0 = np.linalg.inv(G[0]) @ G[s: s + 21]
+        np.testing.assert_allclose(start.inputs[s], geo.se3_to_vec(from0[:20]), atol=1e-9)
+        np.testing.assert_allclose(start.targets[s], geo.se3_to_vec(from0[20]), atol=1e-9)
+        np.testing.assert_allclose(start.refs[s], G[0])
+        from_s = np.linalg.inv(G[s]) @ G[s: s + 21]
+        np.testing.assert_allclose(first.inputs[s], geo.se3_to_vec(from_s[:20]), atol=1e-9)
+        np.testing.assert_allclose(middle.inputs[s, 10], 0.0, atol=1e-12)
+    # the start form grows with the distance travelled; the first-frame form stays bounded
+    assert np.abs(start.inputs[-1, :, 2]).max() > 3 * np.abs(first.inputs[-1, :, 2]).max()
+    assert ppnet.centralize_mode(False) == "start" and ppnet.centralize_mode(True) == "middle"
+    with pytest.raises(ValueError, match="true or false"):
+        ppnet.centralize_mode("none")
+
+
+def test_pseudo_label_from_the_sequence_start_recovers_constant_velocity():
+    from motionhint import geometry as geo
+    from motionhint import ppnet
+
+    v = np.array([0.05, -0.01, 1.2, 0.003, 0.04, -0.002])
+    rel = torch.tensor(np.tile(v, (2, 19, 1)))
+    k = np.array([3, 40])                                      # the windows start at frames 3 and 40
+    step = geo.vec_to_se3(v)
+    origin = np.stack([np.linalg.matrix_power(step, int(i)) for i in k])
+    model = ppnet.PPNet().double()
+    for target_k in k:
+        with torch.no_grad():
+            for head in (model.fn_mean, model.fn_variance):
+                head.weight.zero_()
+            model.fn_mean.bias.copy_(torch.tensor(geo.se3_to_vec(np.linalg.matrix_power(step, int(target_k) + 20))))
+            model.fn_variance.bias.fill_(-8.0)
+            label, _ = ppnet.pseudo_label(model, rel, centralize="start", origin=torch.tensor(origin))
+        row = int(np.flatnonzero(k == target_k)[0])
+        np.testing.assert_allclose(label[row].numpy(), v, atol=1e-8)
+
+
+@pytest.mark.parametrize("mode", [False, "first", True])
+def test_fine_tuning_feeds_ppnet_the_training_form(mode):
+    """The poses PPnet gets in fine-tuning (from the Pose Manager's motions) are those of its training windows
+    cut from the same trajectory: measured from the sequence start (false), from the window's first frame
+    (first) or centred (true)."""
+    from test_ppnet import car_poses
+
+    from motionhint import geometry as geo
+    from motionhint import ppnet
+
+    n = 90
+    G = car_poses(n, seed=9)
+    pm = PoseManager({(4, 2): n})
+    pm.set_motions(4, geo.se3_to_vec(geo.absolute_to_relative(G)))
+    net = RecordingPPNet()
+    mh = MotionHint(AblationConfig(system="monodepth2", ppnet="x"), pm, MLRA(), ppnet=net, centralize=mode)
+    targets = np.array([20, 47, 89])
+    _, _, valid = mh.labels(np.array([4, 4, 4]), targets)
+    assert valid.all()
+    fed = net.seen[-1].double().numpy()
+    ws = ppnet.make_windows([ppnet.Segment("s", "04", G)], 20, centralize=mode)
+    np.testing.assert_allclose(fed, ws.inputs[targets - 20], rtol=1e-4, atol=2e-3)
+    if mode is False:
+        assert np.abs(fed[2, -1, 2]) > 50                      # ~ the distance driven since frame 0
+    # a gap in the chain before the window invalidates the start form only
+    pm2 = PoseManager({(4, 2): n})
+    pm2.load_state_dict({**pm.state_dict(), "4_2_filled": np.arange(n) != 5})     # entry 5 never written
+    mh2 = MotionHint(AblationConfig(system="monodepth2", ppnet="x"), pm2, MLRA(), ppnet=RecordingPPNet(),
+                     centralize=mode)
+    _, _, valid2 = mh2.labels(np.array([4]), np.array([47]))
+    assert bool(valid2[0]) is (mode is not False)

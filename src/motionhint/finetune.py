@@ -388,6 +388,36 @@ class PoseManager:
                 valid[i] = True
         return out, valid
 
+    def start_poses(self, seqs: Any, frames: Any, side: int = 2) -> tuple[np.ndarray, np.ndarray]:
+        """The pose of each frame ``f`` relative to its sequence's frame 0, chained from the stored motions
+        ``rel_1 @ ... @ rel_f`` (``[B, 4, 4]`` float64), and whether entries ``1..f`` are all filled (else the
+        identity). The "w/o pose centralization" inputs: PPnet sees the poses measured from the start."""
+        from motionhint import geometry
+
+        seqs = _as_numpy(seqs, np.int64).reshape(-1)
+        frames = _as_numpy(frames, np.int64).reshape(-1)
+        out = np.broadcast_to(np.eye(4), (len(frames), 4, 4)).copy()
+        valid = np.zeros(len(frames), dtype=bool)
+        for seq in np.unique(seqs):
+            key = self._key(seq, side)
+            rows = np.flatnonzero(seqs == seq)
+            n = self._rel[key].shape[0]
+            f = frames[rows]
+            inside = (f >= 0) & (f < n)
+            # filled_upto[k]: entries 1..k all filled (k = 0: nothing needed)
+            filled = self._filled[key].copy()
+            filled[0] = True
+            ok_prefix = np.cumprod(filled).astype(bool)
+            top = int(f[inside].max()) if inside.any() else 0
+            chain = np.broadcast_to(np.eye(4), (top + 1, 4, 4)).copy()
+            if top >= 1:
+                chain[1:] = _cumprod_se3(geometry.vec_to_se3(self._rel[key][1:top + 1].astype(np.float64)))
+            for r, fr, ins in zip(rows, f, inside):
+                if ins and ok_prefix[fr]:
+                    out[r] = chain[fr]
+                    valid[r] = True
+        return out, valid
+
     # -- the initial pass ------------------------------------------------------------------------------------------
     def fill(self, system: Any, dataset: Any, batch_size: int, device: Any = "cpu",
              num_workers: int = 0) -> dict[str, Any]:
@@ -443,6 +473,16 @@ class PoseManager:
             self._rel[key][...] = rel
             self._loss[key][...] = loss
             self._filled[key][...] = filled
+
+
+def _cumprod_se3(M: np.ndarray) -> np.ndarray:
+    """Left-to-right cumulative products ``M_0 @ ... @ M_k`` of ``M[n, 4, 4]`` (a log-depth scan)."""
+    M = np.array(M, dtype=np.float64)
+    d = 1
+    while d < len(M):
+        M[d:] = M[:-d] @ M[d:]
+        d *= 2
+    return M
 
 
 def _to_device(batch: Mapping[str, Any], device: Any) -> dict[str, Any]:
@@ -723,7 +763,9 @@ class MotionHint:
     also the trainer's ``extra_state`` (Pose Manager, MLRA and the per-step history survive a resume).
 
     ``ppnet``: the frozen PPnet (labels from ``label_source="ppnet"``), run in eval mode without gradients;
-    ``centralize``: whether that PPnet was trained on centred windows (``ppnet.json``). ``gt_poses``:
+    ``centralize``: the reference frame that PPnet was trained with (``ppnet.json``; true = ``middle``, false
+    = ``start``: the window's poses measured from the sequence start, chained by the Pose Manager from frame 1
+    on; ``first``: from the window's first frame, see :mod:`motionhint.ppnet`). ``gt_poses``:
     ``{sequence number: [N, 4, 4] ground-truth poses}`` for ``label_source="ground_truth"``.
     With ``ablation.motion_loss`` off (the baseline) the hook returns ``output.loss`` unchanged and only logs.
     ``steps_per_epoch``: the trainer's steps per epoch, so that MLRA knows the epoch of a step (its lambda
@@ -739,7 +781,7 @@ class MotionHint:
     """
 
     def __init__(self, ablation: AblationConfig, pose_manager: PoseManager | None, mlra: MLRA,
-                 ppnet: Any = None, centralize: bool = True, gt_poses: Mapping[int, np.ndarray] | None = None,
+                 ppnet: Any = None, centralize: Any = True, gt_poses: Mapping[int, np.ndarray] | None = None,
                  side: int = 2, unlabelled: str = "keep", steps_per_epoch: int | None = None):
         if unlabelled not in ("keep", "skip"):
             raise ValueError(f"MotionHint: unlabelled must be 'keep' or 'skip', got {unlabelled!r}")
@@ -749,7 +791,9 @@ class MotionHint:
         self.pm = pose_manager
         self.mlra = mlra
         self.ppnet = ppnet
-        self.centralize = bool(centralize)
+        from motionhint.ppnet import centralize_mode
+
+        self.centralize = centralize_mode(centralize)
         self.side = int(side)
         self.gt = {int(k): np.asarray(v, dtype=np.float64) for k, v in (gt_poses or {}).items()}
         if ablation.motion_loss:
@@ -777,6 +821,12 @@ class MotionHint:
 
         assert self.pm is not None
         rel, valid = self.pm.windows(seqs, targets, side=self.side)
+        origin = None
+        if self.ablation.label_source == "ppnet" and self.centralize == "start":
+            # "w/o pose centralization": the window's poses measured from the sequence start, chained by the
+            # Pose Manager from frame 1 on (the window's first frame is T - 20)
+            origin, known = self.pm.start_poses(seqs, np.asarray(targets) - WINDOW, side=self.side)
+            valid = valid & known
         b = len(targets)
         label = np.zeros((b, 6), dtype=np.float32)
         conf = np.zeros(b, dtype=np.float32)
@@ -789,7 +839,8 @@ class MotionHint:
             p = next(self.ppnet.parameters())
             with torch.no_grad():
                 lab, u = pseudo_label(self.ppnet, torch.from_numpy(rel[idx]).to(p.device, p.dtype),
-                                      centralize=self.centralize)
+                                      centralize=self.centralize,
+                                      origin=None if origin is None else torch.from_numpy(origin[idx]))
                 c = confidence_from_uncertainty(u, self.ablation.use_uncertainty)
             label[idx] = lab.float().cpu().numpy()
             conf[idx] = c.float().cpu().numpy()
@@ -936,7 +987,7 @@ class FinetuneResult:
 
 
 def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: FinetuneConfig, seed: int, *,
-                 ppnet: Any = None, centralize: bool = True, gt_poses: Mapping[int, np.ndarray] | None = None,
+                 ppnet: Any = None, centralize: Any = True, gt_poses: Mapping[int, np.ndarray] | None = None,
                  out_dir: str | Path | None = None, resume_dir: str | Path | None = None, device: Any = "cpu",
                  tracker: Any = None, progress: bool = True, fill_cache: str | Path | None = None) -> FinetuneResult:
     """Fine-tune a loaded (pre-trained) ``system`` on ``dataset`` as row ``ablation`` prescribes.

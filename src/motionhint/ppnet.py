@@ -15,16 +15,17 @@ Windows
     in the frame of a reference frame of the window, ``T_{ref<-f} = inv(G_ref) @ G_f``, and written as a
     6-vector ``[tx, ty, tz, rx, ry, rz]`` (axis-angle rotation); the target is expressed the same way.
 
-    * Pose centralization on: the reference is the middle input frame, index ``seq_len // 2`` (10), which
-      becomes the identity (the paper's "pose centralization").
-    * Pose centralization off: the reference is the *first* frame of the window (index 0). This is what
-      chaining the 19 relative motions of a window from the identity gives, i.e. the natural input when
-      centralization is switched off in phase 3, where only relative motions are known. It keeps the input
-      independent of where the window lies in its sequence (absolute poses would make it depend on the
-      distance travelled since the sequence start, which phase 3 cannot know), so the ablation isolates the
-      choice of the reference frame: with the first frame as the origin, the accumulated error of the
-      predicted motions grows over the whole window instead of outwards from its centre, and the poses to
-      be learned span twice the distance.
+    ``centralize`` (a variant's switch, and ``ppnet.json``'s) selects the reference frame:
+
+    * ``middle`` (``true``): the middle input frame, index ``seq_len // 2`` (10), which becomes the identity
+      (the paper's "pose centralization").
+    * ``start`` (``false``, the paper's "w/o pose centralization"): the start of the trajectory, i.e. the poses
+      as measured from the beginning of the drive, with all the drift accumulated since then. In PPnet
+      training the reference is the first pose of the window's segment (a ground-truth sequence is one
+      segment, so its frame 0); in phase 3 the Pose Manager chains every stored motion from frame 1 on to
+      the window (``origin`` of :func:`window_inputs` / :func:`pseudo_label`).
+    * ``first``: the first frame of the window (index 0), a bounded local re-basing like ``middle`` that
+      only moves the origin to the window's end; what chaining a window's 19 motions from the identity gives.
 
 Scale augmentation
     Each training window has all its translations (inputs and target) multiplied by one factor drawn
@@ -83,6 +84,7 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = [
     "ModelParams", "TrainParams", "SetupEntry", "VariantParams", "PPnetParams", "parse_ppnet_params",
     "PPNet", "ppnet_loss", "centre_index", "centralize_relative", "window_inputs", "pseudo_label",
+    "CENTRALIZE_MODES", "centralize_mode",
     "uncertainty", "confidence", "Segment", "WindowSet", "make_windows", "scale_windows", "split_windows",
     "median_step", "load_segments", "read_pretrain_metrics", "auto_scale_range", "resolve_scale_range",
     "system_scales", "reference_scale", "TrainResult", "train_ppnet", "predict", "evaluate_windows",
@@ -174,12 +176,14 @@ class VariantParams:
     """``ppnet.variants.<name>``: where the training poses come from and the two switches."""
 
     setup: list[SetupEntry]
-    centralize: bool = True
+    centralize: Any = True       # true (= middle) | false (= start) | middle | first | start
     scale_augmentation: bool = True
     scale_range: list[float] | Literal["auto"] = "auto"
 
     def validate(self, where: str) -> None:
         require(len(self.setup) > 0, f"{where}.setup", "must list at least one source")
+        require(isinstance(self.centralize, bool) or self.centralize in CENTRALIZE_MODES, f"{where}.centralize",
+                f"expected true or false, or one of {', '.join(CENTRALIZE_MODES)}; got {self.centralize!r}")
         if not isinstance(self.scale_range, str):
             require(len(self.scale_range) == 2, f"{where}.scale_range",
                     f"must be [lo, hi] or 'auto', got {self.scale_range}")
@@ -270,9 +274,23 @@ def ppnet_loss(mean: torch.Tensor, logvar: torch.Tensor, target: torch.Tensor,
 # Phase-3 geometry: relative motions -> window poses, pseudo labels, confidence
 # ==============================================================================================================
 
-def centre_index(seq_len: int, centralize: bool) -> int:
-    """Index of the window's reference frame: the middle input frame (``seq_len // 2``) or the first one."""
-    return seq_len // 2 if centralize else 0
+CENTRALIZE_MODES = ("middle", "first", "start")
+
+
+def centralize_mode(value: Any) -> str:
+    """The reference-frame mode of a ``centralize`` setting: ``true`` -> ``middle``, ``false`` -> ``start``
+    (the paper's "without pose centralization"), or one of :data:`CENTRALIZE_MODES` as it is."""
+    if isinstance(value, bool):
+        return "middle" if value else "start"
+    if isinstance(value, str) and value in CENTRALIZE_MODES:
+        return value
+    raise ValueError(f"centralize must be true or false, or one of {', '.join(CENTRALIZE_MODES)}; got {value!r}")
+
+
+def centre_index(seq_len: int, centralize: Any) -> int:
+    """Index of the window frame the chained poses start from: the middle input frame (``seq_len // 2``) or
+    the first one (``first``, and ``start``, whose poses are then re-based on the trajectory's start)."""
+    return seq_len // 2 if centralize_mode(centralize) == "middle" else 0
 
 
 def _cumprod_torch(M: torch.Tensor) -> torch.Tensor:
@@ -345,21 +363,39 @@ def _check_rel(rel: Any, name: str) -> None:
         raise ValueError(f"{name}: expected relative motions [..., n, 6], got {list(shape)}")
 
 
-def window_inputs(rel: Any, centralize: bool = True) -> Any:
+def _from_origin(R: Any, t: Any, origin: Any) -> tuple[Any, Any]:
+    """``origin[..., 4, 4] @ (R, t)`` for every frame: window poses re-based on the trajectory's start."""
+    if hasattr(R, "detach"):
+        o = torch.as_tensor(origin, dtype=R.dtype, device=R.device)
+        Ro, to = o[..., None, :3, :3], o[..., None, :3, 3]
+        return Ro @ R, to + (Ro @ t[..., None])[..., 0]
+    o = np.asarray(origin, dtype=np.float64)
+    Ro, to = o[..., None, :3, :3], o[..., None, :3, 3]
+    return Ro @ R, to + np.einsum("...ij,...j->...i", Ro, t)
+
+
+def window_inputs(rel: Any, centralize: Any = True, origin: Any = None) -> Any:
     """The ``n + 1`` window poses (6-vectors) from ``n`` relative motions ``rel[..., n, 6]``.
 
-    ``rel[..., k-1, :] = vec(inv(G_{k-1}) @ G_k)`` for the frames ``0..n`` before the target. With
-    ``centralize`` the poses are ``T_{c<-f}`` with ``c = (n + 1) // 2`` (10 for 19 motions); without, they are
-    relative to the first frame. torch tensors (differentiable) or numpy arrays (float64) in, same kind out.
+    ``rel[..., k-1, :] = vec(inv(G_{k-1}) @ G_k)`` for the frames ``0..n`` before the target. ``middle``
+    (``true``): the poses are ``T_{c<-f}`` with ``c = (n + 1) // 2`` (10 for 19 motions); ``first``: relative
+    to the window's first frame; ``start`` (``false``): ``origin[..., 4, 4] @ T_{0<-f}``, with ``origin`` the
+    pose of the window's first frame relative to the trajectory's start (None: the window starts there).
+    torch tensors (differentiable) or numpy arrays (float64) in, same kind out.
     """
     _check_rel(rel, "window_inputs")
     n = rel.shape[-2]
-    centre = centre_index(n + 1, centralize)
+    mode = centralize_mode(centralize)
+    centre = centre_index(n + 1, mode)
     if isinstance(rel, np.ndarray) or not hasattr(rel, "detach"):
         rel = np.asarray(rel, dtype=np.float64)
         R, t = _chain_numpy(rel, centre)
+        if mode == "start" and origin is not None:
+            R, t = _from_origin(R, t, origin)
         return np.concatenate([t, geo.matrix_to_axis_angle(R)], -1)
     R, t = _chain_torch(rel, centre)
+    if mode == "start" and origin is not None:
+        R, t = _from_origin(R, t, origin)
     return torch.cat([t, geo.matrix_to_axis_angle_torch(R)], -1)
 
 
@@ -389,11 +425,13 @@ def confidence(u: Any) -> Any:
     return np.exp(-c * np.asarray(u, dtype=np.float64))
 
 
-def pseudo_label(model: Any, rel: torch.Tensor, centralize: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+def pseudo_label(model: Any, rel: torch.Tensor, centralize: Any = True,
+                 origin: Any = None) -> tuple[torch.Tensor, torch.Tensor]:
     """PPnet's pseudo label for the motion (target-1 -> target) and its uncertainty.
 
     ``rel[B, seq_len - 1, 6]`` are the relative motions (project convention) between the ``seq_len`` frames
-    before the target. The window poses are built as in training (centred or first-frame relative), PPnet
+    before the target. The window poses are built as in training (:func:`window_inputs`; ``origin[B, 4, 4]``
+    for ``start``: the pose of the window's first frame relative to the trajectory's start), PPnet
     predicts the target's pose ``SE(mean) = T_{c<-t}``, and the label is
     ``vec(inv(T_{c<-t-1}) @ SE(mean)) = vec(T_{t-1<-t})``, i.e. in the same convention as ``rel``.
     Returns ``(label[B, 6], u[B])`` with ``u = sum_j exp(logvar_j)``, in ``rel``'s dtype. Differentiable in
@@ -405,8 +443,11 @@ def pseudo_label(model: Any, rel: torch.Tensor, centralize: bool = True) -> tupl
     if n + 1 != seq_len:
         raise ValueError(f"pseudo_label: the model reads {seq_len} poses, so it needs {seq_len - 1} relative "
                          f"motions, got {n}")
-    centre = centre_index(n + 1, centralize)
+    mode = centralize_mode(centralize)
+    centre = centre_index(n + 1, mode)
     R, t = _chain_torch(rel, centre)
+    if mode == "start" and origin is not None:
+        R, t = _from_origin(R, t, origin)
     poses = torch.cat([t, geo.matrix_to_axis_angle_torch(R)], -1)
     p = next(model.parameters())
     mean, logvar = model(poses.to(dtype=p.dtype, device=p.device))
@@ -451,7 +492,7 @@ class WindowSet:
     start: np.ndarray
     names: list[str]
     sequences: list[str]
-    centralize: bool
+    centralize: Any            # the variant's setting (true / false / a mode of CENTRALIZE_MODES)
 
     def __len__(self) -> int:
         return int(self.inputs.shape[0])
@@ -470,19 +511,22 @@ class WindowSet:
         return np.asarray(self.sequences, dtype=object)[self.group] if len(self) else np.zeros(0, dtype=object)
 
 
-def _windows_of(poses: np.ndarray, seq_len: int, centre: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _windows_of(poses: np.ndarray, seq_len: int, centre: int,
+                from_start: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     n = poses.shape[0]
     starts = np.arange(n - seq_len)
-    ref = poses[starts + centre]
+    ref = np.broadcast_to(poses[0], (len(starts), 4, 4)).copy() if from_start else poses[starts + centre]
     idx = starts[:, None] + np.arange(seq_len + 1)[None, :]
     P = geo.invert_se3(ref)[:, None] @ poses[idx]
     v = geo.se3_to_vec(P)
     return v[:, :seq_len], v[:, seq_len], ref
 
 
-def make_windows(segments: Sequence[Segment], seq_len: int = 20, centralize: bool = True) -> WindowSet:
-    """Every window of ``seq_len + 1`` consecutive frames inside each segment (none across segments)."""
+def make_windows(segments: Sequence[Segment], seq_len: int = 20, centralize: Any = True) -> WindowSet:
+    """Every window of ``seq_len + 1`` consecutive frames inside each segment (none across segments); for
+    ``start`` (``centralize: false``) every pose relative to the segment's first pose."""
     centre = centre_index(seq_len, centralize)
+    from_start = centralize_mode(centralize) == "start"
     ins, tgs, refs, grp, st = [], [], [], [], []
     for g, seg in enumerate(segments):
         poses = np.asarray(seg.poses, dtype=np.float64)
@@ -490,7 +534,7 @@ def make_windows(segments: Sequence[Segment], seq_len: int = 20, centralize: boo
             raise ValueError(f"make_windows: segment {seg.name}: expected poses [n, 4, 4], got {list(poses.shape)}")
         if poses.shape[0] <= seq_len:
             continue
-        x, y, r = _windows_of(poses, seq_len, centre)
+        x, y, r = _windows_of(poses, seq_len, centre, from_start)
         ins.append(x)
         tgs.append(y)
         refs.append(r)
@@ -1018,7 +1062,7 @@ def save_ppnet(directory: str | Path, model: Any, info: dict[str, Any]) -> None:
     with atomic_path(directory / "ppnet.pth") as tmp:
         torch.save(state, tmp)
     meta = {"format": FORMAT_VERSION, **model.config(), "centre_index": centre_index(
-        model.seq_len, bool(info.get("centralize", True))), **info}
+        model.seq_len, info.get("centralize", True)), **info}
     write_json(directory / "ppnet.json", meta)
 
 
@@ -1196,6 +1240,7 @@ def run_variant(name: str, params: PPnetParams, seed: int, dataset_root: str | P
     info = {
         "variant": name,
         "centralize": variant.centralize,
+        "centralize_mode": centralize_mode(variant.centralize),
         "scale_augmentation": variant.scale_augmentation,
         "scale_range_used": None if scale_range is None else list(scale_range),
         "threshold": tp.threshold,
