@@ -395,3 +395,100 @@ def test_fine_tuning_feeds_ppnet_the_training_form(mode):
                      centralize=mode)
     _, _, valid2 = mh2.labels(np.array([4]), np.array([47]))
     assert bool(valid2[0]) is (mode is not False)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# item 5: the paper profile resolves to the numbers docs/paper-profile.md cites
+# --------------------------------------------------------------------------------------------------------------
+
+def documented_values() -> dict:
+    """``{key: value}`` of the table under "## Values" in docs/paper-profile.md (values as YAML)."""
+    import yaml
+
+    text = (ROOT / "docs" / "paper-profile.md").read_text(encoding="utf-8")
+    section = text.split("## Values", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in section.splitlines():
+        if not line.startswith("| `"):
+            continue
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        key, value, source = cells[0].strip("`"), cells[1].strip("`"), cells[2]
+        assert key not in rows, f"{key} listed twice"
+        assert source, f"{key}: no source cited"
+        rows[key] = yaml.safe_load(value)
+    return rows
+
+
+def resolved_paper_values(params: dict) -> dict:
+    """Every value the table lists, resolved from ``params`` by the parsers the stages use."""
+    import inspect
+
+    from motionhint.config import from_dict, get_section, to_dict
+    from motionhint.finetune import FinetuneConfig
+    from motionhint.ppnet import centralize_mode, centre_index, parse_ppnet_params
+    from motionhint.ssmvo.data import TripletDataset
+    from motionhint.ssmvo.trainer import PretrainCommon, load_pretrain_settings
+
+    out = {"dataset.train_sequences": params["dataset"]["train_sequences"],
+           "dataset.test_sequences": params["dataset"]["test_sequences"],
+           "dataset.frame_ids": list(inspect.signature(TripletDataset).parameters["frame_ids"].default)}
+    for name in ("monodepth2", "scdepth"):
+        st = load_pretrain_settings(params, name)
+        out[f"pretrain.{name}.height"], out[f"pretrain.{name}.width"] = st.height, st.width
+        for k, v in to_dict(st.train).items():
+            out[f"pretrain.{name}.train.{k}"] = v
+        for k, v in to_dict(st.model.resolved(name)).items():
+            out[f"pretrain.{name}.model.{k}"] = v
+    out["pretrain.common.init_epochs"] = from_dict(PretrainCommon, get_section(params, "pretrain.common"),
+                                                   "pretrain.common").init_epochs
+    ft = from_dict(FinetuneConfig, params["finetune"], "finetune")
+    for k, v in to_dict(ft).items():
+        if k not in ("train", "baseline_train"):
+            out[f"finetune.{k}"] = v
+    for k, v in to_dict(ft.train_config(params["seed"])).items():
+        out[f"finetune.train.{k}"] = v
+    for k, v in to_dict(ft.train_config(params["seed"], baseline=True)).items():
+        out[f"finetune.baseline.train.{k}"] = v
+    pp = parse_ppnet_params(params["ppnet"])
+    for row, spec in params["ablations"].items():
+        out[f"ablations.{row}.threshold"] = from_dict(AblationConfig, spec, f"ablations.{row}").threshold
+        out[f"ablations.{row}.centralize"] = centralize_mode(pp.variants[spec["ppnet"]].centralize)
+    for k, v in to_dict(pp.model).items():
+        out[f"ppnet.model.{k}"] = v
+    for k, v in to_dict(pp.train).items():
+        out[f"ppnet.train.{k}"] = list(v) if isinstance(v, tuple) else v
+    out["ppnet.centre_index"] = centre_index(pp.model.seq_len, pp.variants["unpaired"].centralize)
+    for name, variant in pp.variants.items():
+        out[f"ppnet.variants.{name}.sequences"] = [s for e in variant.setup for s in e.sequences]
+    return out
+
+
+def test_paper_profile_resolves_to_the_documented_numbers(tmp_path):
+    from motionhint.config import load_params
+    from motionhint.profiles import apply_profile
+
+    target = tmp_path / "params.yaml"
+    apply_profile(ROOT, "paper", ROOT / "params.yaml", target)
+    resolved = resolved_paper_values(load_params(target))
+    table = documented_values()
+    # what the issue names must be in the table (image sizes, batch, epochs, lr and its step, thresholds, MLRA,
+    # fill, unlabelled, frame ids, SSIM, smoothness, scales, PPnet's length and centre)
+    required = {"pretrain.monodepth2.height", "pretrain.monodepth2.width", "pretrain.scdepth.height",
+                "pretrain.scdepth.width", "finetune.train.batch_size", "finetune.train.epochs", "finetune.train.lr",
+                "finetune.train.lr_milestones", "finetune.baseline.train.epochs",
+                "ablations.monodepth2-ground_truth.threshold", "ablations.monodepth2-paired.threshold",
+                "ablations.monodepth2-unpaired.threshold", "finetune.mlra_samples", "finetune.mlra_mode",
+                "finetune.mlra_lambda", "finetune.mlra_lambda_slope", "finetune.mlra_lambda_end",
+                "finetune.mlra_normalise", "finetune.fill", "finetune.unlabelled", "dataset.frame_ids",
+                "pretrain.monodepth2.model.ssim_weight", "pretrain.monodepth2.model.smoothness_weight",
+                "pretrain.monodepth2.model.scales", "ppnet.model.seq_len", "ppnet.centre_index",
+                "pretrain.common.init_epochs", "ablations.monodepth2-no_centralization.centralize"}
+    assert not required - set(table), f"missing from docs/paper-profile.md: {sorted(required - set(table))}"
+    unknown = sorted(set(table) - set(resolved))
+    assert not unknown, f"docs/paper-profile.md lists keys nothing resolves: {unknown}"
+    wrong = {k: (resolved[k], v) for k, v in table.items()
+             if not (resolved[k] == pytest.approx(v) if isinstance(v, float) else resolved[k] == v)}
+    assert not wrong, f"resolved vs documented: {wrong}"
+    # and the profile is not the default: the same check on params.yaml as committed fails
+    default = resolved_paper_values(load_params(ROOT / "params.yaml"))
+    assert default["finetune.train.lr"] != table["finetune.train.lr"]

@@ -1,5 +1,5 @@
-# Paper profile (the authors' fine-tuning script): Adam at lr 1e-7 on the pre-trained model, batch 12, 20 epochs
-# with a x0.1 step at epoch 15, MLRA every 1250 labelled samples as the authors' scripts run it (--update_once
+# Paper profile (the authors' fine-tuning script): Adam at lr 1e-7 on the published model, batch 12, 20 epochs
+# with x0.1 from the 15th epoch, MLRA every 1250 labelled samples as the authors' scripts run it (--update_once
 # left commented out: equalise first, then the clipped lambda rule with lambda = max(1 - epoch, -2), weights not
 # renormalised), the Pose Manager filled by a full forward pass of the pre-trained model (each entry with its
 # photometric loss), and samples without a confident label skipped altogether ("If not, we skip this training
