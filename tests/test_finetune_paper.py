@@ -492,3 +492,23 @@ def test_paper_profile_resolves_to_the_documented_numbers(tmp_path):
     # and the profile is not the default: the same check on params.yaml as committed fails
     default = resolved_paper_values(load_params(ROOT / "params.yaml"))
     assert default["finetune.train.lr"] != table["finetune.train.lr"]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# bench/gpu_check.py without a GPU: it says so and exits 0 without figures
+# --------------------------------------------------------------------------------------------------------------
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA: the check would really run")
+def test_gpu_check_without_cuda_says_so():
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "src"), "MOTIONHINT_TRACKING": "0"}
+    proc = subprocess.run([sys.executable, str(ROOT / "bench" / "gpu_check.py")], capture_output=True, text=True,
+                          timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "no CUDA device" in proc.stderr
+    last = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert last["cuda"] is False and last["ran"] is False and "throughput" not in last and "stages" not in last
