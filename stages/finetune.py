@@ -93,8 +93,8 @@ def main(argv: list[str] | None = None) -> int:
 
             ppnet_dir = Path(args.ppnet) / row.ppnet
             ppnet_model = load_ppnet(ppnet_dir)
-            info = read_ppnet_info(ppnet_dir)
-            centralize = centralize_mode(info.get("centralize_mode", info.get("centralize", True)))
+            ppnet_info = read_ppnet_info(ppnet_dir)
+            centralize = centralize_mode(ppnet_info.get("centralize_mode", ppnet_info.get("centralize", True)))
         gt = (ft.ground_truth_poses(root, train_seqs)
               if row.motion_loss and row.label_source == "ground_truth" else None)
         dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache, seed=seed)
@@ -114,6 +114,16 @@ def main(argv: list[str] | None = None) -> int:
                 "label_source": row.label_source, "motion_loss": row.motion_loss}
         logged = {"finetune": settings, "ablation": to_dict(row)}
         out_dir = Path(args.out) / args.ablation
+        from motionhint.ssmvo.trainer import dist_info
+
+        rank = dist_info()
+        if rank.distributed and device.type == "cuda":
+            device = torch.device("cuda", rank.local_rank % max(1, torch.cuda.device_count()))
+        if not rank.is_main:      # another rank of a torchrun launch: train its slices, write nothing
+            ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize, gt_poses=gt,
+                            out_dir=None, resume_dir=resume, device=device, tracker=None, progress=False,
+                            fill_cache=fill_cache)
+            return 0
         with stage_run("finetune", params=logged, tags=tags, all_params=params) as run:
             run.log_params({"seed": seed, "dataset.root": root, "dataset.train_sequences": train_seqs,
                             "height": height, "width": width, "centralize": centralize})

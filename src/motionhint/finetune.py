@@ -51,7 +51,13 @@ Conventions
   pose network over every consecutive pair, stored with loss +inf (any training sample then replaces it).
 * **PPnet runs on the CPU** whatever the training device: it is tiny, and the window chaining and LSTM would
   cost more in kernel launches on a GPU than in arithmetic on the CPU.
-* **Multi-process training** is not supported by the fine-tuner: each process would keep its own Pose Manager.
+* **Multi-process training** (``torchrun``): every rank fills its own Pose Manager from the same pre-trained
+  model, and after every step each rank applies every rank's predictions in rank order (one ``all_gather``),
+  which is the order of the global batch, so the copies stay identical and equal to a single process's over
+  the same global batches. One ``all_reduce`` per step gives every rank's MLRA the global batch's loss sums
+  and counts; with ``skip`` the slices' terms are scaled so that DDP's gradient average is that of the global
+  batch's labelled samples, and a global batch without any label is skipped everywhere. Batch-norm statistics
+  are per rank (as in any DDP run without synchronised batch norm).
 """
 
 from __future__ import annotations
@@ -475,6 +481,15 @@ class PoseManager:
             self._filled[key][...] = filled
 
 
+def _world_size() -> int:
+    """The number of processes of the running ``torch.distributed`` group (1 without one)."""
+    try:
+        import torch.distributed as dist
+    except ImportError:  # pragma: no cover
+        return 1
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+
 def _cumprod_se3(M: np.ndarray) -> np.ndarray:
     """Left-to-right cumulative products ``M_0 @ ... @ M_k`` of ``M[n, 4, 4]`` (a log-depth scan)."""
     M = np.array(M, dtype=np.float64)
@@ -810,6 +825,10 @@ class MotionHint:
             for p in ppnet.parameters():
                 p.requires_grad_(False)
         self.history: dict[str, list[Any]] = {"step": [], "skipped": [], **{k: [] for k in LOG_KEYS}}
+        # tensors of the latest collectives stay referenced (see the trainer: gloo threads and the GIL)
+        import collections
+
+        self._keep: collections.deque = collections.deque(maxlen=16)
 
     # -- labels ----------------------------------------------------------------------------------------------------
     def labels(self, seqs: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -885,6 +904,9 @@ class MotionHint:
         per_sample = combine_sources(err_prev, err_next, output.source_weights)
         has_label = gate[:b] | gate[b:]
         n_lab = int(has_label.sum())
+        world = _world_size()
+        if world > 1:
+            return self._loss_distributed(output, origin, per_sample, has_label, gate, valid, conf, step, world)
         if self.unlabelled == "skip" and n_lab == 0:
             # no sample of the batch has a label: the trainer skips the batch (no optimizer step), as the
             # authors' script does; the Pose Manager still takes its predictions (step_callback)
@@ -927,16 +949,89 @@ class MotionHint:
             self.mlra.observe([lo, lm * counted[0] / n_lab if n_lab else 0.0], counted, epoch=epoch)
         return total, logs
 
+    def _loss_distributed(self, output: Any, origin: Any, per_sample: Any, has_label: np.ndarray, gate: np.ndarray,
+                          valid: np.ndarray, conf: np.ndarray, step: int, world: int) -> tuple[Any, dict[str, float]]:
+        """The objective of one rank's slice of a global batch under DDP (see the class notes).
+
+        One all-reduce carries the sums and counts of the slice's losses: every rank's MLRA then observes the
+        global batch's means (so the weights stay identical), and with ``skip`` the slice's terms are scaled so
+        that DDP's average of the ranks' gradients is the gradient of the means over the global batch's
+        labelled samples. A global batch without any label is skipped on every rank (the hook returns None).
+        """
+        import torch
+        import torch.distributed as dist
+
+        b = int(per_sample.shape[0])
+        n_lab = int(has_label.sum())
+        keep = torch.from_numpy(has_label).to(device=per_sample.device, dtype=per_sample.dtype)
+        if self.unlabelled == "skip":
+            sample_losses = getattr(output, "sample_losses", None)
+            if sample_losses is None:
+                raise ValueError("MotionHint: unlabelled 'skip' needs SystemOutput.sample_losses")
+            sum_o, c0 = (sample_losses * keep).sum(), n_lab
+        else:
+            sum_o, c0 = origin * b, b
+        sum_m = (per_sample * keep).sum()
+        stats = torch.tensor([float(sum_o.detach()), float(sum_m.detach()), float(c0), float(n_lab)],
+                             dtype=torch.float64)
+        self._keep.append(stats)
+        dist.all_reduce(stats)
+        s_o, s_m, c_o, n_glob = (float(v) for v in stats)
+        w = self.mlra.weights
+        if self.unlabelled == "skip":
+            if n_glob == 0:
+                logs = self._logs(float(origin.detach()), 0.0, 0.0, 0.0, w, 0, b, gate, valid, conf)
+                self._record(step, logs, skipped=True)
+                return None, logs
+            origin_t, motion_t = sum_o * (world / n_glob), sum_m * (world / n_glob)
+        else:
+            origin_t, motion_t = origin, per_sample.mean()
+        total = float(w[0]) * origin_t + float(w[1]) * motion_t
+        lo = float(sum_o.detach()) / max(c0, 1)
+        lm = float(sum_m.detach()) / max(n_lab if self.unlabelled == "skip" else b, 1)
+        logs = self._logs(lo, lm, float(w[0]) * lo, float(w[1]) * lm, w, n_lab, b, gate, valid, conf)
+        self._record(step, logs)
+        if self.ablation.mlra and c_o > 0:
+            epoch = step // self.steps_per_epoch if self.steps_per_epoch else 0
+            self.mlra.observe([s_o / c_o, s_m / n_glob if n_glob else 0.0], [int(c_o), int(n_glob)], epoch=epoch)
+        return total, logs
+
+    @staticmethod
+    def _logs(lo: float, lm: float, wo: float, wm: float, w: Any, n_lab: int, b: int, gate: np.ndarray,
+              valid: np.ndarray, conf: np.ndarray) -> dict[str, float]:
+        return {"loss_origin": lo, "loss_motion": lm, "weighted_origin": wo, "weighted_motion": wm,
+                "w_origin": float(w[0]), "w_motion": float(w[1]), "labelled_share": n_lab / b,
+                "labelled_pair_share": float(gate.sum()) / (2 * b),
+                "labelled_pairs": float(gate.sum()), "valid_pairs": float(valid.sum()),
+                "mean_confidence": float(conf[valid].mean()) if valid.any() else float("nan"),
+                "motion_loss_share": wm / (wo + wm) if (wo + wm) > 0 else 0.0}
+
     def step_callback(self, batch: Mapping[str, Any], output: Any, step: int) -> None:
         if not self.ablation.motion_loss or self.pm is None:
             return
         import torch
 
         b = output.rel_prev.shape[0]
-        both = torch.cat([output.rel_prev.detach(), output.rel_next.detach(),
-                          output.sample_loss.detach().reshape(b, 1).to(output.rel_prev.dtype)], 1).cpu().numpy()
-        self.pm.update(batch["sequence"], batch["frame"], both[:, :6], both[:, 6:12], both[:, 12],
-                       batch.get("flip"), side=self.side)
+        flips = batch.get("flip")
+        flips = torch.zeros(b) if flips is None else flips.detach().reshape(b).to(torch.float64).cpu()
+        both = torch.cat([output.rel_prev.detach().double().cpu(), output.rel_next.detach().double().cpu(),
+                          output.sample_loss.detach().reshape(b, 1).double().cpu(),
+                          batch["sequence"].detach().reshape(b, 1).double().cpu(),
+                          batch["frame"].detach().reshape(b, 1).double().cpu(), flips.reshape(b, 1)], 1)
+        world = _world_size()
+        if world > 1:
+            # every rank applies every rank's predictions, in rank order (= the order of the global batch), so
+            # the Pose Managers stay identical and equal to one process's over the same global batches
+            import torch.distributed as dist
+
+            parts = [torch.empty_like(both) for _ in range(world)]
+            self._keep.append(both)
+            self._keep.extend(parts)
+            dist.all_gather(parts, both)
+            both = torch.cat(parts, 0)
+        a = both.numpy()
+        self.pm.update(a[:, 13].astype(np.int64), a[:, 14].astype(np.int64), a[:, :6], a[:, 6:12], a[:, 12],
+                       a[:, 15] > 0.5, side=self.side)
 
     def _record(self, step: int, logs: Mapping[str, float], skipped: bool = False) -> None:
         self.history["step"].append(int(step))
@@ -1023,7 +1118,9 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
             fill_stats["seconds_loading_cache"] = time.perf_counter() - t_load
         else:
             fill_stats = fill_pose_manager(pm, system, plain, cfg.predict_batch, device, cfg.fill)
-            if cache is not None:
+            from motionhint.ssmvo.trainer import is_main_process
+
+            if cache is not None and is_main_process():
                 save_pose_manager(pm, cache, fill_stats)
                 fill_stats = {**fill_stats, "cached_to": str(cache)}
     if ppnet is not None:

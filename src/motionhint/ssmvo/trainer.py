@@ -333,7 +333,8 @@ def _init_distributed(info: DistInfo, device: torch.device) -> tuple[torch.devic
         torch.cuda.set_device(device)
     if dist.is_initialized():
         return device, False
-    backend = "nccl" if device.type == "cuda" else "gloo"
+    # on CUDA the small CPU collectives (logged losses, the fine-tuner's Pose Manager exchange) go through gloo
+    backend = "cpu:gloo,cuda:nccl" if device.type == "cuda" else "gloo"
     dist.init_process_group(backend=backend, init_method="env://", rank=info.rank, world_size=info.world_size)
     return device, True
 
