@@ -14,6 +14,8 @@ row, the finetune settings, the dataset, the seed and the pre-trained model's fi
 finished one deletes it. With finetune.fill_cache the Pose Manager
 fill, which depends only on the pre-trained model, the training frames and the fill settings, is kept in
 models/.cache/finetune-fill/<system>-<hash of exactly those>.npz and shared by the rows of that system.
+Under ``torchrun --nproc_per_node N stages/finetune.py --ablation ...`` every rank trains its slice of each
+global batch with an identical Pose Manager (motionhint.finetune, module notes) and rank 0 writes everything.
 """
 
 from __future__ import annotations

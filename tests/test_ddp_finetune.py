@@ -116,3 +116,36 @@ def test_fine_tuning_on_two_processes_equals_one(tmp_kitti, tmp_path):
     diff = sum(float(((a["weights"][k].double() - b["weights"][k].double()) ** 2).sum()) for k in keys) ** 0.5
     moved = sum(float(((b["weights"][k].double() - init[k].double()) ** 2).sum()) for k in keys) ** 0.5
     assert moved > 0.1 and diff < 0.05 * moved, (diff, moved)
+
+
+def test_finetune_stage_under_torchrun(tmp_kitti, tmp_path):
+    """``torchrun --nproc_per_node 2 stages/finetune.py``: rank 0 writes the row's outputs, every rank trains."""
+    import yaml
+    from test_finetune import H, W, _write_pretrained_and_ppnet
+
+    root = tmp_kitti({"00": 30, "09": 6}, size=(H, W))
+    pre, ppn = _write_pretrained_and_ppnet(tmp_path, "monodepth2")
+    params = {
+        "seed": 3, "device": "cpu", "num_threads": 1,
+        "dataset": {"root": str(root), "train_sequences": ["00"], "test_sequences": ["09"]},
+        "finetune": {"train": {"epochs": 1, "max_steps_per_epoch": 2, "batch_size": 2, "lr": 1e-4},
+                     "mlra_samples": 4, "predict_batch": 4, "unlabelled": "skip"},
+        "ablations": {"md-unpaired": {"system": "monodepth2", "ppnet": "unpaired", "threshold": 0.825}},
+    }
+    pfile = tmp_path / "params.yaml"
+    pfile.write_text(yaml.safe_dump(params))
+    out = tmp_path / "models" / "finetune"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "MOTIONHINT_TRACKING": "0",
+           "PYTHONPATH": os.pathsep.join([str(TESTS.parent / "src"), os.environ.get("PYTHONPATH", "")])}
+    env.pop("WORLD_SIZE", None)
+    env.pop("RANK", None)
+    _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+          str(TESTS.parent / "stages" / "finetune.py"), "--ablation", "md-unpaired", "--params", str(pfile),
+          "--pretrain", str(pre), "--ppnet", str(ppn), "--out", str(out),
+          "--resume-root", str(tmp_path / "models" / ".resume"), "--cache-root", str(tmp_path / "models" / ".cache"),
+          "--no-progress"], env)
+    summary = json.loads((out / "md-unpaired" / "summary.json").read_text())
+    hist = json.loads((out / "md-unpaired" / "train_history.json").read_text())
+    assert summary["global_step"] == 2 and hist["world_size"] == 2 and hist["ranks_agree"] is True
+    assert (out / "md-unpaired" / "trajectories" / "09.txt").is_file()
+    assert not any((tmp_path / "models" / ".resume").iterdir())
