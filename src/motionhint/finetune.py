@@ -39,10 +39,13 @@ Conventions
 * **Window validity.** The label for target ``T`` needs the 19 motions of frames ``T-20 .. T-1`` (entries
   ``T-19 .. T-1``), all filled; entry 0 never exists (no motion into frame 0), so ``T >= 20``. The two pairs of
   a sample at frame ``f`` (targets ``f`` and ``f + 1``) are gated separately.
-* **MLRA normalisation.** After each re-balancing the weights are rescaled to sum to 1 (they start at
-  ``(0.5, 0.5)``, so they stay a convex combination). Only the ratio ``w2 / w1`` shapes an Adam update (Adam is
-  invariant to a common scale of the loss), so the normalisation only fixes the scale in which the losses are
-  logged. MLRA's statistics are the mean losses over the last ``mlra_samples`` training samples, each loss
+* **MLRA normalisation.** With ``mlra_normalise`` (the default profile) the weights are rescaled to sum to 1
+  after each re-balancing (they start at ``(0.5, 0.5)``, so they stay a convex combination); the authors' code
+  (the paper profile) leaves them as the rules give them. Only the ratio ``w2 / w1`` shapes an Adam update (Adam
+  is invariant to a common scale of the loss, up to its epsilon), so the normalisation mainly fixes the scale in
+  which the losses are logged. MLRA's period (``once``: one equalising update; ``periodic``: the authors'
+  clipped lambda rule after it, lambda per epoch) counts the samples that have a motion loss with ``skip``
+  (the authors' counter), every sample with ``keep``. MLRA's statistics are the mean losses over the last ``mlra_samples`` training samples, each loss
   averaged over the samples it exists for: with ``unlabelled: keep`` the motion loss over the labelled samples
   only (what the authors' ``skip`` training sees), so that rare labels do not get a weight inflated by the
   unlabelled samples' zeros (measured: 2.5 % labelled samples left the photometric loss a weight of 0.01).
