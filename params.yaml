@@ -148,6 +148,7 @@ pretrain:
     inference_batch_size: 16
     step_stride: 2              # median_step_m samples the motions k -> k+1 for k = 0, 2, 4, ... of every
                                 # training sequence
+    init_epochs: null           # epochs of a system started from init_from (null: train.epochs; 0: import only)
     train:
       epochs: 2
       batch_size: 8
@@ -192,6 +193,8 @@ finetune:
     log_every: 1
     checkpoint_every: 0           # steps between resume checkpoints (0: end of epoch; models/.resume/finetune-*/)
     disp_image_every: 0
+  baseline_train: {}              # train keys overriding the above for the baseline rows (motion_loss: false);
+                                  # the paper's baseline trains ~80 epochs (profiles/paper/finetune.yaml)
   augment: true                   # flips + colour jitter (flipped motions are mirrored back in the Pose Manager)
   cache: true                     # decode a frame when a sample first needs it (20 steps touch few frames)
   fill: pose                      # Pose Manager fill: pose (pose network over every frame pair, cheap) |
@@ -201,8 +204,11 @@ finetune:
   predict_batch: 16               # batch of the fill pass and of the test-sequence inference
   depth_stride: 5                 # test-sequence depth maps of every 5th frame (trajectories: every frame)
   mlra_samples: 20                # MLRA period in training samples: after 5 of the 20 steps (paper: 1250)
-  mlra_mode: once                 # once (paper) | periodic (lambda rule every period)
-  mlra_lambda: 1.0
+  mlra_mode: once                 # once (the paper's text) | periodic (the authors' scripts: lambda rule every period)
+  mlra_lambda: 1.0                # lambda in epoch e: max(mlra_lambda + mlra_lambda_slope * e, mlra_lambda_end)
+  mlra_lambda_slope: 0.0          # (authors' scripts: 1, -1, -2)
+  mlra_lambda_end: null           # null: no floor
+  mlra_normalise: true            # rescale the weights to sum 1 after each update (the authors' code does not)
   mlra_initial: [0.5, 0.5]
   seeds: null                     # fine-tuning seeds of every row (null: [seed]); several: models/finetune/<row>/ is
                                   # the first seed's, seed-<s>/ the others'; the reports show mean +- std (study: 3)

@@ -23,6 +23,8 @@ row, the finetune settings, the dataset, the seed and the pre-trained model's fi
 states of all seeds are deleted once every seed has finished. With finetune.fill_cache the Pose Manager
 fill, which depends only on the pre-trained model, the training frames and the fill settings, is kept in
 models/.cache/finetune-fill/<system>-<hash of exactly those>.npz and shared by the rows of that system.
+Under ``torchrun --nproc_per_node N stages/finetune.py --ablation ...`` every rank trains its slice of each
+global batch with an identical Pose Manager (motionhint.finetune, module notes) and rank 0 writes everything.
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ def _int(params: dict, key: str, default: int, path: str) -> int:
 # the summary's figures that metrics/finetune/<ablation>.json carries (DVC metrics; the rest is in summary.json)
 METRIC_KEYS = ("global_step", "labelled_share", "labelled_pair_share", "mean_confidence", "loss_origin",
                "loss_motion", "motion_loss_share", "mlra_weights", "mlra_updates", "pose_manager_filled",
-               "fill_seconds", "train_seconds")
+               "fill_seconds", "train_seconds", "skipped_batches")
 
 
 def finetune_metrics(ablation: str, seed: int, summary: dict) -> dict:
@@ -146,13 +148,14 @@ def main(argv: list[str] | None = None) -> int:
         pre_dir = Path(args.pretrain) / row.system
         system = load_system(pre_dir, row.system)
         height, width = system.cfg.height, system.cfg.width
-        ppnet_model, centralize = None, True
+        ppnet_model, centralize = None, "middle"
         if row.motion_loss and row.label_source == "ppnet":
-            from motionhint.ppnet import load_ppnet, read_ppnet_info
+            from motionhint.ppnet import centralize_mode, load_ppnet, read_ppnet_info
 
             ppnet_dir = Path(args.ppnet) / row.ppnet
             ppnet_model = load_ppnet(ppnet_dir)
-            centralize = bool(read_ppnet_info(ppnet_dir).get("centralize", True))
+            ppnet_info = read_ppnet_info(ppnet_dir)
+            centralize = centralize_mode(ppnet_info.get("centralize_mode", ppnet_info.get("centralize", True)))
         # the ground-truth row needs every training sequence's poses; the others use those that exist for the
         # label diagnostics (labels and predictions against the ground truth)
         gt = (ft.ground_truth_poses(root, train_seqs, required=row.label_source == "ground_truth")
@@ -162,27 +165,44 @@ def main(argv: list[str] | None = None) -> int:
         tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
                 "label_source": row.label_source, "motion_loss": row.motion_loss}
         out_dir = Path(args.out) / args.ablation
+        from motionhint.ssmvo.trainer import dist_info
+
+        rank = dist_info()
+        if rank.distributed and device.type == "cuda":
+            device = torch.device("cuda", rank.local_rank % max(1, torch.cuda.device_count()))
+
+        def prepare(index: int, seed: int):
+            """The system, data, resolved settings, resume folder and fill cache of one seed's fine-tune."""
+            model = system if index == 0 else load_system(pre_dir, row.system)
+            dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache,
+                                     seed=seed)
+            settings = cfg.resolved(seed, baseline=not row.motion_loss)   # train resolved over the defaults
+            key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
+                               "seed": seed, "pretrain": pre_digest, "device": device.type})
+            resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
+            fill_cache = None
+            if row.motion_loss and cfg.fill_cache:
+                fill_key = params_hash({"pretrain": pre_digest, "frames": frames_digest,
+                                        "sequences": train_seqs, "fill": cfg.fill, "batch": cfg.predict_batch,
+                                        "size": [height, width], "seed": seed, "device": device.type})
+                fill_cache = Path(args.cache_root) / "finetune-fill" / f"{row.system}-{fill_key}.npz"
+            return model, dataset, settings, resume, fill_cache
+
+        if not rank.is_main:      # another rank of a torchrun launch: train its slices, write nothing
+            for index, seed in enumerate(seeds):
+                model, dataset, settings, resume, fill_cache = prepare(index, seed)
+                ft.run_finetune(model, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize,
+                                gt_poses=gt, out_dir=None, resume_dir=resume, device=device, tracker=None,
+                                progress=False, fill_cache=fill_cache)
+            return 0
         records: dict[int, dict] = {}
         resumes: list[Path] = []
         # every seed runs from the same pre-trained model; the first keeps the single-seed layout, the others
         # write models/finetune/<ablation>/seed-<s>/ (motionhint.finetune.seed_folder), all in one atomic folder
         with atomic_dir(out_dir) as tmp:
             for index, seed in enumerate(seeds):
-                if index > 0:
-                    system = load_system(pre_dir, row.system)
-                dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache,
-                                         seed=seed)
-                settings = cfg.resolved(seed)         # train resolved over the fine-tuning defaults
-                key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
-                                   "seed": seed, "pretrain": pre_digest, "device": device.type})
-                resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
+                system, dataset, settings, resume, fill_cache = prepare(index, seed)
                 resumes.append(resume)
-                fill_cache = None
-                if row.motion_loss and cfg.fill_cache:
-                    fill_key = params_hash({"pretrain": pre_digest, "frames": frames_digest,
-                                            "sequences": train_seqs, "fill": cfg.fill, "batch": cfg.predict_batch,
-                                            "size": [height, width], "seed": seed, "device": device.type})
-                    fill_cache = Path(args.cache_root) / "finetune-fill" / f"{row.system}-{fill_key}.npz"
                 sub = ft.seed_folder(tmp, index, seed)
                 sub.mkdir(parents=True, exist_ok=True)
                 logged = {"finetune": settings, "ablation": to_dict(row)}

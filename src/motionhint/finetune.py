@@ -34,14 +34,18 @@ Conventions
   motion loss. ``finetune.unlabelled: keep`` keeps their original loss: ``L_origin`` is the system's batch loss
   and ``L_motion`` the batch mean of the per-sample motion losses (0 for the unlabelled ones), so every row
   differs from the baseline only by the motion term. ``skip`` follows the paper ("we skip this training
-  sample") and the authors' script: both terms are means over the labelled samples only.
+  sample") and the authors' script: both terms are means over the labelled samples only, and a batch without
+  any labelled sample takes no optimizer step at all (counted as a skipped batch).
 * **Window validity.** The label for target ``T`` needs the 19 motions of frames ``T-20 .. T-1`` (entries
   ``T-19 .. T-1``), all filled; entry 0 never exists (no motion into frame 0), so ``T >= 20``. The two pairs of
   a sample at frame ``f`` (targets ``f`` and ``f + 1``) are gated separately.
-* **MLRA normalisation.** After each re-balancing the weights are rescaled to sum to 1 (they start at
-  ``(0.5, 0.5)``, so they stay a convex combination). Only the ratio ``w2 / w1`` shapes an Adam update (Adam is
-  invariant to a common scale of the loss), so the normalisation only fixes the scale in which the losses are
-  logged. MLRA's statistics are the mean losses over the last ``mlra_samples`` training samples, each loss
+* **MLRA normalisation.** With ``mlra_normalise`` (the default profile) the weights are rescaled to sum to 1
+  after each re-balancing (they start at ``(0.5, 0.5)``, so they stay a convex combination); the authors' code
+  (the paper profile) leaves them as the rules give them. Only the ratio ``w2 / w1`` shapes an Adam update (Adam
+  is invariant to a common scale of the loss, up to its epsilon), so the normalisation mainly fixes the scale in
+  which the losses are logged. MLRA's period (``once``: one equalising update; ``periodic``: the authors'
+  clipped lambda rule after it, lambda per epoch) counts the samples that have a motion loss with ``skip``
+  (the authors' counter), every sample with ``keep``. MLRA's statistics are the mean losses over the last ``mlra_samples`` training samples, each loss
   averaged over the samples it exists for: with ``unlabelled: keep`` the motion loss over the labelled samples
   only (what the authors' ``skip`` training sees), so that rare labels do not get a weight inflated by the
   unlabelled samples' zeros (measured: 2.5 % labelled samples left the photometric loss a weight of 0.01).
@@ -50,10 +54,17 @@ Conventions
   pose network over every consecutive pair, stored with loss +inf (any training sample then replaces it).
 * **PPnet runs on the CPU** whatever the training device: it is tiny, and the window chaining and LSTM would
   cost more in kernel launches on a GPU than in arithmetic on the CPU.
-* **Multi-process training** is not supported by the fine-tuner: each process would keep its own Pose Manager.
+* **Multi-process training** (``torchrun``): every rank fills its own Pose Manager from the same pre-trained
+  model, and after every step each rank applies every rank's predictions in rank order (one ``all_gather``),
+  which is the order of the global batch, so the copies stay identical and equal to a single process's over
+  the same global batches. One ``all_reduce`` per step gives every rank's MLRA the global batch's loss sums
+  and counts; with ``skip`` the slices' terms are scaled so that DDP's gradient average is that of the global
+  batch's labelled samples, and a global batch without any label is skipped everywhere. Batch-norm statistics
+  are per rank (as in any DDP run without synchronised batch norm).
 * **Label diagnostics** (:class:`LabelDiagnostics`): every step's labelled (and full-window) pairs are compared,
   label and prediction alike, with the true motion after a per-sequence least-squares scale fitted on the
   predictions; the sums stream over the whole fine-tune and land in the summary (``label_diagnostics``).
+  Under ``torchrun`` each rank's diagnostics cover its own slice of the batches.
 """
 
 from __future__ import annotations
@@ -71,8 +82,9 @@ from motionhint.errors import DatasetError, FormatError, ParamsError
 
 __all__ = [
     "AblationConfig", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
-    "centred_last_pose", "ground_truth_labels", "constant_velocity_labels", "CV_CONFIDENCE", "gt_target_in_centre", "confidence_from_uncertainty",
-    "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update",
+    "centred_last_pose", "ground_truth_labels", "constant_velocity_labels", "CV_CONFIDENCE", "gt_target_in_centre",
+    "confidence_from_uncertainty", "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights",
+    "lambda_update", "lambda_at",
     "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
     "write_predictions", "ground_truth_poses", "folder_digest", "dataset_digest", "save_pose_manager",
     "load_pose_manager", "LabelDiagnostics", "ground_truth_steps", "rotation_errors_deg", "DIAG_FIELDS",
@@ -134,7 +146,9 @@ class FinetuneConfig:
 
     ``train`` holds the shared trainer's settings, the keys of :class:`motionhint.ssmvo.trainer.TrainConfig`
     as in ``pretrain.common.train``, over the fine-tuning defaults :data:`TRAIN_DEFAULTS` (one short epoch,
-    batch 4, lr 1e-5); the seed is the top-level ``seed``. The embedded default is
+    batch 4, lr 1e-5); the seed is the top-level ``seed``. ``baseline_train`` overrides ``train`` key by key
+    for the baseline rows (``motion_loss: false``): the paper's baseline is the published model trained on
+    for ~80 epochs at the fine-tuning rate (the authors, MotionHint issue 1), longer than the rows' 20. The embedded default is
     sized so that the 14 fine-tunes fit the ~34-minute pipeline on two CPU cores (see params.yaml); the paper
     profile sets the authors' values (lr 1e-7, batch 12, 20 epochs, x0.1 at epoch 15, MLRA after 1250
     samples).
@@ -150,13 +164,18 @@ class FinetuneConfig:
     DVC outputs, named by a hash of the pre-trained model, the training frames and the fill settings).
     ``predict_batch``: batch size of the fill pass and of the test-sequence inference; ``depth_stride``: the
     test-sequence depth maps are written for every ``depth_stride``-th frame (``frames`` in the archive says
-    which). The trajectories always cover every frame. ``mlra_*``: MLRA's period in training samples, ``once`` (the
-    paper) or ``periodic`` (lambda rule every period), lambda, and the starting weights.
+    which). The trajectories always cover every frame. ``mlra_*``: MLRA's period in training samples (with
+    ``unlabelled: skip`` the labelled samples, as the authors count), ``once`` (the paper's text: one
+    equalising update) or ``periodic`` (the authors' scripts: the lambda rule every period after the
+    equalising first one), lambda in epoch ``e`` = ``max(mlra_lambda + mlra_lambda_slope * e, mlra_lambda_end)``
+    (``mlra_lambda_end`` null: no floor), ``mlra_normalise`` (rescale the weights to sum 1 after each update;
+    the authors do not), and the starting weights.
     ``seeds``: the seeds every row is fine-tuned with (null: the top-level ``seed`` alone); with several, the
     first seed's outputs keep the single-seed layout and each further seed gets a sub-folder (:func:`seed_folder`).
     """
 
     train: dict[str, Any] = field(default_factory=dict)
+    baseline_train: dict[str, Any] = field(default_factory=dict)
     augment: bool = True
     cache: Any = "memory"
     fill: Literal["forward", "pose"] = "forward"
@@ -167,6 +186,9 @@ class FinetuneConfig:
     mlra_samples: int = 1250
     mlra_mode: Literal["once", "periodic"] = "once"
     mlra_lambda: float = 1.0
+    mlra_lambda_slope: float = 0.0
+    mlra_lambda_end: float | None = None
+    mlra_normalise: bool = True
     mlra_initial: list[float] = field(default_factory=lambda: [0.5, 0.5])
     seeds: list[int] | None = None
 
@@ -175,15 +197,20 @@ class FinetuneConfig:
             require(len(self.seeds) >= 1, f"{where}.seeds", "must list at least one seed (or be null)")
             require(len(set(self.seeds)) == len(self.seeds), f"{where}.seeds", f"seeds must differ, got {self.seeds}")
             require(all(s >= 0 for s in self.seeds), f"{where}.seeds", f"seeds must be >= 0, got {self.seeds}")
-        if "seed" in self.train:
-            raise ParamsError(f"{where}.train.seed: every fine-tune uses the top-level seed; set that instead",
-                              "params.yaml")
+        for key in ("train", "baseline_train"):
+            if "seed" in getattr(self, key):
+                raise ParamsError(f"{where}.{key}.seed: every fine-tune uses the top-level seed; set that instead",
+                                  "params.yaml")
         require(self.train_config(0, where).epochs >= 1, f"{where}.train.epochs", "must be >= 1")
+        require(self.train_config(0, where, baseline=True).epochs >= 1, f"{where}.baseline_train.epochs",
+                "must be >= 1")
         require(self.cache in (False, True, "memory"), f"{where}.cache", "must be false, true or 'memory'")
         require(self.predict_batch >= 1, f"{where}.predict_batch", "must be >= 1")
         require(self.depth_stride >= 1, f"{where}.depth_stride", "must be >= 1")
         require(self.mlra_samples >= 1, f"{where}.mlra_samples", "must be >= 1")
-        require(self.mlra_lambda >= 0, f"{where}.mlra_lambda", "must be >= 0")
+        for key in ("mlra_lambda", "mlra_lambda_slope", "mlra_lambda_end"):
+            v = getattr(self, key)
+            require(v is None or math.isfinite(v), f"{where}.{key}", f"must be a finite number, got {v}")
         require(len(self.mlra_initial) == 2 and all(w > 0 for w in self.mlra_initial),
                 f"{where}.mlra_initial", "must be two positive weights")
 
@@ -191,23 +218,27 @@ class FinetuneConfig:
         """The seeds of every row's fine-tunes: ``seeds``, or the top-level seed alone."""
         return [int(default_seed)] if self.seeds is None else [int(v) for v in self.seeds]
 
-    def train_config(self, seed: int, where: str = "finetune") -> Any:
+    def train_config(self, seed: int, where: str = "finetune", baseline: bool = False) -> Any:
         """The shared trainer's :class:`~motionhint.ssmvo.trainer.TrainConfig`: ``train`` over
-        :data:`TRAIN_DEFAULTS`, with ``seed``."""
+        :data:`TRAIN_DEFAULTS`, with ``seed``; for a baseline row (``baseline``) ``baseline_train`` over that."""
         from motionhint.config import from_dict
         from motionhint.ssmvo.trainer import TrainConfig
 
-        return from_dict(TrainConfig, {**TRAIN_DEFAULTS, **self.train, "seed": int(seed)}, f"{where}.train")
+        over = {**self.train, **self.baseline_train} if baseline else self.train
+        return from_dict(TrainConfig, {**TRAIN_DEFAULTS, **over, "seed": int(seed)},
+                         f"{where}.{'baseline_train' if baseline and self.baseline_train else 'train'}")
 
-    def resolved(self, seed: int) -> dict[str, Any]:
-        """These settings as plain data, ``train`` resolved (what runs are logged and hashed with)."""
+    def resolved(self, seed: int, baseline: bool = False) -> dict[str, Any]:
+        """These settings as plain data, ``train`` resolved for a MotionHint row or, with ``baseline``, a
+        baseline row (what runs are logged and hashed with)."""
         from motionhint.config import to_dict
 
-        return {**to_dict(self), "train": to_dict(self.train_config(seed))}
+        return {**to_dict(self), "train": to_dict(self.train_config(seed, baseline=baseline))}
 
     def make_mlra(self, ablation: AblationConfig) -> MLRA:
         return MLRA(samples=self.mlra_samples, mode=self.mlra_mode, lam=self.mlra_lambda,
-                    initial=self.mlra_initial, enabled=ablation.mlra and ablation.motion_loss)
+                    initial=self.mlra_initial, enabled=ablation.mlra and ablation.motion_loss,
+                    lam_slope=self.mlra_lambda_slope, lam_end=self.mlra_lambda_end, normalise=self.mlra_normalise)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -388,6 +419,36 @@ class PoseManager:
                 valid[i] = True
         return out, valid
 
+    def start_poses(self, seqs: Any, frames: Any, side: int = 2) -> tuple[np.ndarray, np.ndarray]:
+        """The pose of each frame ``f`` relative to its sequence's frame 0, chained from the stored motions
+        ``rel_1 @ ... @ rel_f`` (``[B, 4, 4]`` float64), and whether entries ``1..f`` are all filled (else the
+        identity). The "w/o pose centralization" inputs: PPnet sees the poses measured from the start."""
+        from motionhint import geometry
+
+        seqs = _as_numpy(seqs, np.int64).reshape(-1)
+        frames = _as_numpy(frames, np.int64).reshape(-1)
+        out = np.broadcast_to(np.eye(4), (len(frames), 4, 4)).copy()
+        valid = np.zeros(len(frames), dtype=bool)
+        for seq in np.unique(seqs):
+            key = self._key(seq, side)
+            rows = np.flatnonzero(seqs == seq)
+            n = self._rel[key].shape[0]
+            f = frames[rows]
+            inside = (f >= 0) & (f < n)
+            # filled_upto[k]: entries 1..k all filled (k = 0: nothing needed)
+            filled = self._filled[key].copy()
+            filled[0] = True
+            ok_prefix = np.cumprod(filled).astype(bool)
+            top = int(f[inside].max()) if inside.any() else 0
+            chain = np.broadcast_to(np.eye(4), (top + 1, 4, 4)).copy()
+            if top >= 1:
+                chain[1:] = _cumprod_se3(geometry.vec_to_se3(self._rel[key][1:top + 1].astype(np.float64)))
+            for r, fr, ins in zip(rows, f, inside):
+                if ins and ok_prefix[fr]:
+                    out[r] = chain[fr]
+                    valid[r] = True
+        return out, valid
+
     # -- the initial pass ------------------------------------------------------------------------------------------
     def fill(self, system: Any, dataset: Any, batch_size: int, device: Any = "cpu",
              num_workers: int = 0) -> dict[str, Any]:
@@ -443,6 +504,25 @@ class PoseManager:
             self._rel[key][...] = rel
             self._loss[key][...] = loss
             self._filled[key][...] = filled
+
+
+def _world_size() -> int:
+    """The number of processes of the running ``torch.distributed`` group (1 without one)."""
+    try:
+        import torch.distributed as dist
+    except ImportError:  # pragma: no cover
+        return 1
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+
+
+def _cumprod_se3(M: np.ndarray) -> np.ndarray:
+    """Left-to-right cumulative products ``M_0 @ ... @ M_k`` of ``M[n, 4, 4]`` (a log-depth scan)."""
+    M = np.array(M, dtype=np.float64)
+    d = 1
+    while d < len(M):
+        M[d:] = M[:-d] @ M[d:]
+        d *= 2
+    return M
 
 
 def _to_device(batch: Mapping[str, Any], device: Any) -> dict[str, Any]:
@@ -572,41 +652,55 @@ def normalise_weights(w: Any) -> np.ndarray:
     return w / w.sum()
 
 
-def equalise_weights(weights: Any, means: Any) -> np.ndarray:
-    """The first MLRA update: ``w_i <- (sum_j w_j L_j) * w_i / L_i``, normalised to sum 1.
+def equalise_weights(weights: Any, means: Any, normalise: bool = True) -> np.ndarray:
+    """The first MLRA update: ``w_i <- (sum_j w_j L_j) * w_i / L_i``, normalised to sum 1 when ``normalise``
+    (the authors' ``multilossmanager.py`` does not normalise).
 
     With equal starting weights every weighted loss ``w_i * L_i`` is then the same.
     """
     w = np.asarray(weights, dtype=np.float64)
     L = np.asarray(means, dtype=np.float64)
     total = float(np.sum(w * L))
-    return normalise_weights(total * w / L)
+    new = total * w / L
+    return normalise_weights(new) if normalise else new
 
 
-def lambda_update(weights: Any, means: Any, prev_means: Any, prev_total: float, lam: float) -> np.ndarray:
+def lambda_update(weights: Any, means: Any, prev_means: Any, prev_total: float, lam: float,
+                  normalise: bool = True) -> np.ndarray:
     """A periodic MLRA update: ``w_i <- w_i * clip(1 + lam * ((T / T_prev) * (L_i_prev / L_i) - 1), 0.5, 2)``,
-    normalised to sum 1; ``T = sum_j w_j L_j`` now, ``T_prev`` the same sum at the previous update."""
+    normalised to sum 1 when ``normalise``; ``T = sum_j w_j L_j`` with the weights before the update,
+    ``T_prev`` the same sum with the weights set by the previous update and that period's means."""
     w = np.asarray(weights, dtype=np.float64)
     L = np.asarray(means, dtype=np.float64)
     Lp = np.asarray(prev_means, dtype=np.float64)
     total = float(np.sum(w * L))
     factor = np.clip(1.0 + lam * ((total / prev_total) * (Lp / L) - 1.0), 0.5, 2.0)
-    return normalise_weights(w * factor)
+    return normalise_weights(w * factor) if normalise else w * factor
+
+
+def lambda_at(epoch: int, start: float, slope: float = 0.0, end: float | None = None) -> float:
+    """MLRA's lambda in ``epoch`` (0-based): ``max(start + slope * epoch, end)`` (no floor when ``end`` is None);
+    the authors' scripts run ``start 1, slope -1, end -2``, i.e. 1, 0, -1, then -2 from the fourth epoch."""
+    lam = float(start) + float(slope) * int(epoch)
+    return lam if end is None else max(lam, float(end))
 
 
 class MLRA:
     """Multi-Loss Rebalancing (Lee et al., ECCV 2020) as MotionHint uses it.
 
-    ``observe(losses, n)`` records one batch's mean losses for ``n`` samples; once ``samples`` samples have
-    been seen since the last update, the weights change: the first time by :func:`equalise_weights`, later
-    (``mode="periodic"``) by :func:`lambda_update`. ``enabled=False`` keeps ``fixed`` weights forever. An update
-    is skipped (and recorded as such) when a mean loss is not positive and finite: a loss that never occurred
-    cannot be balanced.
+    ``observe(losses, n, epoch)`` records one batch's mean losses for ``n`` samples; once ``samples`` samples
+    have been seen since the last update, the weights change: the first time by :func:`equalise_weights`, later
+    (``mode="periodic"``) by :func:`lambda_update` with the lambda of the current epoch (:func:`lambda_at`:
+    ``max(lam + lam_slope * epoch, lam_end)``). ``normalise=False`` leaves the weights as the rules give them
+    (the authors' ``multilossmanager.py``); with ``True`` they are rescaled to sum 1 after every update.
+    ``enabled=False`` keeps ``fixed`` weights forever. An update is skipped (and recorded as such) when a mean
+    loss is not positive and finite: a loss that never occurred cannot be balanced.
     """
 
     def __init__(self, samples: int = 1250, mode: str = "once", lam: float = 1.0,
                  initial: Sequence[float] = (0.5, 0.5), enabled: bool = True,
-                 fixed: Sequence[float] = (1.0, 1.0)):
+                 fixed: Sequence[float] = (1.0, 1.0), lam_slope: float = 0.0, lam_end: float | None = None,
+                 normalise: bool = True):
         if mode not in ("once", "periodic"):
             raise ValueError(f"MLRA: mode must be 'once' or 'periodic', got {mode!r}")
         if samples < 1:
@@ -614,6 +708,9 @@ class MLRA:
         self.samples = int(samples)
         self.mode = mode
         self.lam = float(lam)
+        self.lam_slope = float(lam_slope)
+        self.lam_end = None if lam_end is None else float(lam_end)
+        self.normalise = bool(normalise)
         self.enabled = bool(enabled)
         self.weights = np.asarray(initial if enabled else fixed, dtype=np.float64).copy()
         self.n = len(self.weights)
@@ -626,12 +723,12 @@ class MLRA:
         self.prev_total: float | None = None
         self.history: list[dict[str, Any]] = []
 
-    def observe(self, losses: Sequence[float], n: int | Sequence[int] = 1) -> bool:
+    def observe(self, losses: Sequence[float], n: int | Sequence[int] = 1, epoch: int = 0) -> bool:
         """Record a batch's mean losses; returns True when the weights changed.
 
         ``n``: the number of samples each mean is over, one count for all or one per loss (a loss defined on
         only some samples, like the motion loss, is averaged over those). The period counts the samples of
-        the first loss.
+        the first loss. ``epoch`` (0-based) selects the lambda of a periodic update.
         """
         losses = np.asarray(losses, dtype=np.float64)
         if losses.shape != (self.n,):
@@ -651,7 +748,8 @@ class MLRA:
         with np.errstate(invalid="ignore", divide="ignore"):
             means = np.where(self._counts > 0, self._sum / np.maximum(self._counts, 1), np.nan)
         self._reset()
-        event: dict[str, Any] = {"samples_seen": self._seen,
+        lam = lambda_at(epoch, self.lam, self.lam_slope, self.lam_end)
+        event: dict[str, Any] = {"samples_seen": self._seen, "epoch": int(epoch), "lambda": lam,
                                  "means": [float(v) if math.isfinite(v) else None for v in means],
                                  "before": self.weights.tolist()}
         if not np.all(np.isfinite(means)) or np.any(means <= 0):
@@ -659,9 +757,9 @@ class MLRA:
             self.history.append(event)
             return False
         if self.updates == 0:
-            new = equalise_weights(self.weights, means)
+            new = equalise_weights(self.weights, means, self.normalise)
         elif self.prev_total is not None and self.prev_total > 0 and self.prev_means is not None:
-            new = lambda_update(self.weights, means, self.prev_means, self.prev_total, self.lam)
+            new = lambda_update(self.weights, means, self.prev_means, self.prev_total, lam, self.normalise)
         else:  # pragma: no cover - prev_total is positive after a successful update
             new = self.weights.copy()
         self.weights = new
@@ -872,29 +970,38 @@ class MotionHint:
     also the trainer's ``extra_state`` (Pose Manager, MLRA and the per-step history survive a resume).
 
     ``ppnet``: the frozen PPnet (labels from ``label_source="ppnet"``), run in eval mode without gradients;
-    ``centralize``: whether that PPnet was trained on centred windows (``ppnet.json``). ``gt_poses``:
+    ``centralize``: the reference frame that PPnet was trained with (``ppnet.json``; true = ``middle``, false
+    = ``start``: the window's poses measured from the sequence start, chained by the Pose Manager from frame 1
+    on; ``first``: from the window's first frame, see :mod:`motionhint.ppnet`). ``gt_poses``:
     ``{sequence number: [N, 4, 4] ground-truth poses}`` for ``label_source="ground_truth"``, and for the label
     diagnostics of every motion row (sequences without ground truth are left out of them).
     With ``ablation.motion_loss`` off (the baseline) the hook returns ``output.loss`` unchanged and only logs.
+    ``steps_per_epoch``: the trainer's steps per epoch, so that MLRA knows the epoch of a step (its lambda
+    schedule); None = every step is in epoch 0.
 
     ``unlabelled="keep"``: ``L_origin = output.loss`` over the whole batch and ``L_motion`` the batch mean of
     the per-sample motion losses (0 for unlabelled samples); MLRA counts every sample. ``"skip"``: both terms
     are means over the labelled samples only (``output.sample_losses``, the differentiable per-sample original
-    loss; a fully labelled batch uses ``output.loss`` itself) and MLRA counts only those; a batch without any label contributes a zero loss (the shared trainer
-    still takes its optimizer step, where the authors' script skips it).
+    loss; a fully labelled batch uses ``output.loss`` itself) and MLRA counts only those; for a batch without
+    any label the hook returns ``None``, so the shared trainer skips it altogether (no ``zero_grad``, no
+    backward, no optimizer step: Adam's moments stay where they are), as the authors' script does; the Pose
+    Manager still takes its predictions, and ``history["skipped"]`` / ``summary()["skipped_batches"]`` count it.
     """
 
     def __init__(self, ablation: AblationConfig, pose_manager: PoseManager | None, mlra: MLRA,
-                 ppnet: Any = None, centralize: bool = True, gt_poses: Mapping[int, np.ndarray] | None = None,
-                 side: int = 2, unlabelled: str = "keep"):
+                 ppnet: Any = None, centralize: Any = True, gt_poses: Mapping[int, np.ndarray] | None = None,
+                 side: int = 2, unlabelled: str = "keep", steps_per_epoch: int | None = None):
         if unlabelled not in ("keep", "skip"):
             raise ValueError(f"MotionHint: unlabelled must be 'keep' or 'skip', got {unlabelled!r}")
         self.unlabelled = unlabelled
+        self.steps_per_epoch = None if steps_per_epoch is None else max(1, int(steps_per_epoch))
         self.ablation = ablation
         self.pm = pose_manager
         self.mlra = mlra
         self.ppnet = ppnet
-        self.centralize = bool(centralize)
+        from motionhint.ppnet import centralize_mode
+
+        self.centralize = centralize_mode(centralize)
         self.side = int(side)
         self.gt = {int(k): np.asarray(v, dtype=np.float64) for k, v in (gt_poses or {}).items()}
         if ablation.motion_loss:
@@ -910,10 +1017,14 @@ class MotionHint:
             ppnet.eval()
             for p in ppnet.parameters():
                 p.requires_grad_(False)
-        self.history: dict[str, list[Any]] = {"step": [], **{k: [] for k in LOG_KEYS}}
+        self.history: dict[str, list[Any]] = {"step": [], "skipped": [], **{k: [] for k in LOG_KEYS}}
         # label-vs-prediction errors against the ground truth, where the training sequences have it
         self.diagnostics = LabelDiagnostics(self.gt) if ablation.motion_loss else None
         self._pending: tuple[np.ndarray, ...] | None = None
+        # tensors of the latest collectives stay referenced (see the trainer: gloo threads and the GIL)
+        import collections
+
+        self._keep: collections.deque = collections.deque(maxlen=16)
 
     # -- labels ----------------------------------------------------------------------------------------------------
     def labels(self, seqs: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -925,6 +1036,12 @@ class MotionHint:
 
         assert self.pm is not None
         rel, valid = self.pm.windows(seqs, targets, side=self.side)
+        origin = None
+        if self.ablation.label_source == "ppnet" and self.centralize == "start":
+            # "w/o pose centralization": the window's poses measured from the sequence start, chained by the
+            # Pose Manager from frame 1 on (the window's first frame is T - 20)
+            origin, known = self.pm.start_poses(seqs, np.asarray(targets) - WINDOW, side=self.side)
+            valid = valid & known
         b = len(targets)
         label = np.zeros((b, 6), dtype=np.float32)
         conf = np.zeros(b, dtype=np.float32)
@@ -937,7 +1054,8 @@ class MotionHint:
             p = next(self.ppnet.parameters())
             with torch.no_grad():
                 lab, u = pseudo_label(self.ppnet, torch.from_numpy(rel[idx]).to(p.device, p.dtype),
-                                      centralize=self.centralize)
+                                      centralize=self.centralize,
+                                      origin=None if origin is None else torch.from_numpy(origin[idx]))
                 c = confidence_from_uncertainty(u, self.ablation.use_uncertainty)
             label[idx] = lab.float().cpu().numpy()
             conf[idx] = c.float().cpu().numpy()
@@ -986,6 +1104,20 @@ class MotionHint:
         per_sample = combine_sources(err_prev, err_next, output.source_weights)
         has_label = gate[:b] | gate[b:]
         n_lab = int(has_label.sum())
+        world = _world_size()
+        if world > 1:
+            return self._loss_distributed(output, origin, per_sample, has_label, gate, valid, conf, step, world)
+        if self.unlabelled == "skip" and n_lab == 0:
+            # no sample of the batch has a label: the trainer skips the batch (no optimizer step), as the
+            # authors' script does; the Pose Manager still takes its predictions (step_callback)
+            lo = float(origin.detach())
+            logs = {"loss_origin": lo, "loss_motion": 0.0, "weighted_origin": 0.0, "weighted_motion": 0.0,
+                    "w_origin": float(self.mlra.weights[0]), "w_motion": float(self.mlra.weights[1]),
+                    "labelled_share": 0.0, "labelled_pair_share": 0.0, "labelled_pairs": 0.0,
+                    "valid_pairs": float(valid.sum()),
+                    "mean_confidence": float(conf[valid].mean()) if valid.any() else nan, "motion_loss_share": 0.0}
+            self._record(step, logs, skipped=True)
+            return None, logs
         if self.unlabelled == "keep" or n_lab == b:
             motion = per_sample.mean()
             counted = [b, n_lab]
@@ -1013,8 +1145,66 @@ class MotionHint:
         if self.ablation.mlra and counted[0] > 0:
             # MLRA sees the motion loss per labelled sample: the zeros of unlabelled ones would lower its mean and
             # inflate its weight in proportion (rare labels, a photometric weight near zero)
-            self.mlra.observe([lo, lm * counted[0] / n_lab if n_lab else 0.0], counted)
+            epoch = step // self.steps_per_epoch if self.steps_per_epoch else 0
+            self.mlra.observe([lo, lm * counted[0] / n_lab if n_lab else 0.0], counted, epoch=epoch)
         return total, logs
+
+    def _loss_distributed(self, output: Any, origin: Any, per_sample: Any, has_label: np.ndarray, gate: np.ndarray,
+                          valid: np.ndarray, conf: np.ndarray, step: int, world: int) -> tuple[Any, dict[str, float]]:
+        """The objective of one rank's slice of a global batch under DDP (see the class notes).
+
+        One all-reduce carries the sums and counts of the slice's losses: every rank's MLRA then observes the
+        global batch's means (so the weights stay identical), and with ``skip`` the slice's terms are scaled so
+        that DDP's average of the ranks' gradients is the gradient of the means over the global batch's
+        labelled samples. A global batch without any label is skipped on every rank (the hook returns None).
+        """
+        import torch
+        import torch.distributed as dist
+
+        b = int(per_sample.shape[0])
+        n_lab = int(has_label.sum())
+        keep = torch.from_numpy(has_label).to(device=per_sample.device, dtype=per_sample.dtype)
+        if self.unlabelled == "skip":
+            sample_losses = getattr(output, "sample_losses", None)
+            if sample_losses is None:
+                raise ValueError("MotionHint: unlabelled 'skip' needs SystemOutput.sample_losses")
+            sum_o, c0 = (sample_losses * keep).sum(), n_lab
+        else:
+            sum_o, c0 = origin * b, b
+        sum_m = (per_sample * keep).sum()
+        stats = torch.tensor([float(sum_o.detach()), float(sum_m.detach()), float(c0), float(n_lab)],
+                             dtype=torch.float64)
+        self._keep.append(stats)
+        dist.all_reduce(stats)
+        s_o, s_m, c_o, n_glob = (float(v) for v in stats)
+        w = self.mlra.weights
+        if self.unlabelled == "skip":
+            if n_glob == 0:
+                logs = self._logs(float(origin.detach()), 0.0, 0.0, 0.0, w, 0, b, gate, valid, conf)
+                self._record(step, logs, skipped=True)
+                return None, logs
+            origin_t, motion_t = sum_o * (world / n_glob), sum_m * (world / n_glob)
+        else:
+            origin_t, motion_t = origin, per_sample.mean()
+        total = float(w[0]) * origin_t + float(w[1]) * motion_t
+        lo = float(sum_o.detach()) / max(c0, 1)
+        lm = float(sum_m.detach()) / max(n_lab if self.unlabelled == "skip" else b, 1)
+        logs = self._logs(lo, lm, float(w[0]) * lo, float(w[1]) * lm, w, n_lab, b, gate, valid, conf)
+        self._record(step, logs)
+        if self.ablation.mlra and c_o > 0:
+            epoch = step // self.steps_per_epoch if self.steps_per_epoch else 0
+            self.mlra.observe([s_o / c_o, s_m / n_glob if n_glob else 0.0], [int(c_o), int(n_glob)], epoch=epoch)
+        return total, logs
+
+    @staticmethod
+    def _logs(lo: float, lm: float, wo: float, wm: float, w: Any, n_lab: int, b: int, gate: np.ndarray,
+              valid: np.ndarray, conf: np.ndarray) -> dict[str, float]:
+        return {"loss_origin": lo, "loss_motion": lm, "weighted_origin": wo, "weighted_motion": wm,
+                "w_origin": float(w[0]), "w_motion": float(w[1]), "labelled_share": n_lab / b,
+                "labelled_pair_share": float(gate.sum()) / (2 * b),
+                "labelled_pairs": float(gate.sum()), "valid_pairs": float(valid.sum()),
+                "mean_confidence": float(conf[valid].mean()) if valid.any() else float("nan"),
+                "motion_loss_share": wm / (wo + wm) if (wo + wm) > 0 else 0.0}
 
     def step_callback(self, batch: Mapping[str, Any], output: Any, step: int) -> None:
         if not self.ablation.motion_loss or self.pm is None:
@@ -1022,11 +1212,28 @@ class MotionHint:
         import torch
 
         b = output.rel_prev.shape[0]
-        both = torch.cat([output.rel_prev.detach(), output.rel_next.detach(),
-                          output.sample_loss.detach().reshape(b, 1).to(output.rel_prev.dtype)], 1).cpu().numpy()
-        self.pm.update(batch["sequence"], batch["frame"], both[:, :6], both[:, 6:12], both[:, 12],
-                       batch.get("flip"), side=self.side)
-        self._diagnose(both[:, :12])
+        flips = batch.get("flip")
+        flips = torch.zeros(b) if flips is None else flips.detach().reshape(b).to(torch.float64).cpu()
+        both = torch.cat([output.rel_prev.detach().double().cpu(), output.rel_next.detach().double().cpu(),
+                          output.sample_loss.detach().reshape(b, 1).double().cpu(),
+                          batch["sequence"].detach().reshape(b, 1).double().cpu(),
+                          batch["frame"].detach().reshape(b, 1).double().cpu(), flips.reshape(b, 1)], 1)
+        local = both.numpy()[:, :12]        # this rank's predictions, for its label diagnostics
+        world = _world_size()
+        if world > 1:
+            # every rank applies every rank's predictions, in rank order (= the order of the global batch), so
+            # the Pose Managers stay identical and equal to one process's over the same global batches
+            import torch.distributed as dist
+
+            parts = [torch.empty_like(both) for _ in range(world)]
+            self._keep.append(both)
+            self._keep.extend(parts)
+            dist.all_gather(parts, both)
+            both = torch.cat(parts, 0)
+        a = both.numpy()
+        self.pm.update(a[:, 13].astype(np.int64), a[:, 14].astype(np.int64), a[:, :6], a[:, 6:12], a[:, 12],
+                       a[:, 15] > 0.5, side=self.side)
+        self._diagnose(local)
 
     def _diagnose(self, pred: np.ndarray) -> None:
         """Add the last loss hook's pairs to the diagnostics, with this step's predictions ``[B, 12]``
@@ -1042,8 +1249,9 @@ class MotionHint:
         self.diagnostics.observe(np.concatenate([seqs, seqs]), np.concatenate([frames, frames + 1]),
                                  np.where(fl, label * MIRROR, label), np.where(fl, p * MIRROR, p), valid, gate)
 
-    def _record(self, step: int, logs: Mapping[str, float]) -> None:
+    def _record(self, step: int, logs: Mapping[str, float], skipped: bool = False) -> None:
         self.history["step"].append(int(step))
+        self.history.setdefault("skipped", []).append(bool(skipped))
         for k in LOG_KEYS:
             v = float(logs[k])
             self.history[k].append(v if math.isfinite(v) else None)
@@ -1054,7 +1262,8 @@ class MotionHint:
             vals = [v for v in self.history[key] if v is not None]
             return float(np.mean(vals)) if vals else None
 
-        return {"steps": len(self.history["step"]), "labelled_share": mean("labelled_share"),
+        return {"steps": len(self.history["step"]), "skipped_batches": int(sum(self.history.get("skipped", []))),
+                "labelled_share": mean("labelled_share"),
                 "labelled_pair_share": mean("labelled_pair_share"),
                 "mean_confidence": mean("mean_confidence"), "loss_origin": mean("loss_origin"),
                 "loss_motion": mean("loss_motion"), "motion_loss_share": mean("motion_loss_share"),
@@ -1093,7 +1302,7 @@ class FinetuneResult:
 
 
 def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: FinetuneConfig, seed: int, *,
-                 ppnet: Any = None, centralize: bool = True, gt_poses: Mapping[int, np.ndarray] | None = None,
+                 ppnet: Any = None, centralize: Any = True, gt_poses: Mapping[int, np.ndarray] | None = None,
                  out_dir: str | Path | None = None, resume_dir: str | Path | None = None, device: Any = "cpu",
                  tracker: Any = None, progress: bool = True, fill_cache: str | Path | None = None) -> FinetuneResult:
     """Fine-tune a loaded (pre-trained) ``system`` on ``dataset`` as row ``ablation`` prescribes.
@@ -1129,16 +1338,23 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
             fill_stats["seconds_loading_cache"] = time.perf_counter() - t_load
         else:
             fill_stats = fill_pose_manager(pm, system, plain, cfg.predict_batch, device, cfg.fill)
-            if cache is not None:
+            from motionhint.ssmvo.trainer import is_main_process
+
+            if cache is not None and is_main_process():
                 save_pose_manager(pm, cache, fill_stats)
                 fill_stats = {**fill_stats, "cached_to": str(cache)}
     if ppnet is not None:
         ppnet.cpu()          # tiny: on the CPU it costs less than the kernel launches it would need on a GPU
+    train_cfg = cfg.train_config(seed, baseline=not ablation.motion_loss)
+    from motionhint.ssmvo.trainer import EpochBatchSampler, dist_info
+
+    info = dist_info()
+    steps_per_epoch = EpochBatchSampler(len(dataset), train_cfg.batch_size, seed, info.world_size, info.rank,
+                                        train_cfg.max_steps_per_epoch).steps_per_epoch
     mh = MotionHint(ablation, pm, cfg.make_mlra(ablation),
                     ppnet=ppnet if ablation.label_source == "ppnet" else None, centralize=centralize,
-                    gt_poses=gt_poses, side=side, unlabelled=cfg.unlabelled)
+                    gt_poses=gt_poses, side=side, unlabelled=cfg.unlabelled, steps_per_epoch=steps_per_epoch)
     t1 = time.perf_counter()
-    train_cfg = cfg.train_config(seed)
     train_history = train(system, dataset, train_cfg, out_dir=out_dir, resume_dir=resume_dir,
                           device=device, tracker=tracker, loss_hook=mh.loss_hook, step_callback=mh.step_callback,
                           progress=progress, extra_state=mh)
