@@ -93,6 +93,39 @@ stages:
         - reports/figures/ppnet_${key}.png:
             cache: false
 
+  # The Pose Manager fill shared by the motion-loss fine-tunes of a system (the baselines do not read it).
+  fill:
+    foreach: [monodepth2, scdepth]
+    do:
+      cmd: python stages/fill.py --system ${item}
+      deps:
+        - stages/fill.py
+        - src/motionhint/__init__.py
+        - src/motionhint/finetune.py
+        - src/motionhint/ppnet.py
+        - src/motionhint/config.py
+        - src/motionhint/errors.py
+        - src/motionhint/fileio.py
+        - src/motionhint/runtime.py
+        - src/motionhint/tracking.py
+        - src/motionhint/geometry.py
+        - src/motionhint/evaluation.py
+        - src/motionhint/kitti.py
+        - src/motionhint/trajectory.py
+        - src/motionhint/ssmvo
+        - models/pretrain/${item}
+        - ${dataset.root}
+      params:
+        - seed
+        - device
+        - num_threads
+        - dataset.root
+        - dataset.train_sequences
+        - finetune.fill
+        - finetune.predict_batch
+      outs:
+        - models/fill/${item}
+
   finetune:
     foreach: ${ablations}
     do:
@@ -103,6 +136,7 @@ stages:
         - src/motionhint/ppnet.py
         - src/motionhint/ssmvo
         - models/pretrain/${item.system}
+        - models/fill/${item.system}
         - models/ppnet/${item.ppnet}
         - ${dataset.root}
       params:

@@ -193,10 +193,10 @@ finetune:
     disp_image_every: 0
   augment: true                   # flips + colour jitter (flipped motions are mirrored back in the Pose Manager)
   cache: true                     # decode a frame when a sample first needs it (20 steps touch few frames)
-  fill: pose                      # Pose Manager fill: pose (pose network over every frame pair, cheap) |
-                                  # forward (full forward pass, entries carry their loss: the authors', slower)
+  fill: pose                      # Pose Manager fill (stage fill@<system>, shared by the system's rows): pose
+                                  # (pose network over every frame pair, cheap) | forward (full forward pass,
+                                  # entries carry their loss: the authors', slower)
   unlabelled: keep                # samples without a label keep their original loss | skip (the paper)
-  fill_cache: true                # one fill per pre-trained system, shared by its rows (models/.cache/)
   predict_batch: 16               # batch of the fill pass and of the test-sequence inference
   depth_stride: 5                 # test-sequence depth maps of every 5th frame (trajectories: every frame)
   mlra_samples: 20                # MLRA period in training samples: after 5 of the 20 steps (paper: 1250)

@@ -11,9 +11,8 @@ history.json (per-step curves, MLRA weights and events) and summary.json.
 Resume state lives outside the DVC output, in models/.resume/finetune-<ablation>-<hash>/ (the hash covers the
 row, the finetune settings, the dataset, the seed and the pre-trained model's files); an interrupted run
 (SIGTERM) resumes from it (unless the library's source changed since: the trainer then starts afresh), a
-finished one deletes it. With finetune.fill_cache the Pose Manager
-fill, which depends only on the pre-trained model, the training frames and the fill settings, is kept in
-models/.cache/finetune-fill/<system>-<hash of exactly those>.npz and shared by the rows of that system.
+finished one deletes it. The rows with a motion loss read the Pose Manager fill of their system from
+models/fill/<system>/ (stage fill@<system>; its fill.json must match this row's inputs).
 """
 
 from __future__ import annotations
@@ -56,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ppnet", default="models/ppnet", help="folder of the PPnet variants")
     ap.add_argument("--out", default="models/finetune", help="output folder (one sub-folder per row)")
     ap.add_argument("--resume-root", default="models/.resume", help="where interrupted runs keep their state")
-    ap.add_argument("--cache-root", default="models/.cache", help="where the shared Pose Manager fills are kept")
+    ap.add_argument("--fill", default="models/fill", help="folder of the Pose Manager fills (one per system)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     try:
@@ -103,12 +102,9 @@ def main(argv: list[str] | None = None) -> int:
         key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
                            "seed": seed, "pretrain": pre_digest, "device": device.type})
         resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
-        fill_cache = None
-        if row.motion_loss and cfg.fill_cache:
-            fill_key = params_hash({"pretrain": pre_digest, "frames": ft.dataset_digest(root, train_seqs),
-                                    "sequences": train_seqs, "fill": cfg.fill, "batch": cfg.predict_batch,
-                                    "size": [height, width], "seed": seed, "device": device.type})
-            fill_cache = Path(args.cache_root) / "finetune-fill" / f"{row.system}-{fill_key}.npz"
+        fill_dir = Path(args.fill) / row.system
+        fill_expect = ft.fill_identity(row.system, dataset, ft.FillConfig(cfg.fill, cfg.predict_batch), device,
+                                       pre_digest)
         tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
                 "label_source": row.label_source, "motion_loss": row.motion_loss}
         logged = {"finetune": settings, "ablation": to_dict(row)}
@@ -119,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
             with atomic_dir(out_dir) as tmp:
                 res = ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize,
                                       gt_poses=gt, out_dir=tmp, resume_dir=resume, device=device, tracker=run,
-                                      progress=not args.no_progress, fill_cache=fill_cache)
+                                      progress=not args.no_progress, fill_dir=fill_dir,
+                                      fill_expect=fill_expect)
                 with torch.no_grad():
                     predicted = ft.write_predictions(system, root, test_seqs, tmp, height, width,
                                                      cfg.predict_batch, device, cfg.depth_stride)

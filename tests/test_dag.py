@@ -47,8 +47,23 @@ def test_stage_list_expands():
         assert f"finetune@{ab}" in names and f"evaluate@{ab}" in names
     for v in params["ppnet"]["variants"]:
         assert f"ppnet@{v}" in names
-    assert {"synthesize", "pretrain@monodepth2", "pretrain@scdepth", "report@table1", "report@table2",
-            "report@table3", "figures"} <= names
+    assert {"synthesize", "pretrain@monodepth2", "pretrain@scdepth", "fill@monodepth2", "fill@scdepth",
+            "report@table1", "report@table2", "report@table3", "figures"} <= names
+
+
+def test_fine_tunes_depend_on_their_systems_fill():
+    """The Pose Manager fill is stage fill@<system>; every fine-tune of a system depends on its output."""
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    fill = dvc["stages"]["fill"]
+    assert fill["foreach"] == ["monodepth2", "scdepth"]
+    assert fill["do"]["outs"] == ["models/fill/${item}"]
+    assert {"stages/fill.py", "src/motionhint/finetune.py", "models/pretrain/${item}",
+            "${dataset.root}"} <= set(fill["do"]["deps"])
+    assert {"finetune.fill", "finetune.predict_batch", "dataset.train_sequences", "device"} <= \
+        set(fill["do"]["params"])
+    assert "models/fill/${item.system}" in dvc["stages"]["finetune"]["do"]["deps"]
+    assert "fill_cache" not in params["finetune"]
 
 
 def test_every_stage_script_has_help():

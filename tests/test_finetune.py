@@ -453,7 +453,7 @@ def _write_pretrained_and_ppnet(tmp_path: Path, system_name: str) -> tuple[Path,
     return pre, ppn
 
 
-def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_thread):
+def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, capsys, one_thread):
     import yaml
 
     from motionhint.trajectory import read_trajectory
@@ -461,6 +461,7 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
     sys_path = str(ROOT / "stages")
     monkeypatch.syspath_prepend(sys_path)
     monkeypatch.setenv("MOTIONHINT_TRACKING", "0")
+    import fill as fill_stage
     import finetune as stage
 
     root = tmp_kitti({"00": 30, "09": 6}, size=(H, W))
@@ -470,16 +471,28 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
         "dataset": {"root": str(root), "train_sequences": ["00"], "test_sequences": ["09"]},
         "finetune": {"train": {"epochs": 1, "max_steps_per_epoch": 3, "batch_size": 4, "lr": 1e-4},
                      "mlra_samples": 8, "predict_batch": 4, "depth_stride": 2},
-        "ablations": {"md-unpaired": {"system": "monodepth2", "ppnet": "unpaired", "threshold": 0.825}},
+        "ablations": {"md-unpaired": {"system": "monodepth2", "ppnet": "unpaired", "threshold": 0.825},
+                      "md-baseline": {"system": "monodepth2", "ppnet": "unpaired", "motion_loss": False}},
     }
     pfile = tmp_path / "params.yaml"
     pfile.write_text(yaml.safe_dump(params))
     out = tmp_path / "models" / "finetune"
     resume = tmp_path / "models" / ".resume"
-    cache = tmp_path / "models" / ".cache"
-    rc = stage.main(["--ablation", "md-unpaired", "--params", str(pfile), "--pretrain", str(pre),
-                     "--ppnet", str(ppn), "--out", str(out), "--resume-root", str(resume), "--cache-root", str(cache),
-                     "--no-progress"])
+    fills = tmp_path / "models" / "fill"
+    args = ["--params", str(pfile), "--pretrain", str(pre), "--ppnet", str(ppn), "--out", str(out),
+            "--resume-root", str(resume), "--fill", str(fills), "--no-progress"]
+    # without the fill stage's output a motion row stops with an error naming the stage, and writes nothing
+    assert stage.main(["--ablation", "md-unpaired", *args]) == 2
+    assert "fill@monodepth2" in capsys.readouterr().err and not (out / "md-unpaired").exists()
+    assert stage.main(["--ablation", "md-baseline", *args]) == 0          # a baseline does not read the fill
+    assert json.loads((out / "md-baseline" / "summary.json").read_text())["fill"] is None
+    assert fill_stage.main(["--system", "monodepth2", "--params", str(pfile), "--pretrain", str(pre),
+                            "--out", str(fills)]) == 0
+    info = json.loads((fills / "monodepth2" / "fill.json").read_text())
+    assert info["identity"]["fill"] == "forward" and info["identity"]["sequences"] == ["00"]
+    assert info["identity"]["height"] == H and info["stats"]["filled_fraction"] == 1.0
+    assert sorted(p.name for p in (fills / "monodepth2").iterdir()) == ["fill.json", "pose_manager.npz"]
+    rc = stage.main(["--ablation", "md-unpaired", *args])
     assert rc == 0
     d = out / "md-unpaired"
     for f in ("encoder.pth", "depth.pth", "pose_encoder.pth", "pose.pth", "system.json", "history.json",
@@ -490,8 +503,6 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
     depth = np.load(d / "depth" / "09.npz")
     assert depth["depth"].dtype == np.float16 and depth["depth"].shape == (3, H, W)
     assert depth["frames"].tolist() == [0, 2, 4]
-    import json
-
     hist = json.loads((d / "history.json").read_text())
     summary = json.loads((d / "summary.json").read_text())
     assert len(hist["step"]) == 3 and summary["global_step"] == 3
@@ -501,9 +512,8 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, one_threa
     assert hist["w_origin"][:2] == [0.5, 0.5] and hist["w_origin"][2] != 0.5
     ev = hist["mlra_events"][0]
     np.testing.assert_allclose(ev["after"][0] * ev["means"][0], ev["after"][1] * ev["means"][1], rtol=1e-9)
-    assert summary["fill"]["filled_fraction"] == 1.0
-    fills = list((cache / "finetune-fill").glob("monodepth2-*.npz"))           # shared with the other rows
-    assert len(fills) == 1 and summary["fill"]["cached_to"] == str(fills[0])
+    assert summary["fill"]["filled_fraction"] == 1.0                 # read from the fill stage's output
+    assert summary["fill"]["read_from"] == str(fills / "monodepth2" / "pose_manager.npz")
     assert not any(resume.iterdir())                                  # finished: no resume state left
     # the fine-tuned model differs from the pre-trained one
     a = torch.load(d / "pose.pth", weights_only=True)
@@ -524,16 +534,24 @@ def test_run_finetune_ground_truth_labels_scdepth_is_deterministic(tmp_kitti, tm
     row = AblationConfig(system="scdepth", ppnet="unpaired", label_source="ground_truth")
     cfg = FinetuneConfig(train={"epochs": 1, "max_steps_per_epoch": 2, "batch_size": 4, "lr": 1e-4}, fill="pose",
                          predict_batch=8, mlra_samples=4)
+    from motionhint.finetune import FillConfig, PoseManager, fill_identity, folder_digest, make_fill, write_fill
+
     runs = []
-    cache = tmp_path / "fill.npz"
-    for k in range(2):                       # the second run reads the fill the first one cached
+    fill_dir = tmp_path / "fill"
+    for k in range(2):                       # the second run reads the fill the first one wrote
         system = load_system(pre / "scdepth", "scdepth")
         ds = TripletDataset(root, ["00"], H, W, augment=True, seed=5)
+        expect = fill_identity("scdepth", ds, FillConfig("pose", 8), "cpu", folder_digest(pre / "scdepth"))
+        if k == 1:
+            pm = PoseManager.for_dataset(ds)
+            write_fill(fill_dir, pm, make_fill(pm, load_system(pre / "scdepth", "scdepth"), ds,
+                                               FillConfig("pose", 8), "cpu"), expect)
         runs.append(run_finetune(system, ds, row, cfg, seed=5, gt_poses=ground_truth_poses(root, ["00"]),
-                                 out_dir=None, resume_dir=None, device="cpu", progress=False, fill_cache=cache))
+                                 out_dir=None, resume_dir=None, device="cpu", progress=False,
+                                 fill_dir=fill_dir if k == 1 else None, fill_expect=expect))
     a, b = runs
     assert a.summary["fill"]["mode"] == "pose" and a.summary["fill"]["filled_fraction"] == 1.0
-    assert "cached_to" in a.summary["fill"] and b.summary["fill"]["from_cache"] == str(cache)
+    assert "read_from" not in a.summary["fill"] and b.summary["fill"]["read_from"].startswith(str(fill_dir))
     assert a.history == b.history
     assert a.history["mean_confidence"] == [1.0 if n else None for n in a.history["valid_pairs"]]
     assert sum(a.history["labelled_pairs"]) > 0
@@ -597,7 +615,7 @@ def test_pose_manager_fill_file_round_trip(tmp_path):
     save_pose_manager(pm, tmp_path / "c" / "fill.npz", {"mode": "pose", "seconds": 1.5})
     other = PoseManager({(0, 2): 30, (7, 2): 22})
     stats = load_pose_manager(other, tmp_path / "c" / "fill.npz")
-    assert stats["mode"] == "pose" and stats["from_cache"].endswith("fill.npz")
+    assert stats["mode"] == "pose" and stats["read_from"].endswith("fill.npz")
     for seq in (0, 7):
         np.testing.assert_array_equal(other.motions(seq), pm.motions(seq))
         np.testing.assert_array_equal(other.losses(seq), pm.losses(seq))
@@ -607,3 +625,65 @@ def test_pose_manager_fill_file_round_trip(tmp_path):
         load_pose_manager(other, tmp_path / "bad.npz")
     with pytest.raises(FormatError, match="wrong size"):
         load_pose_manager(PoseManager({(0, 2): 31, (7, 2): 22}), tmp_path / "c" / "fill.npz")
+
+
+def test_fill_config_reads_only_its_keys_and_names_the_removed_cache():
+    from motionhint.finetune import FillConfig
+
+    cfg = FillConfig.from_finetune({"fill": "pose", "predict_batch": 3, "lr": "not the fill's", "train": {}})
+    assert (cfg.fill, cfg.predict_batch) == ("pose", 3)
+    assert FillConfig.from_finetune(None) == FillConfig()
+    defaults = FinetuneConfig()
+    assert (FillConfig().fill, FillConfig().predict_batch) == (defaults.fill, defaults.predict_batch)
+    with pytest.raises(ParamsError, match="fill_cache.*fill@<system>"):
+        FillConfig.from_finetune({"fill": "pose", "fill_cache": True})
+    with pytest.raises(ParamsError, match="finetune.fill"):
+        FillConfig.from_finetune({"fill": "both"})
+    with pytest.raises(ParamsError, match="unknown key 'fill_cache'"):
+        from_dict(FinetuneConfig, {"fill_cache": True}, "finetune")
+
+
+@pytest.mark.parametrize("kind", ["pose", "forward"])
+def test_fill_is_seed_independent_and_round_trips(tmp_kitti, tmp_path, kind, one_thread):
+    """The fill stage's library function: the same model and frames give the same Pose Manager whatever the
+    seed (so the fill's identity leaves the seed out), and what write_fill wrote read_fill loads unchanged."""
+    from motionhint.errors import FormatError
+    from motionhint.finetune import FillConfig, fill_identity, folder_digest, make_fill, read_fill, write_fill
+    from motionhint.runtime import seed_everything
+    from motionhint.ssmvo.data import TripletDataset
+    from motionhint.ssmvo.systems import load_system
+
+    root = tmp_kitti({"00": 24, "02": 12}, size=(H, W))
+    pre, _ = _write_pretrained_and_ppnet(tmp_path, "monodepth2")
+    cfg = FillConfig(kind, 5)
+    ds = TripletDataset(root, ["00", "02"], H, W, augment=True, seed=1)
+    pms = []
+    for seed in (0, 7):
+        seed_everything(seed)
+        pm = PoseManager.for_dataset(ds)
+        stats = make_fill(pm, load_system(pre / "monodepth2", "monodepth2"), ds, cfg, "cpu")
+        pms.append(pm)
+    a, b = pms
+    assert stats["mode"] == kind and stats["filled_fraction"] == 1.0 and ds.augment   # the caller's set unchanged
+    for seq in (0, 2):
+        np.testing.assert_array_equal(a.motions(seq), b.motions(seq))
+        np.testing.assert_array_equal(a.losses(seq), b.losses(seq))
+    if kind == "forward":
+        assert np.all(np.isfinite(a.losses(0)[1:]))          # entries carry their photometric loss
+    else:
+        assert np.all(np.isinf(a.losses(0)[1:]))
+    ident = fill_identity("monodepth2", ds, cfg, "cpu", folder_digest(pre / "monodepth2"))
+    write_fill(tmp_path / "fill", a, stats, ident)
+    c = PoseManager.for_dataset(ds)
+    assert read_fill(tmp_path / "fill", c, ident)["mode"] == kind
+    np.testing.assert_array_equal(c.motions(2), a.motions(2))
+    np.testing.assert_array_equal(c.filled(0), a.filled(0))
+    # a fill made from other inputs, or none at all, is an error naming what differs and the stage to rerun
+    other = fill_identity("monodepth2", ds, FillConfig("forward" if kind == "pose" else "pose", 5), "cpu",
+                          ident["pretrain_digest"])
+    with pytest.raises(FormatError, match=r"fill: fill '.*', now .*fill@monodepth2"):
+        read_fill(tmp_path / "fill", c, other)
+    with pytest.raises(FormatError, match="pretrain_digest"):
+        read_fill(tmp_path / "fill", c, {**ident, "pretrain_digest": "0" * 12})
+    with pytest.raises(FormatError, match="no Pose Manager fill here.*fill@monodepth2"):
+        read_fill(tmp_path / "nofill", c, ident)

@@ -71,8 +71,8 @@ __all__ = [
     "centred_last_pose", "ground_truth_labels", "gt_target_in_centre", "confidence_from_uncertainty",
     "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights", "lambda_update",
     "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
-    "write_predictions", "ground_truth_poses", "folder_digest", "dataset_digest", "save_pose_manager",
-    "load_pose_manager",
+    "write_predictions", "ground_truth_poses", "folder_digest", "save_pose_manager", "load_pose_manager",
+    "FillConfig", "FILL_FILE", "FILL_INFO", "make_fill", "fill_identity", "write_fill", "read_fill",
 ]
 
 WINDOW = 20          # poses PPnet sees
@@ -137,9 +137,8 @@ class FinetuneConfig:
     loss +inf (cheaper; any training sample then overwrites them). ``unlabelled``: what happens to a sample
     without a motion label: ``keep`` its original loss (rows then differ from the baseline only by the motion
     term) or ``skip`` it altogether (the paper: "If not, we skip this training sample"; the authors' script),
-    see :class:`MotionHint`. ``fill_cache``: share one fill between the rows of a system (a file outside the
-    DVC outputs, named by a hash of the pre-trained model, the training frames and the fill settings).
-    ``predict_batch``: batch size of the fill pass and of the test-sequence inference; ``depth_stride``: the
+    see :class:`MotionHint`. The fill itself is the DVC stage ``fill@<system>`` (:class:`FillConfig` reads
+    ``fill`` and ``predict_batch``), shared by the rows of a system. ``predict_batch``: batch size of the fill pass and of the test-sequence inference; ``depth_stride``: the
     test-sequence depth maps are written for every ``depth_stride``-th frame (``frames`` in the archive says
     which). The trajectories always cover every frame. ``mlra_*``: MLRA's period in training samples, ``once`` (the
     paper) or ``periodic`` (lambda rule every period), lambda, and the starting weights.
@@ -150,7 +149,6 @@ class FinetuneConfig:
     cache: Any = "memory"
     fill: Literal["forward", "pose"] = "forward"
     unlabelled: Literal["keep", "skip"] = "keep"
-    fill_cache: bool = True
     predict_batch: int = 8
     depth_stride: int = 1
     mlra_samples: int = 1250
@@ -188,6 +186,32 @@ class FinetuneConfig:
     def make_mlra(self, ablation: AblationConfig) -> MLRA:
         return MLRA(samples=self.mlra_samples, mode=self.mlra_mode, lam=self.mlra_lambda,
                     initial=self.mlra_initial, enabled=ablation.mlra and ablation.motion_loss)
+
+
+@dataclass
+class FillConfig:
+    """The Pose Manager fill's settings (stage ``fill@<system>``): ``finetune.fill`` and
+    ``finetune.predict_batch``, with :class:`FinetuneConfig`'s meanings and defaults. The fill kind is shared by
+    every row; rows without a motion loss (the baselines) do not read the fill."""
+
+    fill: Literal["forward", "pose"] = "forward"
+    predict_batch: int = 8
+
+    @classmethod
+    def from_finetune(cls, section: Any, where: str = "finetune") -> "FillConfig":
+        """Read only the fill's two keys from the ``finetune`` section (the other keys are not the fill's)."""
+        from motionhint.config import from_dict
+
+        if section is not None and not isinstance(section, dict):
+            raise ParamsError(f"{where}: expected a mapping, got {section!r}", "params.yaml")
+        if isinstance(section, dict) and "fill_cache" in section:
+            raise ParamsError(f"{where}.fill_cache: removed; the Pose Manager fill is the DVC stage fill@<system> "
+                              f"(models/fill/<system>/), shared by the rows of that system", "params.yaml")
+        picked = {k: section[k] for k in ("fill", "predict_batch") if isinstance(section, dict) and k in section}
+        return from_dict(cls, picked, where)
+
+    def validate(self, where: str) -> None:
+        require(self.predict_batch >= 1, f"{where}.predict_batch", "must be >= 1")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -881,18 +905,17 @@ class FinetuneResult:
 def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: FinetuneConfig, seed: int, *,
                  ppnet: Any = None, centralize: bool = True, gt_poses: Mapping[int, np.ndarray] | None = None,
                  out_dir: str | Path | None = None, resume_dir: str | Path | None = None, device: Any = "cpu",
-                 tracker: Any = None, progress: bool = True, fill_cache: str | Path | None = None) -> FinetuneResult:
+                 tracker: Any = None, progress: bool = True, fill_dir: str | Path | None = None,
+                 fill_expect: Mapping[str, Any] | None = None) -> FinetuneResult:
     """Fine-tune a loaded (pre-trained) ``system`` on ``dataset`` as row ``ablation`` prescribes.
 
     The Pose Manager is filled by one pass of the system before training (not for the baseline), then the
     shared trainer runs with :class:`MotionHint` as loss hook, step callback and resumable extra state.
     ``out_dir`` receives what the trainer writes (the native checkpoint and ``train_history.json``).
-    ``fill_cache``: a ``.npz`` file holding the filled Pose Manager; read when it exists, else written after the
-    fill. The fill depends only on the pre-trained model, the training frames and the fill settings, so every
-    row of one system can share it; the caller names the file by a hash of exactly those.
+    ``fill_dir``: the output of stage ``fill@<system>`` (:func:`write_fill`), read with :func:`read_fill`, which
+    checks it against ``fill_expect`` (:func:`fill_identity`); without it (tests, notebooks) the Pose Manager is
+    filled here by :func:`make_fill`. The stages always pass the folder: DVC knows when it is stale.
     """
-    import copy
-
     import torch
 
     from motionhint.runtime import seed_everything
@@ -906,18 +929,10 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
     system.to(device)
     if pm is not None:
         seed_everything(seed)
-        plain = copy.copy(dataset)            # the same frames (and frame cache), without augmentation
-        plain.augment = False
-        cache = Path(fill_cache) if fill_cache is not None else None
-        if cache is not None and cache.is_file():
-            t_load = time.perf_counter()
-            fill_stats = load_pose_manager(pm, cache)
-            fill_stats["seconds_loading_cache"] = time.perf_counter() - t_load
+        if fill_dir is not None:
+            fill_stats = read_fill(fill_dir, pm, fill_expect)
         else:
-            fill_stats = fill_pose_manager(pm, system, plain, cfg.predict_batch, device, cfg.fill)
-            if cache is not None:
-                save_pose_manager(pm, cache, fill_stats)
-                fill_stats = {**fill_stats, "cached_to": str(cache)}
+            fill_stats = make_fill(pm, system, dataset, FillConfig(cfg.fill, cfg.predict_batch), device)
     if ppnet is not None:
         ppnet.cpu()          # tiny: on the CPU it costs less than the kernel launches it would need on a GPU
     mh = MotionHint(ablation, pm, cfg.make_mlra(ablation),
@@ -988,24 +1003,70 @@ def load_pose_manager(pm: PoseManager, path: str | Path) -> dict[str, Any]:
     except (OSError, ValueError, KeyError) as e:
         raise FormatError(f"cannot read the Pose Manager fill ({e}); delete it to fill afresh", path) from None
     pm.load_state_dict(state, source=path)
-    return {**stats, "from_cache": str(path)}
+    return {**stats, "read_from": str(path)}
 
 
-def dataset_digest(root: str | Path, sequences: Sequence[str], side: int = 2) -> str:
-    """A short hash of the image files (names and bytes) of ``sequences`` under a KITTI-layout ``root``."""
-    import hashlib
+FILL_FILE = "pose_manager.npz"      # the filled Pose Manager (save_pose_manager), in models/fill/<system>/
+FILL_INFO = "fill.json"             # what it was filled from (fill_identity) and the fill's statistics
 
-    from motionhint.kitti import KittiOdometry
 
-    kitti = KittiOdometry(root)
-    h = hashlib.sha256()
-    for name in sequences:
-        seq = kitti.sequence(name, validate=False)
-        for i in range(seq.num_frames):
-            p = seq.image_path(i, side)
-            h.update(f"{name}/{p.name}\0".encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()[:12]
+def make_fill(pm: PoseManager, system: Any, dataset: Any, cfg: FillConfig, device: Any) -> dict[str, Any]:
+    """Fill ``pm`` with one pass of the (pre-trained) ``system`` over ``dataset``'s frames without augmentation;
+    returns the fill's statistics. No random draw is involved (eval mode, no augmentation): the same model,
+    frames and settings give the same arrays whatever the seed (tests/test_finetune.py checks it)."""
+    import copy
+
+    import torch
+
+    device = torch.device(device) if not isinstance(device, torch.device) else device
+    system.to(device)
+    plain = copy.copy(dataset)            # the same frames (and frame cache), without augmentation
+    plain.augment = False
+    return fill_pose_manager(pm, system, plain, cfg.predict_batch, device, cfg.fill)
+
+
+def fill_identity(system: str, dataset: Any, cfg: FillConfig, device: Any, pretrain_digest: str) -> dict[str, Any]:
+    """What a fill depends on, as recorded in ``fill.json`` and checked by :func:`read_fill`: the system and
+    its pre-trained files (:func:`folder_digest`), the training sequences and image size, the fill settings and
+    the device type (a CUDA fill differs from a CPU one in the last bits). The seed is not part of it (see
+    :func:`make_fill`)."""
+    dev = getattr(device, "type", None) or str(device).split(":")[0]
+    return {"system": str(system), "dataset_root": str(dataset.root), "sequences": list(dataset.sequences),
+            "side": int(getattr(dataset, "side", 2)), "height": int(dataset.height), "width": int(dataset.width),
+            "fill": cfg.fill, "predict_batch": int(cfg.predict_batch), "device": dev,
+            "pretrain_digest": str(pretrain_digest)}
+
+
+def write_fill(out_dir: str | Path, pm: PoseManager, stats: Mapping[str, Any], identity: Mapping[str, Any]) -> None:
+    """``<out_dir>/pose_manager.npz`` and ``<out_dir>/fill.json`` (``identity`` + ``stats``); the caller makes
+    ``out_dir`` atomic (the stage writes into :func:`motionhint.fileio.atomic_dir`)."""
+    from motionhint.fileio import write_json
+
+    out = Path(out_dir)
+    save_pose_manager(pm, out / FILL_FILE, stats)
+    write_json(out / FILL_INFO, {"identity": dict(identity), "stats": dict(stats)})
+
+
+def read_fill(fill_dir: str | Path, pm: PoseManager, expect: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Load a fill of :func:`write_fill` into ``pm``; ``expect`` (:func:`fill_identity`) must match what the fill
+    was made from, key by key, else a FormatError names the differing keys and the stage to rerun."""
+    from motionhint.fileio import read_json
+
+    fill_dir = Path(fill_dir)
+    info_path = fill_dir / FILL_INFO
+    rerun = f"run `dvc repro fill@{(expect or {}).get('system', '<system>')}`"
+    if not info_path.is_file() or not (fill_dir / FILL_FILE).is_file():
+        raise FormatError(f"no Pose Manager fill here ({FILL_INFO} and {FILL_FILE} expected); {rerun}", fill_dir)
+    info = read_json(info_path)
+    if not isinstance(info, dict) or not isinstance(info.get("identity"), dict):
+        raise FormatError("not a Pose Manager fill description (no 'identity' mapping)", info_path)
+    have = info["identity"]
+    if expect is not None:
+        diff = [k for k in sorted(expect) if have.get(k) != expect[k]]
+        if diff:
+            shown = "; ".join(f"{k}: fill {have.get(k)!r}, now {expect[k]!r}" for k in diff)
+            raise FormatError(f"the Pose Manager fill was made from other inputs ({shown}); {rerun}", info_path)
+    return load_pose_manager(pm, fill_dir / FILL_FILE)
 
 
 def write_predictions(system: Any, dataset_root: str | Path, sequences: Sequence[str], out_dir: str | Path,

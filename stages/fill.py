@@ -1,0 +1,100 @@
+"""DVC stage fill@<system>: the Pose Manager fill shared by the motion-loss fine-tunes of one system.
+
+Reads params.yaml (``seed``, ``device``, ``num_threads``, ``dataset``, ``finetune.fill``,
+``finetune.predict_batch``) and the pre-trained system models/pretrain/<system>/, runs one pass of it over the
+training sequences (``fill: pose``: the pose network over every consecutive pair; ``forward``: the full forward
+pass, each entry with its photometric loss) and writes models/fill/<system>/ atomically:
+
+- ``pose_manager.npz``: the Pose Manager's arrays (``<seq>_<side>_rel|loss|filled``) and the fill's statistics;
+- ``fill.json``: what the fill was made from (system, pre-trained files' digest, sequences, image size, fill
+  settings, device type) and its statistics. ``finetune@<row>`` checks it against its own inputs, so a fill
+  made from other inputs (the stage script run by hand) is an error rather than a silently wrong label.
+
+The baselines (``motion_loss: false``) do not read the fill; every row of a system still depends on it in
+dvc.yaml (a foreach cannot vary its deps by row), which costs no rerun: the fill changes only with the
+pre-trained model, the dataset or ``finetune.*`` params that every row declares anyway.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--system", required=True, choices=["monodepth2", "scdepth"], help="which SSM-VO system")
+    p.add_argument("--params", default="params.yaml", help="params file (default params.yaml)")
+    p.add_argument("--pretrain", default="models/pretrain", help="folder of the pre-trained systems")
+    p.add_argument("--out", default="models/fill", help="output folder (one sub-folder per system)")
+    return p.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    from motionhint import finetune as ft
+    from motionhint.config import get_section, load_params, to_dict
+    from motionhint.errors import ParamsError
+    from motionhint.fileio import atomic_dir
+    from motionhint.runtime import configure_threads, resolve_device, seed_everything
+    from motionhint.ssmvo.data import TripletDataset
+    from motionhint.ssmvo.systems import load_system
+    from motionhint.tracking import stage_run
+
+    params = load_params(args.params)
+    cfg = ft.FillConfig.from_finetune(params.get("finetune"), "finetune")
+    seed = params.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise ParamsError(f"seed: expected an integer, got {seed!r}", args.params)
+    num_threads = params.get("num_threads", 0)
+    if isinstance(num_threads, bool) or not isinstance(num_threads, int):
+        raise ParamsError(f"num_threads: expected an integer, got {num_threads!r}", args.params)
+    root = get_section(params, "dataset.root")
+    train_seqs = get_section(params, "dataset.train_sequences")
+    if not isinstance(root, str) or not root:
+        raise ParamsError(f"dataset.root: expected a path, got {root!r}", args.params)
+    if not isinstance(train_seqs, list) or not train_seqs or not all(isinstance(s, str) for s in train_seqs):
+        raise ParamsError(f"dataset.train_sequences: expected a list of sequence names, got {train_seqs!r}",
+                          args.params)
+    configure_threads(num_threads)
+    device = resolve_device(str(params.get("device", "auto")))
+
+    pre_dir = Path(args.pretrain) / args.system
+    system = load_system(pre_dir, args.system)
+    # frames decoded once and kept while the pass runs (the pose fill reads the sequences directly)
+    dataset = TripletDataset(root, train_seqs, system.cfg.height, system.cfg.width, augment=False, cache=True,
+                             seed=seed)
+    identity = ft.fill_identity(args.system, dataset, cfg, device, ft.folder_digest(pre_dir))
+    out_dir = Path(args.out) / args.system
+    section = {"fill": to_dict(cfg), "seed": seed, "dataset": {"root": root, "train_sequences": train_seqs}}
+    with stage_run("fill", params=section, tags={"system": args.system}, all_params=params) as run:
+        seed_everything(seed)
+        pm = ft.PoseManager.for_dataset(dataset)
+        t0 = time.perf_counter()
+        stats = ft.make_fill(pm, system, dataset, cfg, device)
+        with atomic_dir(out_dir) as tmp:
+            ft.write_fill(tmp, pm, stats, identity)
+        run.log_metrics({"fill.seconds": time.perf_counter() - t0, "fill.entries_written": stats["entries_written"],
+                         "fill.filled_fraction": stats["filled_fraction"], "fill.pose_manager_mb": pm.nbytes / 2**20})
+        run.log_artifact(out_dir / ft.FILL_INFO, "fill")
+    print(f"fill@{args.system}: {cfg.fill} fill of {stats['entries_written']} entries "
+          f"({stats['filled_fraction']:.3f} of the Pose Manager) in {stats['seconds']:.1f} s, {out_dir}",
+          file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from motionhint.errors import MotionHintError
+
+    args = parse_args(argv)
+    try:
+        return run(args)
+    except MotionHintError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
