@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         return run(args)
     except TrainingInterrupted as e:
         print(f"error: {e}", file=sys.stderr)
-        return TrainingInterrupted.exit_code
+        return e.exit_code
     except MotionHintError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -226,6 +226,114 @@ def test_resume_after_sigterm_is_bit_identical(root, tmp_path):
     assert [e["loss"] for e in hist["epochs"]] == [e["loss"] for e in ref["epochs"]]
 
 
+# A training process as a user starts it: it builds the system of _system() and trains with loader workers;
+# at global step 2 it tells the test so and waits until the test has sent its signal (to the whole process
+# group, as Ctrl-C in a terminal or `dvc queue kill` do), so that the step the signal arrives in is known.
+TRAIN_SCRIPT = """
+import multiprocessing, sys, time
+from pathlib import Path
+import torch
+from motionhint.runtime import seed_everything
+from motionhint.ssmvo.data import TripletDataset
+from motionhint.ssmvo.systems import SystemConfig, build_system
+from motionhint.ssmvo.trainer import TrainConfig, TrainingInterrupted, train
+
+
+def main():
+    root, resume, out, S, mark = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+    multiprocessing.set_start_method(sys.argv[6])
+    torch.set_num_threads(1)
+    seed_everything(0)
+    system = build_system("monodepth2", SystemConfig(height=S, width=S))
+    ds = TripletDataset(root, ["00", "01"], S, S, augment=True, seed=0)
+    cfg = TrainConfig(epochs=2, batch_size=2, lr=1e-3, num_workers=2, log_every=1, disp_image_every=0, seed=0)
+
+    def wait_for_signal(batch, output, step):
+        if step == 2 and mark != "-":
+            Path(mark + ".reached").touch()
+            deadline = time.time() + 120
+            while not Path(mark + ".sent").exists() and time.time() < deadline:
+                time.sleep(0.05)
+            time.sleep(1.0)                   # a worker the signal ended has exited by now
+            print(f"loader workers alive after the signal: {len(multiprocessing.active_children())}",
+                  file=sys.stderr)
+
+    try:
+        train(system, ds, cfg, resume_dir=resume, device="cpu", step_callback=wait_for_signal, progress=False)
+    except TrainingInterrupted as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.save(system.state_dict(), out / "state.pt")
+
+
+if __name__ == "__main__":
+    main()
+"""
+
+
+def test_sigint_to_a_training_process_saves_state_and_resumes_identically(root, tmp_path):
+    """A real training subprocess with two loader workers gets SIGINT (process group, as from Ctrl-C): it
+    finishes the step, writes its resume state and exits 130 without a worker dying; run again, it ends with
+    the weights of an uninterrupted run. The workers start by ``forkserver`` (Python 3.14's default on Linux):
+    a forked worker inherits the trainer's handler, a fresh one would die of SIGINT unless it ignores it."""
+    import subprocess
+    import sys
+    import time
+
+    ref_sys = _system()
+    ref = train(ref_sys, _dataset(root), _cfg(epochs=2, num_workers=0), device="cpu", progress=False)
+    res, out, mark = tmp_path / "resume", tmp_path / "out", str(tmp_path / "mark")
+    script = tmp_path / "train_script.py"
+    script.write_text(TRAIN_SCRIPT)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    argv = [sys.executable, str(script), str(root), str(res), str(out), str(S)]
+    proc = subprocess.Popen(argv + [mark, "forkserver"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        while not os.path.exists(mark + ".reached"):
+            assert proc.poll() is None, proc.communicate()[1][-3000:]
+            assert time.time() < deadline, "the training process never reached step 2"
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGINT)                    # the trainer and its loader workers
+        open(mark + ".sent", "w").close()
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-3000:]
+    assert "training stopped by SIGINT at epoch 2, step 1 (global step 3)" in err
+    assert "loader workers alive after the signal: 2" in err, err[-3000:]
+    assert "KeyboardInterrupt" not in err and "Traceback" not in err, err[-3000:]
+    ck = torch.load(res / CHECKPOINT_NAME, weights_only=True)
+    assert (ck["epoch"], ck["step_in_epoch"], ck["global_step"]) == (1, 1, 3)
+    assert not out.exists()
+
+    again = subprocess.run(argv + ["-", "fork"], env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "resuming from" in again.stderr
+    _assert_same_state(ref_sys.state_dict(), torch.load(out / "state.pt", weights_only=True))
+    ck = torch.load(res / CHECKPOINT_NAME, weights_only=True)
+    assert ck["history"]["loss"] == ref["loss"] and ck["history"]["resumed_at"] == [3]
+
+
+def test_sigint_in_process_is_treated_like_sigterm(root, tmp_path):
+    """In the trainer's own process SIGINT stops at the step's end like SIGTERM (no KeyboardInterrupt), and
+    the previous SIGINT handler is back afterwards."""
+    def stop_at_1(batch, output, step):
+        if step == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    previous = signal.getsignal(signal.SIGINT)
+    with pytest.raises(TrainingInterrupted, match="SIGINT at epoch 1, step 2") as err:
+        train(_system(), _dataset(root), _cfg(epochs=1), resume_dir=tmp_path / "r", device="cpu",
+              step_callback=stop_at_1, progress=False)
+    assert err.value.exit_code == 130 and err.value.signum == signal.SIGINT
+    assert signal.getsignal(signal.SIGINT) is previous
+    assert torch.load(tmp_path / "r" / CHECKPOINT_NAME, weights_only=True)["global_step"] == 2
+
+
 def test_resume_after_crash_from_step_checkpoint(root, tmp_path):
     """SC-Depth, a crash (exception) in the third step, checkpoints every 2 steps: resume from step 2."""
     cfg = _cfg(epochs=1, batch_size=1, max_steps_per_epoch=3, checkpoint_every=2)

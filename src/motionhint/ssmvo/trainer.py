@@ -14,9 +14,11 @@ function of ``(seed, epoch, step)``:
   position (epoch, step in epoch), the RNG states, the history, and the state of an optional
   ``extra_state`` object (the fine-tuner's Pose Manager and loss weights).
 
-It is written after every epoch, every ``checkpoint_every`` steps, and when the process receives SIGTERM
-(the current step finishes, the state is saved, and :class:`TrainingInterrupted` is raised; running again
-resumes). A checkpoint whose run does not match (another batch size, dataset size, world size, other starting
+It is written after every epoch, every ``checkpoint_every`` steps, and when the process receives SIGTERM or
+SIGINT (Ctrl-C, ``dvc queue kill``): the current step finishes, the state is saved, and
+:class:`TrainingInterrupted` is raised (exit code 128 + the signal's number); running again resumes. Loader
+workers ignore both signals (a signal sent to the whole process group must reach the trainer, not kill the
+worker whose batch the last step needs). A checkpoint whose run does not match (another batch size, dataset size, world size, other starting
 weights: another seed or ``init_from``, other library source, ...) is ignored with a warning and the run
 starts afresh.
 
@@ -104,9 +106,16 @@ class TrainConfig:
 
 
 class TrainingInterrupted(MotionHintError):
-    """Training stopped on SIGTERM after saving its state; running again resumes."""
+    """Training stopped on SIGTERM or SIGINT after saving its state; running again resumes.
+
+    ``exit_code`` is the shell's for the signal: 143 (SIGTERM, also the class default) or 130 (SIGINT)."""
 
     exit_code = 128 + int(signal.SIGTERM)
+
+    def __init__(self, message: str, signum: int = int(signal.SIGTERM)):
+        super().__init__(message)
+        self.signum = int(signum)
+        self.exit_code = 128 + self.signum
 
 
 @dataclass
@@ -388,29 +397,37 @@ def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
 
 
 # --------------------------------------------------------------------------------------------------------------
-# SIGTERM
+# SIGTERM and SIGINT
 # --------------------------------------------------------------------------------------------------------------
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
 class _StopFlag:
-    """Sets itself on SIGTERM (main thread only); restores the previous handler on exit."""
+    """Sets itself on SIGTERM or SIGINT (main thread only; the first signal wins, a repeated one changes
+    nothing); restores the previous handlers on exit."""
 
     def __init__(self) -> None:
         self.signum: int | None = None
-        self._previous: Any = None
-        self._installed = False
+        self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> "_StopFlag":
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGTERM, self._handle)
-            self._installed = True
+            for sig in STOP_SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
         return self
 
     def _handle(self, signum: int, _frame: Any) -> None:
-        self.signum = signum
+        if self.signum is None:
+            self.signum = signum
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum is not None else "a signal on another rank"
 
     def __exit__(self, *exc: Any) -> None:
-        if self._installed:
-            signal.signal(signal.SIGTERM, self._previous if self._previous is not None else signal.SIG_DFL)
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous if previous is not None else signal.SIG_DFL)
 
     @property
     def set(self) -> bool:
@@ -638,8 +655,9 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
                         bar.close()
                         where = f"{ckpt_path}" if ckpt_path is not None else "nowhere (no resume_dir)"
                         raise TrainingInterrupted(
-                            f"training stopped by SIGTERM at epoch {epoch + 1}, step {step_in_epoch + 1} "
-                            f"(global step {global_step}); state saved to {where}; run again to resume")
+                            f"training stopped by {stop.name} at epoch {epoch + 1}, step {step_in_epoch + 1} "
+                            f"(global step {global_step}); state saved to {where}; run again to resume",
+                            stop.signum if stop.signum is not None else int(signal.SIGTERM))
                     if (cfg.checkpoint_every and global_step % cfg.checkpoint_every == 0
                             and step_in_epoch + 1 < sampler.steps_per_epoch):   # the epoch's end saves anyway
                         checkpoint(epoch, step_in_epoch + 1)
@@ -701,9 +719,12 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
 
 
 def _worker_init(worker_id: int) -> None:
+    """:func:`motionhint.ssmvo.data.worker_init` (one thread, SIGTERM ignored), and SIGINT ignored too: Ctrl-C
+    reaches the whole process group, and the trainer, not the worker, decides when to stop."""
     from motionhint.ssmvo.data import worker_init
 
     worker_init(worker_id)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _jsonable(obj: Any) -> Any:
