@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         dataset = KittiOdometry(root)
 
         with stage_run("evaluate", params=cfg, tags={"ablation": name, "system": system},
-                       all_params=params) as run:
+                       all_params=params, dataset=root, dataset_context="evaluation") as run:
             results, summaries = {}, {}
             for seq in sequences:
                 pred_path = model_dir / "trajectories" / f"{seq}.txt"

@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
                 "label_source": row.label_source, "motion_loss": row.motion_loss}
         logged = {"finetune": settings, "ablation": to_dict(row)}
         out_dir = Path(args.out) / args.ablation
-        with stage_run("finetune", params=logged, tags=tags, all_params=params) as run:
+        with stage_run("finetune", params=logged, tags=tags, all_params=params, dataset=root) as run:
             run.log_params({"seed": seed, "dataset.root": root, "dataset.train_sequences": train_seqs,
                             "height": height, "width": width, "centralize": centralize})
             with atomic_dir(out_dir) as tmp:
@@ -125,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                            "pretrain": str(pre_dir), "test_sequences": predicted, **res.summary}
                 write_json(tmp / "history.json", res.history)
                 write_json(tmp / "summary.json", summary)
+            run.tag_output(out_dir)
             shutil.rmtree(resume, ignore_errors=True)
             scalars = {k: v for k, v in res.summary.items()
                        if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None}

@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
         seed_everything(seed)
         logged = {"model": to_dict(section.model), "train": to_dict(section.train),
                   "variant": to_dict(section.variants[args.variant])}
-        with stage_run("ppnet", params=logged, tags={"variant": args.variant}, all_params=params) as run:
+        with stage_run("ppnet", params=logged, tags={"variant": args.variant}, all_params=params,
+                       dataset=root) as run:
             run.log_params({"seed": seed, "dataset.root": root, "dataset.test_sequences": tests})
             res = ppnet.run_variant(args.variant, section, seed, root, tests, args.trajectories,
                                     args.pretrain_metrics,
@@ -64,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
             model_dir = Path(args.models) / args.variant
             with atomic_dir(model_dir) as tmp:
                 ppnet.save_ppnet(tmp, res.model, res.info)
+            run.tag_output(model_dir)
             metrics_path = Path(args.metrics) / f"{args.variant}.json"
             write_json(metrics_path, res.metrics)
             fig_path = Path(args.figures) / f"ppnet_{args.variant}.png"

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     if not info.is_main:          # another rank of a torchrun launch: train, write nothing
         train(system, dataset, st.train, None, resume_dir, device, tracker=None, progress=False)
         return 0
-    with stage_run("pretrain", params=section, tags={"system": name}, all_params=params) as tracker:
+    with stage_run("pretrain", params=section, tags={"system": name}, all_params=params, dataset=root) as tracker:
         t0 = time.perf_counter()
         with atomic_dir(out_dir) as tmp:
             history = train(system, dataset, st.train, tmp, resume_dir, device, tracker=tracker,
@@ -101,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
             scale = inference.step_scale(system, kitti, train_seqs, st.height, st.width, st.step_stride,
                                          st.inference_batch_size, device)
 
+        tracker.tag_output(out_dir)
         epochs = history["epochs"]
         timed = [e for e in epochs if e.get("samples_per_s")]
         seconds = sum(e["seconds"] for e in timed)

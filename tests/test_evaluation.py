@@ -592,11 +592,13 @@ def test_stage_evaluate_logs_to_mlflow(tmp_path, tmp_kitti, monkeypatch):
     assert run["name"] == "evaluate@tiny" and run["status"] == "FINISHED"
     assert run["tags"]["motionhint.ablation"] == "tiny" and run["tags"]["motionhint.system"] == "monodepth2"
     data = json.loads((tmp_path / "metrics" / "eval" / "tiny.json").read_text())
-    assert run["metrics"]["09.t_err_pct"] == pytest.approx(data["sequences"]["09"]["t_err_pct"])
-    assert run["metrics"]["09.depth.abs_rel"] == pytest.approx(data["sequences"]["09"]["depth"]["abs_rel"])
-    assert run["metrics"]["mean.ate_m"] == pytest.approx(data["mean"]["ate_m"])
-    assert "09.per_length.5.t_err_pct" in run["metrics"]
+    assert run["metrics"]["09/t_err_pct"] == pytest.approx(data["sequences"]["09"]["t_err_pct"])
+    assert run["metrics"]["09/depth/abs_rel"] == pytest.approx(data["sequences"]["09"]["depth"]["abs_rel"])
+    assert run["metrics"]["mean/ate_m"] == pytest.approx(data["mean"]["ate_m"])
+    assert "09/per_length/5/t_err_pct" in run["metrics"]
     assert run["params"]["align"] == "7dof"
+    assert run["tags"]["motionhint.dataset.path"] == str(root)          # the dataset it evaluated on
+    assert run["tags"]["motionhint.dataset.dvc_md5"].endswith(".dir")
     artifacts = tmp_path / "mlartifacts"
     assert any(p.name == "tiny.json" for p in artifacts.rglob("*.json"))
     assert any(p.name == "trajectory_09.png" for p in artifacts.rglob("*.png"))

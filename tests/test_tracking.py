@@ -92,3 +92,237 @@ def test_locked_store_warns_and_finishes(project):
     assert r.returncode == 0, r.stderr
     assert "stage finished" in r.stdout
     assert "warning: MLflow" in r.stderr
+
+
+# --------------------------------------------------------------------------------------------------------------
+# MLflow's conventions, against a real server: tags, datasets, statuses, images, batches, DVC hashes
+# --------------------------------------------------------------------------------------------------------------
+
+STAGE_SCRIPT = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    import numpy as np
+    from motionhint.fileio import atomic_dir
+    from motionhint.tracking import stage_run
+
+    mode = sys.argv[1]
+    with stage_run("train", params={"lr": 0.1}, dataset="data/ds") as run:
+        for epoch in range(1200):                       # a per-epoch curve (PPnet trains 1200 epochs)
+            run.log_metrics({"epoch": {"loss": 1.0 / (epoch + 1)}}, step=epoch)
+        for step in range(3):
+            run.log_image(np.full((8, 8, 3), 40 * step, np.uint8), "disparity", step=step)
+        with atomic_dir("out/model") as tmp:
+            (tmp / "weights.bin").write_bytes(bytes(range(256)) * 4)
+            (tmp / "sub").mkdir()
+            (tmp / "sub" / "info.json").write_text('{"a": 1}')
+            if mode == "fail":
+                raise RuntimeError("the stage failed")
+            if mode == "wait":
+                Path("started").touch()
+                time.sleep(120)
+        run.tag_output("out/model")
+""")
+
+
+def _git(cwd, *args):
+    subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True,
+                   env={**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@t", "GIT_COMMITTER_NAME": "t",
+                        "GIT_COMMITTER_EMAIL": "t@t"})
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    with mlflow_server(tmp_path_factory.mktemp("server")) as url:
+        yield url
+
+
+@pytest.fixture
+def dvc_project(tmp_path):
+    """A real git + DVC project: a dataset folder, a stage script, a dvc.yaml stage with it as a dep."""
+    proj = tmp_path / "proj"
+    (proj / "stages").mkdir(parents=True)
+    (proj / "stages" / "train.py").write_text(STAGE_SCRIPT)
+    ds = proj / "data" / "ds"
+    (ds / "sequences" / "00").mkdir(parents=True)
+    for i in range(3):
+        (ds / "sequences" / "00" / f"{i:06d}.png").write_bytes(bytes([i]) * (100 + i))
+    (ds / "calib.txt").write_text("P0: 1 0 0\n")
+    (proj / "params.yaml").write_text("seed: 0\n")
+    (proj / "dvc.yaml").write_text(textwrap.dedent("""
+        stages:
+          train:
+            cmd: python stages/train.py ok
+            deps: [stages/train.py, data/ds]
+            outs: [out/model]
+    """))
+    (proj / ".gitignore").write_text("mlflow.db\nmlartifacts/\n")
+    _git(proj, "init", "-q")
+    subprocess.run([sys.executable, "-m", "dvc", "init", "-q"], cwd=proj, check=True, capture_output=True)
+    _git(proj, "add", "-A")
+    _git(proj, "commit", "-qm", "project")
+    return proj
+
+
+def _stage_env(url):
+    env = {**os.environ, "MLFLOW_TRACKING_URI": url,
+           "PATH": f"{os.path.dirname(sys.executable)}:{os.environ.get('PATH', '')}"}
+    for k in ("DVC_ROOT", "DVC_STAGE", "DVC_EXP_NAME"):
+        env.pop(k, None)
+    return env
+
+
+def _client(url):
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(tracking_uri=url)
+
+
+def _runs_of(url, pid_prefix=None):
+    return [r for r in stage_runs(url) if pid_prefix is None or r["tags"].get("motionhint.pipeline_id") == pid_prefix]
+
+
+def test_dvc_repro_run_has_mlflow_tags_dataset_and_output_hash_of_dvc_lock(dvc_project, server):
+    import yaml
+
+    env = _stage_env(server)
+    r = subprocess.run([sys.executable, "-m", "dvc", "repro", "-q"], cwd=dvc_project, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    lock = yaml.safe_load((dvc_project / "dvc.lock").read_text())["stages"]["train"]
+    dep_md5 = next(d["md5"] for d in lock["deps"] if d["path"] == "data/ds")
+    out_md5 = next(o["md5"] for o in lock["outs"] if o["path"] == "out/model")
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=dvc_project, capture_output=True,
+                            text=True).stdout.strip()
+
+    client = _client(server)
+    st = next(x for x in stage_runs(server) if x["tags"].get("motionhint.kind") == "stage"
+              and x["tags"].get("motionhint.pipeline_id", "").startswith(commit[:8]))
+    t = st["tags"]
+    assert st["name"] == "train" and t["mlflow.runName"] == "train"      # DVC_STAGE names the run
+    assert t["mlflow.source.name"] == "stages/train.py" and t["mlflow.source.type"] == "LOCAL"
+    assert t["mlflow.source.git.commit"] == commit and t["mlflow.user"]
+    # the dataset column: the DVC hash of the dataset root, the value dvc.lock records for the dep
+    run = client.get_run(st["run_id"])
+    (inp,) = run.inputs.dataset_inputs
+    assert inp.dataset.name == "data/ds" and inp.dataset.digest == dep_md5
+    assert {(x.key, x.value) for x in inp.tags} == {("mlflow.data.context", "training")}
+    # the output: its folder and the hash dvc.lock gives it
+    assert t["motionhint.output.path"] == "out/model" and t["motionhint.output.dvc_md5"] == out_md5
+    assert t["motionhint.output.nfiles"] == "2"
+    # per-epoch curve: all 1200 points, sent in batches; images with steps (the UI's slider)
+    hist = client.get_metric_history(st["run_id"], "epoch/loss")
+    assert [m.step for m in hist] == list(range(1200)) and hist[-1].value == pytest.approx(1 / 1200)
+    images = [a.path for a in client.list_artifacts(st["run_id"], "images")]
+    assert sorted({p.split("+")[0] + "+" + p.split("+")[2] for p in images if p.endswith(".png")}) == \
+        [f"images/disparity+{k}" for k in range(3)]
+    parent = client.get_run(t["mlflow.parentRunId"])
+    assert parent.info.status == "FINISHED" and st["status"] == "FINISHED"
+    assert parent.data.tags["mlflow.source.name"] == "dvc repro"
+    assert parent.data.tags["mlflow.source.git.commit"] == commit
+
+
+def test_metrics_are_sent_in_batches_with_one_separator(project, server, monkeypatch):
+    from motionhint.tracking import stage_run
+
+    monkeypatch.chdir(project)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", server)
+    monkeypatch.setenv("DVC_EXP_NAME", "batches")
+    calls = []
+    with stage_run("ppnet", params={"a": 1}) as run:
+        real = run.client.log_batch
+
+        def counting(*args, **kwargs):
+            calls.append(len(kwargs.get("metrics") or []))
+            return real(*args, **kwargs)
+
+        run.client.log_batch = counting
+        for epoch in range(1500):
+            run.log_metrics({"train": {"loss": 1.0 / (epoch + 1)}, "val.loss": 2.0}, step=epoch)
+        run.log_metrics({"09": {"t_err_pct": 1.5, "per_length": {"100": {"r_err": 0.1}}}})
+    metric_calls = [n for n in calls if n]
+    assert sum(metric_calls) == 3002 and len(metric_calls) <= 5, metric_calls     # not one request a point
+    assert max(metric_calls) <= 1000
+    m = _client(server).get_run(run.run_id).data.metrics
+    assert set(m) == {"train/loss", "val/loss", "09/t_err_pct", "09/per_length/100/r_err"}
+
+
+@pytest.mark.parametrize("mode", ["fail", "sigterm", "sigint"])
+def test_failed_or_killed_stage_ends_its_parent_so(project, server, mode):
+    """A failing stage ends FAILED, one stopped by SIGTERM or SIGINT KILLED; the parent follows; the atomic
+    output of the stage is not left half-written; SIGTERM exits 143."""
+    import signal
+
+    script = project / "stages" / "train.py"
+    script.parent.mkdir(exist_ok=True)
+    script.write_text(STAGE_SCRIPT)
+    (project / "data" / "ds").mkdir(parents=True)
+    (project / "data" / "ds" / "f.txt").write_text("x")
+    env = {**_stage_env(server), "DVC_EXP_NAME": f"exp-{mode}", "DVC_STAGE": "train"}
+    proc = subprocess.Popen([sys.executable, str(script), "fail" if mode == "fail" else "wait"], cwd=project,
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        if mode != "fail":
+            deadline = time.time() + 120
+            while not (project / "started").exists():
+                assert proc.poll() is None and time.time() < deadline, proc.communicate()[1][-2000:]
+                time.sleep(0.1)
+            proc.send_signal(signal.SIGTERM if mode == "sigterm" else signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    if mode == "fail":
+        assert proc.returncode == 1 and "the stage failed" in err
+    elif mode == "sigterm":
+        assert proc.returncode == 143, err[-2000:]
+    else:
+        assert proc.returncode != 0 and "KeyboardInterrupt" in err
+    assert not (project / "out").exists() or not any((project / "out").iterdir())    # nothing half-written
+    runs = [x for x in stage_runs(server) if x["tags"].get("motionhint.pipeline_id") == f"exp-{mode}"]
+    (st,) = [x for x in runs if x["tags"]["motionhint.kind"] == "stage"]
+    (parent,) = [x for x in runs if x["tags"]["motionhint.kind"] == "pipeline"]
+    want = "FAILED" if mode == "fail" else "KILLED"
+    assert st["status"] == want and parent["status"] == want
+    assert st["metrics"]["epoch/loss"] == pytest.approx(1 / 1200)          # what was logged before got there
+
+
+def test_trainer_interrupted_by_a_signal_ends_the_run_killed(project, server, monkeypatch):
+    from motionhint.ssmvo.trainer import TrainingInterrupted
+    from motionhint.tracking import stage_run
+
+    monkeypatch.chdir(project)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", server)
+    monkeypatch.setenv("DVC_EXP_NAME", "trainer-stopped")
+    with pytest.raises(TrainingInterrupted):
+        with stage_run("pretrain") as run:
+            raise TrainingInterrupted("training stopped by SIGINT", signum=2)
+    info = _client(server).get_run(run.run_id)
+    assert info.info.status == "KILLED"
+    assert _client(server).get_run(info.data.tags["mlflow.parentRunId"]).info.status == "KILLED"
+
+
+def test_dvc_hash_equals_what_dvc_add_records(tmp_path):
+    """dvc_hash against real DVC on a folder with nested files, an empty file and a name that sorts oddly."""
+    import yaml
+
+    from motionhint.tracking import dvc_hash
+
+    _git(tmp_path, "init", "-q")
+    subprocess.run([sys.executable, "-m", "dvc", "init", "-q"], cwd=tmp_path, check=True, capture_output=True)
+    d = tmp_path / "folder"
+    (d / "a" / "b").mkdir(parents=True)
+    (d / "a" / "b" / "deep.bin").write_bytes(os.urandom(3000))
+    (d / "a-b.txt").write_text("dash sorts before slash\n")
+    (d / "empty").write_bytes(b"")
+    (d / "Z.txt").write_text("capital\n")
+    single = tmp_path / "single.txt"
+    single.write_text("one file\n")
+    for target in (d, single):
+        r = subprocess.run([sys.executable, "-m", "dvc", "add", "-q", target.name], cwd=tmp_path,
+                           capture_output=True, text=True, env=_stage_env(""))
+        assert r.returncode == 0, r.stderr
+        rec = yaml.safe_load((tmp_path / f"{target.name}.dvc").read_text())["outs"][0]
+        mine = dvc_hash(target)
+        assert mine["md5"] == rec["md5"] and mine["size"] == rec["size"]
+        if target.is_dir():
+            assert mine["nfiles"] == rec["nfiles"] == 4

@@ -88,8 +88,8 @@ class Recorder:
     def log_metrics(self, metrics, step=None):
         self.metrics.append((step, dict(metrics)))
 
-    def log_image(self, image, name):
-        self.images.append((name, np.asarray(image)))
+    def log_image(self, image, key, step=None):
+        self.images.append((key, step, np.asarray(image)))
 
 
 def _params(system):
@@ -164,8 +164,8 @@ def test_train_learns_saves_and_logs(root, tmp_path):
     assert steps_logged == list(range(1, 3 * steps + 1))
     assert all("train/lr" in m and "train/photometric" in m for s, m in rec.metrics if "train/loss" in m)
     assert any("epoch/loss" in m for _, m in rec.metrics)
-    assert [n for n, _ in rec.images] == [f"disparity/step_{k:07d}.png" for k in (4,)]
-    assert rec.images[0][1].shape == (S, S, 3) and rec.images[0][1].dtype == np.uint8
+    assert [(k, step) for k, step, _ in rec.images] == [("disparity", 4)]
+    assert rec.images[0][2].shape == (S, S, 3) and rec.images[0][2].dtype == np.uint8
 
 
 def test_hooks(root):

@@ -8,6 +8,22 @@
 - The parent run of a pipeline run is named by ``DVC_EXP_NAME`` under ``dvc exp run``, else by the git revision
   plus the hash of params.yaml; every stage run is nested under it and tagged with the stage, system, setup,
   ablation, git commit and the hash of the stage's params.
+- MLflow's own tags on every run: ``mlflow.runName``, ``mlflow.source.name`` (the stage script, relative to the
+  project root; ``dvc repro`` for the parent), ``mlflow.source.type`` (LOCAL), ``mlflow.source.git.commit``,
+  ``mlflow.user``, and ``mlflow.parentRunId`` on the stage runs.
+- Status: a stage run ends FINISHED, FAILED when its block raises, KILLED on SIGINT / SIGTERM (a trainer that
+  stopped on a signal, a KeyboardInterrupt, or SIGTERM outside training, which :func:`stage_run` turns into
+  :class:`StageKilled`, exit code 143, so that atomic outputs are cleaned up). The parent is RUNNING while one of
+  its stages runs and then takes the status of its latest stage.
+- Data: ``stage_run(..., dataset=root)`` records the dataset root with ``log_input`` (an MLflow dataset named by
+  the root, its digest the DVC hash of the folder, :func:`dvc_hash`, the value ``dvc.lock`` lists for it), so the
+  UI's dataset column says which data a run saw. :meth:`StageRun.tag_output` tags a model folder with its path
+  and DVC hash, computed the way DVC hashes an output once the command has exited, so a run leads to the
+  ``dvc.lock`` entry of the exact files (the models themselves stay in DVC's cache, not in MLflow).
+- Metric names use one separator, ``/`` (MLflow's UI groups charts by it): nested dicts are flattened with it and
+  a ``.`` in a name becomes ``/``. Metrics are sent in batches (``log_batch``, at most 1000 a request) every
+  10 s, when 1000 are pending, and when the run ends; images with a step go through ``log_image(key, step)``
+  (the UI's image slider).
 - Tracking is never fatal: when the store is unreachable or locked, a warning is printed once and the stage goes on
   (its outputs are the DVC outputs; MLflow is the place to compare them).
 """
@@ -16,11 +32,14 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import getpass
 import hashlib
 import io
 import json
 import os
+import signal
 import subprocess
+import threading
 import sys
 import tempfile
 import time
@@ -31,7 +50,79 @@ from typing import Any, Iterator
 from motionhint.config import flatten, params_hash
 
 TAG_PREFIX = "motionhint."
+METRIC_SEP = "/"
 _MAX_PARAM_LEN = 6000
+_BATCH = 1000              # MLflow's limit of metrics per log_batch request
+_FLUSH_SECONDS = 10.0
+
+
+class StageKilled(SystemExit):
+    """SIGTERM outside training: unwinds the stage (atomic outputs are removed), the run ends KILLED, exit 143."""
+
+    def __init__(self, signum: int = int(signal.SIGTERM)):
+        super().__init__(128 + int(signum))
+        self.signum = int(signum)
+
+
+def metric_name(key: str) -> str:
+    """The one metric-name separator: ``09.t_err_pct`` -> ``09/t_err_pct``."""
+    return str(key).replace(".", METRIC_SEP)[:250]
+
+
+def _killed(exc: BaseException) -> bool:
+    """An exception that means the process was told to stop (the run ends KILLED rather than FAILED)."""
+    return isinstance(exc, (KeyboardInterrupt, StageKilled)) or getattr(exc, "signum", None) is not None
+
+
+# --------------------------------------------------------------------------------------------------------------
+# DVC's hashes
+# --------------------------------------------------------------------------------------------------------------
+
+_IGNORED_DIRS = {".git", ".hg", ".dvc"}          # DVC never walks these
+
+
+def _file_md5(path: Path) -> str:
+    h = hashlib.md5()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def dvc_hash(path: str | Path) -> dict[str, Any]:
+    """The hash DVC 3 records for ``path`` in dvc.lock (``md5``), with its ``size`` and (folders) ``nfiles``.
+
+    A file: the md5 of its bytes. A folder: the md5 of DVC's manifest, the JSON list (sorted by ``relpath``,
+    keys sorted) of ``{"md5": <file md5>, "relpath": <posix path>}`` of every file below it, plus ``.dir``.
+    Files listed in a ``.dvcignore`` are not left out here (the project has none). Reads every byte once.
+    """
+    path = Path(path)
+    if path.is_file():
+        return {"md5": _file_md5(path), "size": path.stat().st_size}
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    entries, size = [], 0
+    for dirpath, dirnames, filenames in os.walk(path, followlinks=True):
+        dirnames[:] = [d for d in dirnames if d not in _IGNORED_DIRS]
+        for name in filenames:
+            f = Path(dirpath) / name
+            entries.append({"md5": _file_md5(f), "relpath": f.relative_to(path).as_posix()})
+            size += f.stat().st_size
+    entries.sort(key=lambda e: e["relpath"])
+    manifest = json.dumps(entries, sort_keys=True).encode("utf-8")
+    return {"md5": hashlib.md5(manifest).hexdigest() + ".dir", "size": size, "nfiles": len(entries)}
+
+
+def script_name(root: Path | None = None) -> str:
+    """The running script relative to the project root (``stages/finetune.py``), for ``mlflow.source.name``."""
+    argv0 = sys.argv[0] if sys.argv and sys.argv[0] else ""
+    if not argv0 or argv0 in ("-c", "-"):
+        return "python"
+    p = Path(argv0).resolve()
+    try:
+        return p.relative_to((root or project_root()).resolve()).as_posix()
+    except ValueError:
+        return p.name
 
 
 def project_root(start: str | Path | None = None) -> Path:
@@ -137,12 +228,16 @@ def init_store(uri: str | None = None, experiment: str | None = None, root: Path
 class StageRun:
     """A handle on one stage's MLflow run; every method is a safe no-op when tracking is off or broken."""
 
-    def __init__(self, client: Any = None, run_id: str | None = None, stage: str = "", uri: str = ""):
+    def __init__(self, client: Any = None, run_id: str | None = None, stage: str = "", uri: str = "",
+                 root: Path | None = None):
         self.client = client
         self.run_id = run_id
         self.stage = stage
         self.uri = uri
+        self.root = root
         self._warned = False
+        self._pending: list[Any] = []
+        self._last_flush = time.monotonic()
 
     @property
     def active(self) -> bool:
@@ -172,12 +267,12 @@ class StageRun:
             self._call("log_batch", self.run_id, params=items[i:i + 100])
 
     def log_metrics(self, metrics: dict[str, Any], step: int | None = None) -> None:
+        """Queue ``metrics`` (nested dicts flattened, names with ``/``) at ``step``; sent in batches."""
         if not self.active:
             return
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
-        items = []
         for k, v in flatten(metrics).items():
             try:
                 fv = float(v)
@@ -185,9 +280,16 @@ class StageRun:
                 continue
             if fv != fv or fv in (float("inf"), float("-inf")):
                 continue
-            items.append(Metric(k[:250], fv, now, int(step or 0)))
-        for i in range(0, len(items), 500):
-            self._call("log_batch", self.run_id, metrics=items[i:i + 500])
+            self._pending.append(Metric(metric_name(k), fv, now, int(step or 0)))
+        if len(self._pending) >= _BATCH or time.monotonic() - self._last_flush >= _FLUSH_SECONDS:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the queued metrics (``log_batch``, at most 1000 a request)."""
+        pending, self._pending = self._pending, []
+        self._last_flush = time.monotonic()
+        for i in range(0, len(pending), _BATCH):
+            self._call("log_batch", self.run_id, metrics=pending[i:i + _BATCH])
 
     def set_tags(self, tags: dict[str, Any]) -> None:
         for k, v in tags.items():
@@ -209,20 +311,80 @@ class StageRun:
     def log_figure(self, fig: Any, name: str) -> None:
         self._call("log_figure", self.run_id, fig, name)
 
-    def log_image(self, image: Any, name: str, step: int | None = None) -> None:
+    def log_image(self, image: Any, key: str, step: int | None = None) -> None:
+        """An image: with ``step``, ``log_image(key=..., step=...)`` (one series per key, the UI's slider);
+        without, an artifact file named ``key`` (``.png`` added when it has no suffix)."""
         import numpy as np
 
         arr = np.asarray(image)
         if arr.dtype != np.uint8:
             arr = np.clip(arr * (255.0 if arr.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
-        key = name if step is None else f"{Path(name).stem}_{int(step):07d}{Path(name).suffix or '.png'}"
-        if not Path(key).suffix:
-            key += ".png"
-        self._call("log_image", self.run_id, arr, key)
+        if step is None:
+            name = key if Path(key).suffix else key + ".png"
+            self._call("log_image", self.run_id, arr, artifact_file=name)
+        else:
+            self._call("log_image", self.run_id, arr, key=metric_name(key), step=int(step))
+
+    def log_dataset(self, root: str | Path, context: str = "training", name: str | None = None) -> str | None:
+        """Record the dataset folder ``root`` as this run's input (``log_input``); its digest is the DVC hash
+        of the folder (:func:`dvc_hash`). Returns the digest (None when tracking is off or hashing failed)."""
+        if not self.active:
+            return None
+        try:
+            from mlflow.data.dataset_source_registry import resolve_dataset_source
+            from mlflow.data.meta_dataset import MetaDataset
+            from mlflow.entities import DatasetInput, InputTag
+
+            h = dvc_hash(root)
+            with warnings.catch_warnings():          # "can be interpreted in multiple ways": both are local
+                warnings.simplefilter("ignore")
+                source = resolve_dataset_source(Path(root).resolve().as_uri())
+            ds = MetaDataset(source, name=name or str(root), digest=h["md5"])
+            entity = ds._to_mlflow_entity()
+        except Exception as e:
+            warn(f"MLflow dataset of {root} not recorded ({type(e).__name__}: {str(e)[:200]})")
+            return None
+        self._call("log_inputs", self.run_id, datasets=[DatasetInput(entity, tags=[
+            InputTag("mlflow.data.context", context)])])
+        self.set_tags({f"{TAG_PREFIX}dataset.path": str(root), f"{TAG_PREFIX}dataset.dvc_md5": h["md5"]})
+        return h["md5"]
+
+    def tag_output(self, path: str | Path, kind: str = "output") -> str | None:
+        """Tag the run with a finished output folder: ``motionhint.<kind>.path`` (relative to the project root
+        where it lies below it) and ``motionhint.<kind>.dvc_md5`` (:func:`dvc_hash`, what ``dvc.lock`` records
+        for the output once DVC has hashed it after the command), ``.nfiles`` and ``.size``. Call it after the
+        folder is complete and nothing writes to it any more."""
+        if not self.active:
+            return None
+        p = Path(path)
+        try:
+            h = dvc_hash(p)
+        except OSError as e:
+            warn(f"output {p} not tagged ({e})")
+            return None
+        shown = str(p)
+        with contextlib.suppress(ValueError):
+            shown = p.resolve().relative_to((self.root or project_root()).resolve()).as_posix()
+        self.set_tags({f"{TAG_PREFIX}{kind}.path": shown, f"{TAG_PREFIX}{kind}.dvc_md5": h["md5"],
+                       f"{TAG_PREFIX}{kind}.nfiles": h.get("nfiles", 1), f"{TAG_PREFIX}{kind}.size": h["size"]})
+        return h["md5"]
 
 
 def warn(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr)
+
+
+def _source_tags(root: Path, name: str, source_name: str) -> dict[str, str]:
+    try:
+        user = getpass.getuser()
+    except Exception:  # no user name in a bare container
+        user = "unknown"
+    tags = {"mlflow.runName": name, "mlflow.source.name": source_name, "mlflow.source.type": "LOCAL",
+            "mlflow.user": user}
+    commit = git_commit(root)
+    if commit != "unknown":                  # MLflow's tag only where there is a commit to name
+        tags["mlflow.source.git.commit"] = commit
+    return tags
 
 
 def _find_or_create_parent(client: Any, exp_id: str, pid: str, root: Path) -> str:
@@ -236,19 +398,43 @@ def _find_or_create_parent(client: Any, exp_id: str, pid: str, root: Path) -> st
     run = client.create_run(exp_id, run_name=pid, tags={
         f"{TAG_PREFIX}kind": "pipeline", f"{TAG_PREFIX}pipeline_id": pid,
         f"{TAG_PREFIX}git_commit": git_commit(root),
-        "mlflow.source.name": "dvc repro",
+        **_source_tags(root, pid, "dvc exp run" if os.environ.get("DVC_EXP_NAME") else "dvc repro"),
     })
     return run.info.run_id
 
 
 @contextlib.contextmanager
+def _sigterm_unwinds() -> Iterator[None]:
+    """While the block runs, SIGTERM raises :class:`StageKilled` (where nothing else handles it): the stage
+    unwinds, atomic outputs are removed and the run is ended KILLED. The trainer installs its own handler
+    while it trains (finish the step, save the resume state) and puts this one back afterwards."""
+    installed, previous = False, None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.getsignal(signal.SIGTERM)
+        if previous in (signal.SIG_DFL, None):
+            def _raise(signum: int, _frame: Any) -> None:
+                raise StageKilled(signum)
+
+            signal.signal(signal.SIGTERM, _raise)
+            installed = True
+    try:
+        yield
+    finally:
+        if installed:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+@contextlib.contextmanager
 def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None,
-              run_name: str | None = None, all_params: dict[str, Any] | None = None) -> Iterator[StageRun]:
+              run_name: str | None = None, all_params: dict[str, Any] | None = None,
+              dataset: str | Path | None = None, dataset_context: str = "training") -> Iterator[StageRun]:
     """Open a nested MLflow run for one stage under the pipeline's parent run.
 
     ``params`` is the stage's params section (a dict or dataclass); it is logged flattened and hashed into the
-    ``motionhint.params_hash`` tag. ``tags`` adds e.g. system / setup / ablation. The run ends FINISHED, or FAILED
-    when the block raises (the exception propagates). Tracking problems only warn.
+    ``motionhint.params_hash`` tag. ``tags`` adds e.g. system / setup / ablation. ``dataset``: the dataset root
+    the stage reads, recorded with :meth:`StageRun.log_dataset` (``dataset_context``: training | evaluation).
+    The run ends FINISHED, FAILED when the block raises, KILLED when it stops on a signal (the exception
+    propagates); the parent takes the same status. Tracking problems only warn.
     """
     _quiet_env()
     from motionhint.config import to_dict
@@ -257,8 +443,10 @@ def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None
     section = to_dict(params) if params is not None else {}
     handle = StageRun(stage=stage)
     if os.environ.get("MOTIONHINT_TRACKING", "1") in ("0", "off", "false"):
-        yield handle
+        with _sigterm_unwinds():
+            yield handle
         return
+    parent = None
     try:
         from mlflow.tracking import MlflowClient
 
@@ -272,6 +460,7 @@ def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None
         name = run_name or os.environ.get("DVC_STAGE") or stage
         all_tags = {
             "mlflow.parentRunId": parent,
+            **_source_tags(root, name, script_name(root)),
             f"{TAG_PREFIX}kind": "stage",
             f"{TAG_PREFIX}stage": stage,
             f"{TAG_PREFIX}dvc_stage": os.environ.get("DVC_STAGE", name),
@@ -283,28 +472,31 @@ def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None
             if v is not None:
                 all_tags[k if "." in k else f"{TAG_PREFIX}{k}"] = str(v)
         run = client.create_run(exp_id, run_name=name, tags=all_tags)
-        handle = StageRun(client, run.info.run_id, stage, uri)
+        handle = StageRun(client, run.info.run_id, stage, uri, root)
+        handle._call("update_run", parent, status="RUNNING")
         if section:
             handle.log_params(section if isinstance(section, dict) else {"value": section})
     except Exception as e:
         warn(f"MLflow tracking unavailable ({type(e).__name__}: {str(e)[:200]}); "
              f"stage '{stage}' runs without it")
         handle = StageRun(stage=stage)
+    if dataset is not None:
+        handle.log_dataset(dataset, dataset_context)
     status = "FINISHED"
     try:
-        yield handle
-    except BaseException:
-        status = "FAILED"
+        with _sigterm_unwinds():
+            yield handle
+    except BaseException as e:
+        status = "KILLED" if _killed(e) else \
+            ("FINISHED" if isinstance(e, SystemExit) and e.code in (0, None) else "FAILED")
         raise
     finally:
         if handle.active:
+            handle.flush()
             handle._call("set_terminated", handle.run_id, status)
-            # the parent's end time follows its latest stage (a pipeline run has no other "end")
-            parent = handle._call("get_run", handle.run_id)
+            # the parent follows its latest stage: its end time, and FAILED / KILLED when that stage was
             if parent is not None:
-                pid = parent.data.tags.get("mlflow.parentRunId")
-                if pid:
-                    handle._call("set_terminated", pid, "FINISHED")
+                handle._call("set_terminated", parent, status)
 
 
 def stage_runs(uri: str, experiment: str = "motionhint") -> list[dict[str, Any]]:

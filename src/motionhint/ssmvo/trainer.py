@@ -648,7 +648,7 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
                                                 step=global_step)
                     if (cfg.disp_image_every and tracker is not None and main
                             and global_step % cfg.disp_image_every == 0 and getattr(output, "disp", None) is not None):
-                        tracker.log_image(disparity_image(output.disp[0]), f"disparity/step_{global_step:07d}.png")
+                        tracker.log_image(disparity_image(output.disp[0]), "disparity", step=global_step)
 
                     if stop_now:
                         checkpoint(epoch, step_in_epoch + 1)
