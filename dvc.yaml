@@ -116,7 +116,6 @@ stages:
         - models/pretrain/${item}
         - ${dataset.root}
       params:
-        - seed
         - device
         - num_threads
         - dataset.root

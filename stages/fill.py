@@ -1,18 +1,21 @@
 """DVC stage fill@<system>: the Pose Manager fill shared by the motion-loss fine-tunes of one system.
 
-Reads params.yaml (``seed``, ``device``, ``num_threads``, ``dataset``, ``finetune.fill``,
-``finetune.predict_batch``) and the pre-trained system models/pretrain/<system>/, runs one pass of it over the
-training sequences (``fill: pose``: the pose network over every consecutive pair; ``forward``: the full forward
-pass, each entry with its photometric loss) and writes models/fill/<system>/ atomically:
+Reads params.yaml (``device``, ``num_threads``, ``dataset.root``, ``dataset.train_sequences``,
+``finetune.fill``, ``finetune.predict_batch``) and the pre-trained system models/pretrain/<system>/, runs one
+pass of it over the training sequences (``fill: pose``: the pose network over every consecutive pair;
+``forward``: the full forward pass, each entry with its photometric loss) and writes models/fill/<system>/
+atomically:
 
 - ``pose_manager.npz``: the Pose Manager's arrays (``<seq>_<side>_rel|loss|filled``) and the fill's statistics;
 - ``fill.json``: what the fill was made from (system, pre-trained files' digest, sequences, image size, fill
   settings, device type) and its statistics. ``finetune@<row>`` checks it against its own inputs, so a fill
   made from other inputs (the stage script run by hand) is an error rather than a silently wrong label.
 
-The baselines (``motion_loss: false``) do not read the fill; every row of a system still depends on it in
-dvc.yaml (a foreach cannot vary its deps by row), which costs no rerun: the fill changes only with the
-pre-trained model, the dataset or ``finetune.*`` params that every row declares anyway.
+The fill involves no random draw (eval mode, no augmentation; tests/test_finetune.py checks that two seeds give
+the same arrays), so it does not read ``seed``: a seed that changes only the fine-tuning reruns the fine-tunes,
+not the fill. The baselines (``motion_loss: false``) do not read the fill; every row of a system still depends
+on it in dvc.yaml (a foreach cannot vary its deps by row), which costs no extra rerun: the fill changes only
+with the pre-trained model, the dataset or ``finetune.*`` params that every row declares anyway.
 """
 
 from __future__ import annotations
@@ -45,9 +48,6 @@ def run(args: argparse.Namespace) -> int:
 
     params = load_params(args.params)
     cfg = ft.FillConfig.from_finetune(params.get("finetune"), "finetune")
-    seed = params.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ParamsError(f"seed: expected an integer, got {seed!r}", args.params)
     num_threads = params.get("num_threads", 0)
     if isinstance(num_threads, bool) or not isinstance(num_threads, int):
         raise ParamsError(f"num_threads: expected an integer, got {num_threads!r}", args.params)
@@ -64,13 +64,12 @@ def run(args: argparse.Namespace) -> int:
     pre_dir = Path(args.pretrain) / args.system
     system = load_system(pre_dir, args.system)
     # frames decoded once and kept while the pass runs (the pose fill reads the sequences directly)
-    dataset = TripletDataset(root, train_seqs, system.cfg.height, system.cfg.width, augment=False, cache=True,
-                             seed=seed)
+    dataset = TripletDataset(root, train_seqs, system.cfg.height, system.cfg.width, augment=False, cache=True)
     identity = ft.fill_identity(args.system, dataset, cfg, device, ft.folder_digest(pre_dir))
     out_dir = Path(args.out) / args.system
-    section = {"fill": to_dict(cfg), "seed": seed, "dataset": {"root": root, "train_sequences": train_seqs}}
+    section = {"fill": to_dict(cfg), "dataset": {"root": root, "train_sequences": train_seqs}}
     with stage_run("fill", params=section, tags={"system": args.system}, all_params=params, dataset=root) as run:
-        seed_everything(seed)
+        seed_everything(0)                   # deterministic kernels; the fill itself draws nothing
         pm = ft.PoseManager.for_dataset(dataset)
         t0 = time.perf_counter()
         stats = ft.make_fill(pm, system, dataset, cfg, device)

@@ -288,8 +288,8 @@ def test_sigint_to_a_training_process_saves_state_and_resumes_identically(root, 
     script.write_text(TRAIN_SCRIPT)
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     argv = [sys.executable, str(script), str(root), str(res), str(out), str(S)]
-    proc = subprocess.Popen(argv + [mark, "forkserver"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(argv + [mark, "forkserver"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
     try:
         deadline = time.time() + 300
         while not os.path.exists(mark + ".reached"):

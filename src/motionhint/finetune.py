@@ -138,7 +138,8 @@ class FinetuneConfig:
     without a motion label: ``keep`` its original loss (rows then differ from the baseline only by the motion
     term) or ``skip`` it altogether (the paper: "If not, we skip this training sample"; the authors' script),
     see :class:`MotionHint`. The fill itself is the DVC stage ``fill@<system>`` (:class:`FillConfig` reads
-    ``fill`` and ``predict_batch``), shared by the rows of a system. ``predict_batch``: batch size of the fill pass and of the test-sequence inference; ``depth_stride``: the
+    ``fill`` and ``predict_batch``), shared by the rows of a system.
+    ``predict_batch``: batch size of the fill pass and of the test-sequence inference; ``depth_stride``: the
     test-sequence depth maps are written for every ``depth_stride``-th frame (``frames`` in the archive says
     which). The trajectories always cover every frame. ``mlra_*``: MLRA's period in training samples, ``once`` (the
     paper) or ``periodic`` (lambda rule every period), lambda, and the starting weights.

@@ -18,9 +18,9 @@ It is written after every epoch, every ``checkpoint_every`` steps, and when the 
 SIGINT (Ctrl-C, ``dvc queue kill``): the current step finishes, the state is saved, and
 :class:`TrainingInterrupted` is raised (exit code 128 + the signal's number); running again resumes. Loader
 workers ignore both signals (a signal sent to the whole process group must reach the trainer, not kill the
-worker whose batch the last step needs). A checkpoint whose run does not match (another batch size, dataset size, world size, other starting
-weights: another seed or ``init_from``, other library source, ...) is ignored with a warning and the run
-starts afresh.
+worker whose batch the last step needs). A checkpoint whose run does not match (another batch size, dataset
+size, world size, other starting weights: another seed or ``init_from``, other library source, ...) is ignored
+with a warning and the run starts afresh.
 
 Hooks: ``loss_hook(batch, output, step) -> (total_loss, logs)`` replaces the default total (``output.loss``),
 e.g. to add MotionHint's motion loss; ``step_callback(batch, output, step)`` runs after each optimizer step
