@@ -79,3 +79,52 @@ def test_cli_help_lists_commands():
     assert out.returncode == 0
     for cmd in ("synthesize", "import-trajectories", "evaluate", "profile", "ui"):
         assert cmd in out.stdout
+
+
+def test_fill_stage_runs_under_dvc_and_its_run_names_the_locked_output(tmp_path, tmp_kitti):
+    """`dvc repro -s fill@monodepth2` in a copy of the project (a tiny dataset, an untrained pre-trained model):
+    the stage's command, params and outs resolve, and its MLflow run carries the output hash dvc.lock records
+    and the dataset hash dvc.lock records for the dep."""
+    import shutil
+
+    import torch
+
+    from motionhint.ssmvo.systems import SystemConfig, build_system
+    from motionhint.tracking import stage_runs
+
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    for name in ("dvc.yaml", ".gitignore"):
+        shutil.copy2(ROOT / name, proj / name)
+    for name in ("stages", "src"):
+        shutil.copytree(ROOT / name, proj / name, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    data = tmp_kitti({"00": 24, "01": 12}, size=(64, 64), root=proj / "data" / "tiny")
+    params["dataset"] = {"root": "data/tiny", "train_sequences": ["00", "01"], "test_sequences": ["01"]}
+    params["device"] = "cpu"
+    params["finetune"]["fill"] = "pose"
+    (proj / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    torch.manual_seed(0)
+    build_system("monodepth2", SystemConfig(height=64, width=64)).save(proj / "models" / "pretrain" / "monodepth2")
+    env = {**_env(), "MLFLOW_TRACKING_URI": "", "OMP_NUM_THREADS": "1", "PYTHONPATH": str(proj / "src")}
+    for k in ("DVC_ROOT", "DVC_STAGE", "DVC_EXP_NAME", "MOTIONHINT_TRACKING"):
+        env.pop(k, None)
+    for cmd in (["git", "init", "-q"], [sys.executable, "-m", "dvc", "init", "-q"]):
+        subprocess.run(cmd, cwd=proj, check=True, capture_output=True, env=env)
+    r = subprocess.run([sys.executable, "-m", "dvc", "repro", "-s", "fill@monodepth2"], cwd=proj,
+                       capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    out = proj / "models" / "fill" / "monodepth2"
+    assert sorted(p.name for p in out.iterdir()) == ["fill.json", "pose_manager.npz"]
+    lock = yaml.safe_load((proj / "dvc.lock").read_text())["stages"]["fill@monodepth2"]
+    assert set(lock["params"]["params.yaml"]) == {"device", "num_threads", "dataset.root",
+                                                   "dataset.train_sequences", "finetune.fill", "finetune.predict_batch"}
+    runs = stage_runs(f"sqlite:///{proj / 'mlflow.db'}")
+    (run,) = [x for x in runs if x["tags"].get("motionhint.kind") == "stage"]
+    assert run["name"] == "fill@monodepth2" and run["status"] == "FINISHED"
+    assert run["tags"]["mlflow.source.name"] == "stages/fill.py"
+    assert run["tags"]["motionhint.output.dvc_md5"] == lock["outs"][0]["md5"]
+    dep = next(d for d in lock["deps"] if d["path"] == "data/tiny")
+    assert run["tags"]["motionhint.dataset.dvc_md5"] == dep["md5"]
+    assert run["metrics"]["fill/filled_fraction"] == 1.0
+    assert data.is_dir()
