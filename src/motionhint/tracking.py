@@ -34,7 +34,6 @@ import contextlib
 import fcntl
 import getpass
 import hashlib
-import io
 import json
 import os
 import signal
