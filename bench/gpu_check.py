@@ -41,6 +41,7 @@ SMOKE_STAGES = [
     ("pretrain@monodepth2", ["stages/pretrain.py", "--system", "monodepth2", "--no-progress"]),
     ("pretrain@scdepth", ["stages/pretrain.py", "--system", "scdepth", "--no-progress"]),
     ("ppnet@unpaired", ["stages/ppnet.py", "--variant", "unpaired"]),
+    ("fill@monodepth2", ["stages/fill.py", "--system", "monodepth2"]),
     ("finetune@monodepth2-unpaired", ["stages/finetune.py", "--ablation", "monodepth2-unpaired", "--no-progress"]),
 ]
 

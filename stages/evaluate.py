@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
         seed_tag = args.seed_tag if args.seed_tag is not None else (seed_dirs[0][0] if seed_dirs else None)
 
         with stage_run("evaluate", params=cfg, tags={"ablation": name, "system": system, "seed": seed_tag},
-                       all_params=params) as run:
+                       all_params=params, dataset=root, dataset_context="evaluation") as run:
             results, summaries = {}, {}
             for seq in sequences:
                 pred_path = model_dir / "trajectories" / f"{seq}.txt"

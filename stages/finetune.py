@@ -19,12 +19,12 @@ is the first seed's record, with "seeds" (every seed's) and "over_seeds" (mean, 
 
 Resume state lives outside the DVC output, in models/.resume/finetune-<ablation>-<hash>/ (the hash covers the
 row, the finetune settings, the dataset, the seed and the pre-trained model's files); an interrupted run
-(SIGTERM) resumes from it (unless the library's source changed since: the trainer then starts afresh); the
-states of all seeds are deleted once every seed has finished. With finetune.fill_cache the Pose Manager
-fill, which depends only on the pre-trained model, the training frames and the fill settings, is kept in
-models/.cache/finetune-fill/<system>-<hash of exactly those>.npz and shared by the rows of that system.
-Under ``torchrun --nproc_per_node N stages/finetune.py --ablation ...`` every rank trains its slice of each
-global batch with an identical Pose Manager (motionhint.finetune, module notes) and rank 0 writes everything.
+(SIGTERM or SIGINT) resumes from it (unless the library's source changed since: the trainer then starts
+afresh); the states of all seeds are deleted once every seed has finished. The rows with a motion loss read the
+Pose Manager fill of their system from models/fill/<system>/ (stage fill@<system>; its fill.json must match
+this row's inputs). Under ``torchrun --nproc_per_node N stages/finetune.py --ablation ...`` every rank trains
+its slice of each global batch with an identical Pose Manager (motionhint.finetune, module notes) and rank 0
+writes everything.
 """
 
 from __future__ import annotations
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="models/finetune", help="output folder (one sub-folder per row)")
     ap.add_argument("--metrics", default="metrics/finetune", help="folder of the per-row metrics files")
     ap.add_argument("--resume-root", default="models/.resume", help="where interrupted runs keep their state")
-    ap.add_argument("--cache-root", default="models/.cache", help="where the shared Pose Manager fills are kept")
+    ap.add_argument("--fill", default="models/fill", help="folder of the Pose Manager fills (one per system)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     try:
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         gt = (ft.ground_truth_poses(root, train_seqs, required=row.label_source == "ground_truth")
               if row.motion_loss else None)
         pre_digest = ft.folder_digest(pre_dir)
-        frames_digest = ft.dataset_digest(root, train_seqs) if row.motion_loss and cfg.fill_cache else ""
+        fill_dir = Path(args.fill) / row.system
         tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
                 "label_source": row.label_source, "motion_loss": row.motion_loss}
         out_dir = Path(args.out) / args.ablation
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
             device = torch.device("cuda", rank.local_rank % max(1, torch.cuda.device_count()))
 
         def prepare(index: int, seed: int):
-            """The system, data, resolved settings, resume folder and fill cache of one seed's fine-tune."""
+            """One seed's system, data, resolved settings, resume folder and expected fill identity."""
             model = system if index == 0 else load_system(pre_dir, row.system)
             dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache,
                                      seed=seed)
@@ -180,20 +180,16 @@ def main(argv: list[str] | None = None) -> int:
             key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
                                "seed": seed, "pretrain": pre_digest, "device": device.type})
             resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
-            fill_cache = None
-            if row.motion_loss and cfg.fill_cache:
-                fill_key = params_hash({"pretrain": pre_digest, "frames": frames_digest,
-                                        "sequences": train_seqs, "fill": cfg.fill, "batch": cfg.predict_batch,
-                                        "size": [height, width], "seed": seed, "device": device.type})
-                fill_cache = Path(args.cache_root) / "finetune-fill" / f"{row.system}-{fill_key}.npz"
-            return model, dataset, settings, resume, fill_cache
+            fill_expect = ft.fill_identity(row.system, dataset, ft.FillConfig(cfg.fill, cfg.predict_batch), device,
+                                           pre_digest)
+            return model, dataset, settings, resume, fill_expect
 
         if not rank.is_main:      # another rank of a torchrun launch: train its slices, write nothing
             for index, seed in enumerate(seeds):
-                model, dataset, settings, resume, fill_cache = prepare(index, seed)
+                model, dataset, settings, resume, fill_expect = prepare(index, seed)
                 ft.run_finetune(model, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize,
                                 gt_poses=gt, out_dir=None, resume_dir=resume, device=device, tracker=None,
-                                progress=False, fill_cache=fill_cache)
+                                progress=False, fill_dir=fill_dir, fill_expect=fill_expect)
             return 0
         records: dict[int, dict] = {}
         resumes: list[Path] = []
@@ -201,19 +197,20 @@ def main(argv: list[str] | None = None) -> int:
         # write models/finetune/<ablation>/seed-<s>/ (motionhint.finetune.seed_folder), all in one atomic folder
         with atomic_dir(out_dir) as tmp:
             for index, seed in enumerate(seeds):
-                system, dataset, settings, resume, fill_cache = prepare(index, seed)
+                system, dataset, settings, resume, fill_expect = prepare(index, seed)
                 resumes.append(resume)
                 sub = ft.seed_folder(tmp, index, seed)
                 sub.mkdir(parents=True, exist_ok=True)
                 logged = {"finetune": settings, "ablation": to_dict(row)}
-                with stage_run("finetune", params=logged, tags={**tags, "seed": seed}, all_params=params) as run:
+                with stage_run("finetune", params=logged, tags={**tags, "seed": seed}, all_params=params,
+                               dataset=root) as run:
                     run.log_params({"seed": seed, "seeds": seeds, "dataset.root": root,
                                     "dataset.train_sequences": train_seqs, "height": height, "width": width,
                                     "centralize": centralize})
                     res = ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model,
                                           centralize=centralize, gt_poses=gt, out_dir=sub, resume_dir=resume,
                                           device=device, tracker=run, progress=not args.no_progress,
-                                          fill_cache=fill_cache)
+                                          fill_dir=fill_dir, fill_expect=fill_expect)
                     with torch.no_grad():
                         predicted = ft.write_predictions(system, root, test_seqs, sub, height, width,
                                                          cfg.predict_batch, device, cfg.depth_stride)
@@ -233,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
                         run.log_metrics({f"finetune.mlra_w{i + 1}": w})
                     run.log_artifact(sub / "history.json", "finetune")
                     run.log_artifact(sub / "summary.json", "finetune")
+                    # one seed: the folder is complete here (its hash is dvc.lock's); several: this seed's part
+                    final = ft.seed_folder(out_dir, index, seed)
+                    run.tag_output(sub, kind="output" if len(seeds) == 1 else "seed_output", as_path=final)
                 _print_summary(args.ablation, seed if len(seeds) > 1 else None, res.summary)
             ft.write_seed_index(tmp, seeds)
         write_json(Path(args.metrics) / f"{args.ablation}.json", seeds_metrics(records))

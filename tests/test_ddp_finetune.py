@@ -139,11 +139,14 @@ def test_finetune_stage_under_torchrun(tmp_kitti, tmp_path):
            "PYTHONPATH": os.pathsep.join([str(TESTS.parent / "src"), os.environ.get("PYTHONPATH", "")])}
     env.pop("WORLD_SIZE", None)
     env.pop("RANK", None)
+    fills = tmp_path / "models" / "fill"
+    _run([sys.executable, str(TESTS.parent / "stages" / "fill.py"), "--system", "monodepth2", "--params", str(pfile),
+          "--pretrain", str(pre), "--out", str(fills)], env)
     _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
           str(TESTS.parent / "stages" / "finetune.py"), "--ablation", "md-unpaired", "--params", str(pfile),
           "--pretrain", str(pre), "--ppnet", str(ppn), "--out", str(out),
-          "--resume-root", str(tmp_path / "models" / ".resume"), "--cache-root", str(tmp_path / "models" / ".cache"),
-          "--no-progress"], env)
+          "--resume-root", str(tmp_path / "models" / ".resume"), "--fill", str(fills),
+          "--metrics", str(tmp_path / "metrics"), "--no-progress"], env)
     summary = json.loads((out / "md-unpaired" / "summary.json").read_text())
     hist = json.loads((out / "md-unpaired" / "train_history.json").read_text())
     assert summary["global_step"] == 2 and hist["world_size"] == 2 and hist["ranks_agree"] is True

@@ -89,7 +89,7 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     torch.set_num_threads(1)
     monkeypatch.setenv("MOTIONHINT_TRACKING", "0")
     monkeypatch.chdir(tmp_path)
-    finetune, evaluate, report = (_stage(n, monkeypatch) for n in ("finetune", "evaluate", "report"))
+    finetune, evaluate, report, fill = (_stage(n, monkeypatch) for n in ("finetune", "evaluate", "report", "fill"))
     root = tmp_kitti({"00": 26, "09": 12}, size=(H, W))
     torch.manual_seed(1)
     pre = tmp_path / "models" / "pretrain"
@@ -110,6 +110,8 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
         "report": {"tables": {"table1": ["monodepth2-baseline", "monodepth2-unpaired"]}},
     }
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+
+    assert fill.main(["--system", "monodepth2"]) == 0          # the Pose Manager fill stage (seed-independent)
 
     def run_finetune(row: str, out: str) -> Path:
         assert finetune.main(["--ablation", row, "--out", out, "--metrics", f"metrics/{out}", "--no-progress"]) == 0
