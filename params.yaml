@@ -81,12 +81,23 @@ trajectories:
 
 # ---- ppnet: the motion model -----------------------------------------------------------------------------------
 ppnet:
-  model: {seq_len: 20, hidden: 8, layers: 1}     # the authors' released shape (state dicts load as they are)
+  model:
+    seq_len: 20                 # the authors' released shape (state dicts load as they are): 20 poses, LSTM 6 -> 8,
+    hidden: 8                   # one layer
+    layers: 1
+    input_norm: step            # step: each window's translations divided by its mean step length s, the predicted
+                                # translation x s, its variance x s^2 (scale-invariant; none = the paper's form)
+    residual: constant_velocity # the heads correct the constant-velocity pose (none = the paper's form)
+                                # Real KITTI 00-08, validation blocks (bench/ppnet_real_kitti.py; docs/performance.md):
+                                # the paper's form 0.0708 m after 40 epochs, step alone the same, step + residual
+                                # 0.0137 m (constant velocity 0.0161 m)
   train:
-    epochs: 1200                # ~35k Adam steps on the ~1.8k default windows; at 300 the confidences stay below the
-                                # threshold (no sample passes 0.825); an epoch takes ~0.1-0.15 s
-    batch_size: 64
-    lr: 0.001
+    epochs: 1200                # ~8.4k Adam steps on the ~1.8k default windows (batch 256; real 00-08: 150 epochs
+                                # = 10.5k steps reach the plateau)
+    batch_size: 256             # with lr 3e-3: the same validation error as batch 64 / lr 1e-3 at ~1/2.5 the time
+    lr: 0.003
+    lr_schedule: cosine         # constant | cosine (lr -> lr * lr_final over the epochs)
+    lr_final: 0.01
     betas: [0.9, 0.999]
     gamma: 0.1                  # eq. 2: weight of the log-variance term
     k: 0.5                      # eq. 2: power of the residual term

@@ -35,6 +35,15 @@ Scale augmentation
     training poses, the range is ``[0.5 * min_s r_s, 2 * max_s r_s]``: it covers the scale of the poses that
     every system will feed PPnet in phase 3, with a factor-of-two margin on both sides.
 
+Recipe switches (``ppnet.model``)
+    ``input_norm: step`` divides each window's translations by its own mean step length and scales the
+    prediction back (variance by its square), so that one PPnet serves poses of any scale exactly alike;
+    ``residual: constant_velocity`` makes the heads a correction of the constant-velocity pose. Both keep the
+    parameters of the paper's form (``none``, the released weights' form); ``ppnet.json`` records them and
+    :func:`load_ppnet` rebuilds the same form, so phase 3 (:func:`pseudo_label`) applies them unchanged. With
+    ``input_norm: step`` scale augmentation changes nothing but rounding. ``ppnet.train.lr_schedule: cosine``
+    decays the learning rate to ``lr * lr_final``.
+
 Loss (paper eq. 2)
     ``gamma * sum_j logvar_j + (sum_j (y_j - mean_j)^2 / exp(logvar_j))^k`` averaged over the batch,
     ``gamma = 0.1``, ``k = 0.5``.
@@ -95,6 +104,9 @@ POSE_DIM = 6
 CONFIDENCE_BASE = 1000.0
 CONFIDENCE_SLOPE = 1000.0
 FORMAT_VERSION = "motionhint-ppnet-1"
+INPUT_NORMS = ("none", "step")
+RESIDUALS = ("none", "constant_velocity")
+STEP_FLOOR = 1e-9          # a window whose mean step is below this (a standing camera) is divided by it instead
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
@@ -109,9 +121,15 @@ class ModelParams:
     seq_len: int = 20
     hidden: int = 8
     layers: int = 1
+    input_norm: Literal["none", "step"] = "none"                 # "step": see PPNet (scale-invariant form)
+    residual: Literal["none", "constant_velocity"] = "none"      # "constant_velocity": heads predict a correction
 
     def validate(self, where: str) -> None:
         require(self.seq_len >= 2, f"{where}.seq_len", f"must be at least 2, got {self.seq_len}")
+        require(self.input_norm in INPUT_NORMS, f"{where}.input_norm",
+                f"must be one of {', '.join(INPUT_NORMS)}, got {self.input_norm!r}")
+        require(self.residual in RESIDUALS, f"{where}.residual",
+                f"must be one of {', '.join(RESIDUALS)}, got {self.residual!r}")
         require(self.hidden >= 1, f"{where}.hidden", f"must be at least 1, got {self.hidden}")
         require(self.layers >= 1, f"{where}.layers", f"must be at least 1, got {self.layers}")
 
@@ -123,6 +141,9 @@ class TrainParams:
     epochs: int = 60
     batch_size: int = 64
     lr: float = 1e-3
+    lr_schedule: Literal["constant", "cosine"] = "constant"   # cosine: lr -> lr * lr_final over the epochs
+    lr_final: float = 0.01                   # the cosine schedule's last-epoch factor
+    mirror: bool = False                     # reflect a random half of the training windows left-right each epoch
     betas: tuple[float, float] = (0.9, 0.999)
     gamma: float = 0.1                       # weight of the log-variance term (eq. 2)
     k: float = 0.5                           # power of the residual term (eq. 2)
@@ -139,6 +160,9 @@ class TrainParams:
         require(self.epochs >= 1, f"{where}.epochs", f"must be at least 1, got {self.epochs}")
         require(self.batch_size >= 1, f"{where}.batch_size", f"must be at least 1, got {self.batch_size}")
         require(self.lr > 0, f"{where}.lr", f"must be positive, got {self.lr}")
+        require(self.lr_schedule in ("constant", "cosine"), f"{where}.lr_schedule",
+                f"must be constant or cosine, got {self.lr_schedule!r}")
+        require(0 < self.lr_final <= 1, f"{where}.lr_final", f"must lie in (0, 1], got {self.lr_final}")
         require(all(0.0 <= b < 1.0 for b in self.betas), f"{where}.betas", f"must lie in [0, 1), got {self.betas}")
         require(self.gamma >= 0, f"{where}.gamma", f"must be >= 0, got {self.gamma}")
         require(self.k > 0, f"{where}.k", f"must be positive, got {self.k}")
@@ -214,15 +238,36 @@ class PPNet(nn.Module):
 
     One LSTM (input 6, ``hidden``, ``layers``, batch-first); its whole output sequence, flattened
     (``seq_len * hidden``), feeds two linear heads to 6 numbers: ``fn_mean`` and ``fn_variance`` (log-variance).
+
+    Two switches change what the network sees and what its heads mean; both leave the parameters (names and
+    shapes) as they are, and both off is the paper's form, the one the released state dicts were trained in:
+
+    * ``input_norm="step"``: each window's translations are divided by its own scale ``s``, the mean length of
+      the ``seq_len - 1`` steps between its input poses (floored at ``STEP_FLOOR``); the heads' translation is
+      multiplied by ``s`` and their translation log-variances get ``+ 2 ln s``. Scaling a window's
+      translations by ``f`` then scales the predicted translation by ``f`` and its variance by ``f^2``
+      exactly, so one network serves every scale (metric ground truth, ORB-SLAM2 units, an SSM-VO's own
+      scale) and its confidences mean the same at each.
+    * ``residual="constant_velocity"``: the heads' mean is a correction added (as 6-vectors, translation in
+      units of ``s`` when normalised) to the constant-velocity prediction ``T_last @ inv(T_prev) @ T_last``
+      of the window; an untrained head (near zero) starts at constant velocity.
     """
 
-    def __init__(self, seq_len: int = 20, hidden: int = 8, layers: int = 1):
+    def __init__(self, seq_len: int = 20, hidden: int = 8, layers: int = 1, input_norm: str = "none",
+                 residual: str = "none"):
         super().__init__()
         if seq_len < 1 or hidden < 1 or layers < 1:
             raise ValueError(f"PPNet: seq_len, hidden, layers must be positive, got {seq_len}, {hidden}, {layers}")
+        if input_norm not in INPUT_NORMS or residual not in RESIDUALS:
+            raise ValueError(f"PPNet: input_norm must be one of {INPUT_NORMS} and residual one of {RESIDUALS}, "
+                             f"got {input_norm!r}, {residual!r}")
+        if residual != "none" and seq_len < 2:
+            raise ValueError("PPNet: a constant-velocity residual needs at least 2 input poses")
         self.seq_len = int(seq_len)
         self.hidden = int(hidden)
         self.layers = int(layers)
+        self.input_norm = str(input_norm)
+        self.residual = str(residual)
         self.lstm = nn.LSTM(POSE_DIM, self.hidden, self.layers, batch_first=True)
         self.fn_mean = nn.Linear(self.seq_len * self.hidden, POSE_DIM)
         self.fn_variance = nn.Linear(self.seq_len * self.hidden, POSE_DIM)
@@ -230,12 +275,46 @@ class PPNet(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if x.ndim != 3 or x.shape[1] != self.seq_len or x.shape[2] != POSE_DIM:
             raise ValueError(f"PPNet: expected input [B, {self.seq_len}, {POSE_DIM}], got {list(x.shape)}")
+        s = None
+        if self.input_norm == "step":
+            s = window_scale(x)
+            x = torch.cat([x[..., :3] / s[:, None, None], x[..., 3:]], -1)
         out, _ = self.lstm(x)
         flat = out.reshape(out.shape[0], self.seq_len * self.hidden)
-        return self.fn_mean(flat), self.fn_variance(flat)
+        mean, logvar = self.fn_mean(flat), self.fn_variance(flat)
+        if self.residual == "constant_velocity":
+            mean = mean + constant_velocity_torch(x)
+        if s is not None:
+            mean = torch.cat([mean[:, :3] * s[:, None], mean[:, 3:]], -1)
+            logvar = torch.cat([logvar[:, :3] + 2.0 * torch.log(s)[:, None], logvar[:, 3:]], -1)
+        return mean, logvar
 
-    def config(self) -> dict[str, int]:
-        return {"seq_len": self.seq_len, "hidden": self.hidden, "layers": self.layers}
+    def config(self) -> dict[str, Any]:
+        return {"seq_len": self.seq_len, "hidden": self.hidden, "layers": self.layers,
+                "input_norm": self.input_norm, "residual": self.residual}
+
+
+def window_scale(x: torch.Tensor) -> torch.Tensor:
+    """``s[B]``: the mean distance between consecutive input positions of each window ``x[B, L, 6]``.
+
+    The distance between the positions of ``T_{ref<-k}`` and ``T_{ref<-k+1}`` is the length of the step
+    ``k -> k+1`` whatever the reference frame, so ``s`` is the window's mean step length (floored at
+    ``STEP_FLOOR``), and it scales with the translations.
+    """
+    steps = torch.linalg.vector_norm(x[:, 1:, :3] - x[:, :-1, :3], dim=-1)
+    return steps.mean(-1).clamp_min(STEP_FLOOR)
+
+
+def constant_velocity_torch(x: torch.Tensor) -> torch.Tensor:
+    """The 6-vector of ``T_last @ inv(T_prev) @ T_last`` for windows ``x[B, L, 6]`` (any reference frame)."""
+    R_l = geo.axis_angle_to_matrix_torch(x[:, -1, 3:])
+    R_p = geo.axis_angle_to_matrix_torch(x[:, -2, 3:])
+    t_l, t_p = x[:, -1, :3, None], x[:, -2, :3, None]
+    R_rel = R_p.transpose(-1, -2) @ R_l
+    t_rel = R_p.transpose(-1, -2) @ (t_l - t_p)
+    R = R_l @ R_rel
+    t = R_l @ t_rel + t_l
+    return torch.cat([t[..., 0], geo.matrix_to_axis_angle_torch(R)], -1)
 
 
 def state_dict_shapes(seq_len: int = 20, hidden: int = 8, layers: int = 1) -> dict[str, tuple[int, ...]]:
@@ -774,6 +853,29 @@ def _batched_loss(model: Any, x: torch.Tensor, y: torch.Tensor, gamma: float, k:
     return total / max(n, 1)
 
 
+_MIRROR = (-1.0, 1.0, 1.0, 1.0, -1.0, -1.0)
+
+
+def mirror_windows(x: torch.Tensor, y: torch.Tensor, which: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Windows ``which`` reflected left-right: every pose ``T`` becomes ``M T M`` with ``M = diag(-1, 1, 1)``.
+
+    In 6-vectors: ``tx -> -tx`` and the rotation vector ``r -> (rx, -ry, -rz)`` (``M exp([r]) M =
+    exp([det(M) M r])``): the same drive with left and right turns swapped, a window as plausible as the first.
+    """
+    m = torch.tensor(_MIRROR, dtype=x.dtype)
+    f = torch.where(which[:, None], m[None, :], torch.ones_like(m)[None, :])
+    return x * f[:, None, :], y * f
+
+
+def epoch_lr(train_params: TrainParams, epoch: int) -> float:
+    """The learning rate of epoch ``epoch`` (1-based): ``lr``, or a cosine from ``lr`` to ``lr * lr_final``."""
+    tp = train_params
+    if tp.lr_schedule == "constant" or tp.epochs == 1:
+        return tp.lr
+    w = 0.5 * (1.0 + math.cos(math.pi * (epoch - 1) / (tp.epochs - 1)))
+    return tp.lr * (tp.lr_final + (1.0 - tp.lr_final) * w)
+
+
 def train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, train_params: TrainParams,
                 scale_range: tuple[float, float] | None, seed: int = 0, progress: bool | None = None,
                 on_epoch: Callable[[int, dict[str, float]], None] | None = None) -> TrainResult:
@@ -802,7 +904,8 @@ def _train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tr
     progress = tp.progress if progress is None else progress
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        model = PPNet(model_params.seq_len, model_params.hidden, model_params.layers)
+        model = PPNet(model_params.seq_len, model_params.hidden, model_params.layers, model_params.input_norm,
+                      model_params.residual)
     gen = torch.Generator().manual_seed(int(seed))
     val_gen = torch.Generator().manual_seed(int(seed) + 1)
     X, Y = _tensor(train.inputs), _tensor(train.targets)
@@ -825,13 +928,19 @@ def _train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tr
     bar = tqdm(range(1, tp.epochs + 1), desc="ppnet", unit="epoch", disable=not progress, leave=False)
     for epoch in bar:
         model.train()
+        for group in opt.param_groups:
+            group["lr"] = epoch_lr(tp, epoch)
         order = torch.randperm(n, generator=gen)
         if scale_range is not None:
             f = (lo + (hi - lo) * torch.rand(n, generator=gen, dtype=torch.float64)).to(torch.float32)
+        if tp.mirror:
+            flip = torch.rand(n, generator=gen) < 0.5
         total = 0.0
         for i in range(0, n, tp.batch_size):
             idx = order[i:i + tp.batch_size]
             x, y = X[idx], Y[idx]
+            if tp.mirror:
+                x, y = mirror_windows(x, y, flip[idx])
             if scale_range is not None:
                 fb = f[idx]
                 x = torch.cat([x[..., :3] * fb[:, None, None], x[..., 3:]], -1)
@@ -1072,6 +1181,13 @@ def load_ppnet(path: str | Path) -> Any:
         state = {k[len("module."):]: v for k, v in state.items()}
     info = read_ppnet_info(path)
     cfg = {k: int(info[k]) for k in ("seq_len", "hidden", "layers") if k in info} or _infer_config(state, path)
+    form = {}
+    for key, allowed in (("input_norm", INPUT_NORMS), ("residual", RESIDUALS)):
+        if key in info:          # absent (the released weights, older checkpoints): the paper's form
+            if info[key] not in allowed:
+                raise CheckpointError(f"ppnet.json: {key} must be one of {', '.join(allowed)}, got {info[key]!r}",
+                                      path)
+            form[key] = str(info[key])
     expected = state_dict_shapes(**cfg)
     missing = [k for k in expected if k not in state]
     extra = [k for k in state if k not in expected]
@@ -1088,7 +1204,7 @@ def load_ppnet(path: str | Path) -> Any:
                                   f"(seq_len {cfg['seq_len']}, hidden {cfg['hidden']})", path)
         if not torch.isfinite(state[k]).all():
             raise CheckpointError(f"{k}: non-finite weights", path)
-    model = PPNet(**cfg)
+    model = PPNet(**cfg, **form)
     model.load_state_dict({k: v.float() for k, v in state.items()})
     model.eval()
     return model
@@ -1207,6 +1323,8 @@ def run_variant(name: str, params: PPnetParams, seed: int, dataset_root: str | P
         "variant": name,
         "centralize": variant.centralize,
         "scale_augmentation": variant.scale_augmentation,
+        "input_norm": mp.input_norm,
+        "residual": mp.residual,
         "scale_range": variant.scale_range if isinstance(variant.scale_range, str) else list(variant.scale_range),
         "scale_range_used": info["scale_range_used"],
         "system_scales": system_scales(pretrain),
