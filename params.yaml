@@ -88,9 +88,9 @@ ppnet:
     input_norm: step            # step: each window's translations divided by its mean step length s, the predicted
                                 # translation x s, its variance x s^2 (scale-invariant; none = the paper's form)
     residual: constant_velocity # the heads correct the constant-velocity pose (none = the paper's form)
-                                # Real KITTI 00-08, validation blocks (bench/ppnet_real_kitti.py; docs/performance.md):
-                                # the paper's form 0.0708 m after 40 epochs, step alone the same, step + residual
-                                # 0.0137 m (constant velocity 0.0161 m)
+                                # Real KITTI 00-08, next-pose error on the validation blocks (constant velocity
+                                # 0.0161 m; docs/performance.md "PPnet on real KITTI"): after 40 epochs step alone
+                                # 0.071 m, step + residual 0.0140 m; 150 epochs 0.0137 m
   train:
     epochs: 1200                # ~8.4k Adam steps on the ~1.8k default windows (batch 256; real 00-08: 150 epochs
                                 # = 10.5k steps reach the plateau)
@@ -98,6 +98,8 @@ ppnet:
     lr: 0.003
     lr_schedule: cosine         # constant | cosine (lr -> lr * lr_final over the epochs)
     lr_final: 0.01
+    mirror: false               # reflect a random half of the training windows left-right each epoch (real 00-08:
+                                # no gain on validation, 0.01367 against 0.01368 m at 150 epochs)
     betas: [0.9, 0.999]
     gamma: 0.1                  # eq. 2: weight of the log-variance term
     k: 0.5                      # eq. 2: power of the residual term

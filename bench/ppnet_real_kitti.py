@@ -66,15 +66,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shared", default=str(SHARED), help="the reference material (default ../shared)")
     ap.add_argument("--params", default=str(REPO / "params.yaml"), help="params.yaml whose ppnet section to use")
     ap.add_argument("--profile", default=None, help="merge profiles/<name>/ppnet.yaml over it (e.g. paper)")
-    ap.add_argument("--epochs", type=int, default=None,
-                    help="training epochs (default: the recipe's ppnet.train.epochs scaled to the real data, "
-                         "see --epochs-real)")
-    ap.add_argument("--epochs-real", type=int, default=150,
-                    help="epochs on real 00-08 when --epochs is not given (default 150: ~2-5 min)")
+    ap.add_argument("--epochs", type=int, default=150,
+                    help="training epochs on real 00-08 (default 150, about 10.5k steps of 256 windows; the "
+                         "recipe's ppnet.train.epochs is sized for the ~1.8k synthetic windows)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1; the tiny LSTM "
                                                           "is fastest on one)")
     ap.add_argument("--scales", type=float, nargs="+", default=list(DEFAULT_SCALES),
                     help="translation factors to test at (default: 1 0.1 1/30 1/70 0.01)")
+    ap.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=None,
+                    help="mirror augmentation on / off (default: the params' ppnet.train.mirror)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="also write the JSON object to this file")
     args = ap.parse_args(argv)
@@ -101,14 +101,17 @@ def main(argv: list[str] | None = None) -> int:
         for f in profile_files(REPO, args.profile):
             deep_merge(full, load_params(f))
     params = ppnet.parse_ppnet_params(full.get("ppnet", {}))
-    epochs = args.epochs if args.epochs is not None else args.epochs_real
-    tp = dataclasses.replace(params.train, epochs=epochs, progress=False, threads=args.threads)
+    epochs = args.epochs
+    tp = dataclasses.replace(params.train, epochs=epochs, progress=False, threads=args.threads,
+                             mirror=params.train.mirror if args.mirror is None else args.mirror)
     mp = params.model
 
     segs, _ = ppnet.load_segments([ppnet.SetupEntry(ppnet.GROUND_TRUTH, TRAIN_SEQUENCES)], kitti)
     windows = ppnet.make_windows(segs, mp.seq_len, True)
     train_idx, val_idx = ppnet.split_windows(windows, tp.val_every, tp.val_block)
+    cpu0 = time.process_time()
     res = ppnet.train_ppnet(windows.subset(train_idx), windows.subset(val_idx), mp, tp, None, args.seed)
+    cpu = time.process_time() - cpu0
 
     test_segs, _ = ppnet.load_segments([ppnet.SetupEntry(ppnet.GROUND_TRUTH, TEST_SEQUENCES)], kitti)
     test = ppnet.make_windows(test_segs, mp.seq_len, True)
@@ -119,13 +122,15 @@ def main(argv: list[str] | None = None) -> int:
     if released.is_file():
         models["released_gt"] = ppnet.load_ppnet(released)
     torch.set_num_threads(max(args.threads, 1))
-    result: dict = {"recipe": {"model": dataclasses.asdict(mp), "epochs": epochs, "batch_size": tp.batch_size,
-                               "lr": tp.lr, "lr_schedule": tp.lr_schedule, "lr_final": tp.lr_final,
-                               "profile": args.profile or "default", "seed": args.seed, "threads": args.threads},
+    recipe = {"model": dataclasses.asdict(mp), "epochs": epochs, "batch_size": tp.batch_size, "lr": tp.lr,
+              "lr_schedule": tp.lr_schedule, "lr_final": tp.lr_final, "mirror": tp.mirror,
+              "profile": args.profile or "default", "seed": args.seed, "threads": args.threads}
+    result: dict = {"recipe": recipe,
                     "train_windows": int(len(train_idx)), "val_windows": int(len(val_idx)),
                     "test_windows": {s: int(np.sum(seqs == s)) for s in TEST_SEQUENCES},
                     "best_epoch": res.best_epoch, "train_seconds": round(res.seconds, 1),
-                    "seconds_per_epoch": round(res.seconds / epochs, 3)}
+                    "seconds_per_epoch": round(res.seconds / epochs, 3),
+                    "cpu_seconds_per_epoch": round(cpu / epochs, 3)}
     scales = {}
     for f in args.scales:
         entry: dict = {"factor": f}
