@@ -40,7 +40,7 @@ def _scale_key(f: float) -> str:
     if f == 1.0:
         return "metric"
     inv = 1.0 / f
-    return f"1/{inv:.0f}" if abs(inv - round(inv)) < 1e-6 else f"x{f:g}"
+    return f"1/{inv:.0f}" if abs(inv - round(inv)) < 1e-3 * inv else f"x{f:g}"
 
 
 def _score(model, ws, seqs, factor: float) -> dict:

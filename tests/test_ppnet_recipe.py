@@ -241,3 +241,39 @@ def test_mirror_is_the_reflected_drive():
     np.testing.assert_allclose(x.numpy()[w], wm.inputs[w], atol=1e-12)
     np.testing.assert_allclose(y.numpy()[w], wm.targets[w], atol=1e-12)
     np.testing.assert_array_equal(x.numpy()[~w], ws.inputs[~w])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# bench/ppnet_real_kitti.py
+# --------------------------------------------------------------------------------------------------------------
+
+def _bench():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ppnet_real_kitti", REPO / "bench" / "ppnet_real_kitti.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_skips_without_the_shared_data(tmp_path, capsys):
+    assert _bench().main(["--shared", str(tmp_path / "absent")]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert "skipped" in out[0] and "skipped" in json.loads(out[-1])
+
+
+def test_bench_json_on_real_kitti(shared_data, tmp_path, capsys):
+    out_file = tmp_path / "b.json"
+    assert _bench().main(["--epochs", "1", "--scales", "1", "0.0142857", "--out", str(out_file)]) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line == json.loads(out_file.read_text())
+    assert line["test_windows"] == {"09": 1571, "10": 1181} and line["recipe"]["epochs"] == 1
+    metric, small = line["scales"]["metric"], line["scales"]["1/70"]
+    for s in ("09", "10"):
+        assert set(metric["ours"][s]) == {"trans_err_m", "rot_err_deg", "pass_0.825", "pass_0.85"}
+        # this PPnet is scale-invariant, constant velocity too; the released one is not
+        assert small["ours"][s]["trans_err_m"] == pytest.approx(metric["ours"][s]["trans_err_m"], rel=1e-4)
+        assert small["constant_velocity"][s]["trans_err_m"] == pytest.approx(
+            metric["constant_velocity"][s]["trans_err_m"], rel=1e-9)
+        if "released_gt" in metric:
+            assert small["released_gt"][s]["trans_err_m"] > 5 * metric["released_gt"][s]["trans_err_m"]
