@@ -90,12 +90,12 @@ ppnet:
     residual: constant_velocity # the heads correct the constant-velocity pose (none = the paper's form)
                                 # Real KITTI 00-08, next-pose error on the validation blocks (constant velocity
                                 # 0.0161 m; docs/performance.md "PPnet on real KITTI"): after 40 epochs step alone
-                                # 0.071 m, step + residual 0.0140 m; 150 epochs 0.0137 m
+                                # 0.071 m, step + residual 0.0140 m; 600 epochs 0.0134 m
   train:
     epochs: 2000                # ~14k Adam steps of 256 on the ~1.8k default windows: 0.052 s of CPU per epoch on
                                 # 1.7k windows (the former paper form at batch 64: 0.080 s), i.e. ~103 s against ~96 s
                                 # for the former 1200 epochs. On real 00-08 the validation error still fell from
-                                # 10.5k steps (0.01368 m) to 21k (0.01350 m)
+                                # 10.5k steps (0.01368 m) to 21k (0.01350 m) and 42k (0.01337 m)
     batch_size: 256             # with lr 3e-3: the validation error of batch 64 / lr 1e-3 (0.01369 m) at 1/4 the steps
     lr: 0.003
     lr_schedule: cosine         # constant | cosine (lr -> lr * lr_final over the epochs)
