@@ -82,12 +82,27 @@ trajectories:
 
 # ---- ppnet: the motion model -----------------------------------------------------------------------------------
 ppnet:
-  model: {seq_len: 20, hidden: 8, layers: 1}     # the authors' released shape (state dicts load as they are)
+  model:
+    seq_len: 20                 # the authors' released shape (state dicts load as they are): 20 poses, LSTM 6 -> 8,
+    hidden: 8                   # one layer
+    layers: 1
+    input_norm: step            # step: each window's translations divided by its mean step length s, the predicted
+                                # translation x s, its variance x s^2 (scale-invariant; none = the paper's form)
+    residual: constant_velocity # the heads correct the constant-velocity pose (none = the paper's form)
+                                # Real KITTI 00-08, next-pose error on the validation blocks (constant velocity
+                                # 0.0161 m; docs/performance.md "PPnet on real KITTI"): after 40 epochs step alone
+                                # 0.071 m, step + residual 0.0140 m; 600 epochs 0.0134 m
   train:
-    epochs: 1200                # ~35k Adam steps on the ~1.8k default windows; at 300 the confidences stay below the
-                                # threshold (no sample passes 0.825); an epoch takes ~0.1-0.15 s
-    batch_size: 64
-    lr: 0.001
+    epochs: 2000                # ~14k Adam steps of 256 on the ~1.8k default windows: 0.052 s of CPU per epoch on
+                                # 1.7k windows (the former paper form at batch 64: 0.080 s), i.e. ~103 s against ~96 s
+                                # for the former 1200 epochs. On real 00-08 the validation error still fell from
+                                # 10.5k steps (0.01368 m) to 21k (0.01350 m) and 42k (0.01337 m)
+    batch_size: 256             # with lr 3e-3: the validation error of batch 64 / lr 1e-3 (0.01369 m) at 1/4 the steps
+    lr: 0.003
+    lr_schedule: cosine         # constant | cosine (lr -> lr * lr_final over the epochs)
+    lr_final: 0.01
+    mirror: false               # reflect a random half of the training windows left-right each epoch (real 00-08:
+                                # no gain on validation, 0.01367 against 0.01368 m at 150 epochs)
     betas: [0.9, 0.999]
     gamma: 0.1                  # eq. 2: weight of the log-variance term
     k: 0.5                      # eq. 2: power of the residual term
