@@ -5,27 +5,32 @@ What it measures. Every stage runs for real, as a fresh process, in a throw-away
 under a temporary folder: this tree's dvc.yaml, params.yaml, stages/ and src/, a small KITTI-layout dataset of
 the test sequences 09/10 with ground truth, predicted trajectories and fine-tuning histories of the models the
 stages read, TUM keyframes for an import source) and logs to a real MLflow store (sqlite in that project). The
-interpreter runs a short driver that imports the stage script as a module, calls its ``main(argv)`` and
-timestamps, without changing anything it calls, these points:
+interpreter runs a short driver that runs the stage script exactly as ``python stages/<x>.py ...`` does (runpy, as
+``__main__``) and timestamps, around the real ``motionhint.tracking.stage_run`` and changing nothing it calls:
 
-* ``python_s``   process spawned -> first line of the driver (the interpreter's own start);
-* ``imports_s``  -> the stage script imported (its module-level imports);
-* ``setup_s``    -> the stage's ``with stage_run(...)`` block entered: params parsed and checked, dataset
-                    opened, and whatever ``stage_run`` does before yielding (the MLflow store and run);
-* ``work_s``     -> that block left: the stage's work (with the imports it does inside, e.g. matplotlib);
-* ``close_s``    -> ``main`` returned (``stage_run``'s exit: the run's end, and MLflow where it was deferred);
-* ``exit_s``     -> the process ended (interpreter shutdown).
+* ``python_s``          process spawned -> first line of the driver (the interpreter's own start);
+* ``prep_s``            -> ``stage_run(...)`` called: the script's imports, argparse, params parsed and checked,
+                           inputs opened;
+* ``tracking_open_s``   -> its block entered: MLflow imported, store opened, parent and stage runs created, params
+                           logged;
+* ``work_s``            -> the block left: the stage's work (with what it imports inside, e.g. matplotlib, evo) and
+                           its MLflow logging calls;
+* ``tracking_close_s``  -> ``stage_run`` returned (the runs' end status);
+* ``exit_s``            -> the process ended (the rest of ``main`` and the interpreter's shutdown).
 
-``startup_s`` = python + imports + setup (the time to the first line of the stage's work), ``total_s`` the whole
-process; ``plain_total_s`` is the same stage run as DVC runs it (``python stages/<x>.py ...``, no driver), to show
-the driver costs nothing. Each figure is the median of ``--repeat`` runs after one warm-up run (which also
-compiles the bytecode). ``--dvc`` adds, per stage, ``dvc repro --single-item <stage>`` of the up-to-date stage
-(DVC's start, dvc.yaml/params parsing and dependency hashing: the overhead DVC adds before it decides to run
-nothing) and ``--force`` (DVC's overhead plus the stage; minus ``plain_total_s``: what DVC adds to a run).
-The ``--importtime`` stage (default report) is also run under ``python -X importtime``; its ten most expensive
-imports (cumulative, top-level packages) go into the JSON.
+``startup_s`` = spawn -> the first line of the stage's work (python + prep + tracking_open); ``startup_untracked_s``
+the same without MLflow's part (python + prep); ``total_s`` the whole process, ``cpu_s`` its user + system CPU
+seconds (less sensitive than wall time to other jobs on the machine), ``peak_rss_gb`` its peak resident memory.
+``plain_total_s`` is the stage run as DVC runs it (``python stages/<x>.py ...``, no driver): the driver costs
+nothing measurable. ``--tracking-off`` adds the stage with ``MOTIONHINT_TRACKING=0`` (what MLflow costs). Each
+figure is the median of ``--repeat`` runs after one warm-up run (which also compiles the bytecode). ``--dvc`` adds,
+per stage, ``dvc repro --single-item <stage>`` of the up-to-date stage (DVC's own start, dvc.yaml and params
+parsing, dependency hashing: what DVC costs before it decides to run nothing) and with ``--force`` (DVC plus the
+stage; ``dvc_adds_s`` = that minus ``plain_total_s``). The ``--importtime`` stage (default report) also runs under
+``python -X importtime``; its ten most expensive top-level imports (cumulative) go into the JSON. ``--tree DIR``
+measures another tree (e.g. ``git archive <commit>`` unpacked) for a before / after comparison side by side.
 
-Usage: ``python bench/stage_startup.py [--repeat N] [--stages report,figures,...] [--dvc] [--keep]``;
+Usage: ``python bench/stage_startup.py [--repeat N] [--stages report,...] [--dvc] [--tracking-off] [--tree DIR]``;
 prints one JSON object on its last line. On a machine shared with other jobs every figure is inflated: compare
 runs made side by side.
 """
@@ -53,33 +58,33 @@ ROWS = ("baseline", "unpaired")
 DRIVER = r"""
 import time
 t_first = time.time()
-import contextlib, importlib.util, json, os, sys
+import contextlib, json, os, runpy, sys
 marks = {"first_line": t_first}
 import motionhint.tracking as _tracking
 _stage_run = _tracking.stage_run
 
 @contextlib.contextmanager
 def _timed_stage_run(*args, **kwargs):
-    with _stage_run(*args, **kwargs) as run:
-        marks["work_start"] = time.time()
-        try:
-            yield run
-        finally:
-            marks["work_end"] = time.time()
+    marks["open"] = time.time()
+    try:
+        with _stage_run(*args, **kwargs) as run:
+            marks["work_start"] = time.time()
+            try:
+                yield run
+            finally:
+                marks["work_end"] = time.time()
+    finally:
+        marks["closed"] = time.time()
 
 _tracking.stage_run = _timed_stage_run
-script, argv = sys.argv[1], sys.argv[2:]
-spec = importlib.util.spec_from_file_location("stage_under_bench", script)
-module = importlib.util.module_from_spec(spec)
-sys.modules[spec.name] = module
-sys.argv = [script, *argv]
-spec.loader.exec_module(module)
-marks["imported"] = time.time()
-rc = module.main(argv)
-marks["main_end"] = time.time()
-with open(os.environ["STAGE_STARTUP_MARKS"], "w") as fh:
-    json.dump(marks, fh)
-sys.exit(rc)
+script = sys.argv[1]
+sys.argv = sys.argv[1:]
+sys.path[0] = os.path.dirname(os.path.abspath(script))
+try:
+    runpy.run_path(script, run_name="__main__")
+finally:
+    with open(os.environ["STAGE_STARTUP_MARKS"], "w") as fh:
+        json.dump(marks, fh)
 """
 
 
@@ -196,10 +201,10 @@ def timed_stage(proj: Path, argv: list[str], env: dict[str, str]) -> dict[str, f
     wall = run([sys.executable, "-c", DRIVER, *argv], proj, {**env, "STAGE_STARTUP_MARKS": str(marks_path)}, usage)
     t_end = t0 + wall
     m = json.loads(marks_path.read_text())
-    return {"python_s": m["first_line"] - t0, "imports_s": m["imported"] - m["first_line"],
-            "setup_s": m["work_start"] - m["imported"], "work_s": m["work_end"] - m["work_start"],
-            "close_s": m["main_end"] - m["work_end"], "exit_s": t_end - m["main_end"],
-            "startup_s": m["work_start"] - t0, "total_s": wall, **usage}
+    return {"python_s": m["first_line"] - t0, "prep_s": m["open"] - m["first_line"],
+            "tracking_open_s": m["work_start"] - m["open"], "work_s": m["work_end"] - m["work_start"],
+            "tracking_close_s": m["closed"] - m["work_end"], "exit_s": t_end - m["closed"],
+            "startup_s": m["work_start"] - t0, "startup_untracked_s": m["open"] - t0, "total_s": wall, **usage}
 
 
 def top_imports(proj: Path, argv: list[str], env: dict[str, str], n: int = 10) -> list[dict[str, object]]:

@@ -17,6 +17,7 @@ Metrics and both outputs are also logged to MLflow (tag ``ablation=<name>``).
 from __future__ import annotations
 
 import argparse
+import gc
 import io
 import sys
 from pathlib import Path
@@ -228,4 +229,7 @@ def _num(v: Any) -> str:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    gc.disable()      # a short process: see stages/report.py
+    rc = main()
+    gc.freeze()
+    raise SystemExit(rc)

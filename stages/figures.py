@@ -3,21 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from motionhint.config import load_params
 from motionhint.errors import MotionHintError
-from motionhint.evaluation import evaluate_odometry
-from motionhint.fileio import atomic_open
-from motionhint.kitti import KittiOdometry
-from motionhint.plots import save_figure, trajectory_comparison_figure, training_curves_figure
-from motionhint.reporting import reports_index
-from motionhint.tracking import pipeline_id, stage_run
-from motionhint.trajectory import read_trajectory
 
 SYSTEM_LABELS = {"monodepth2": "MonoDepth2", "scdepth": "SC-Depth"}
 
@@ -28,6 +20,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default="models/finetune", help="folder of the fine-tuned models")
     args = ap.parse_args(argv)
     try:
+        import numpy as np
+
+        from motionhint.evaluation import evaluate_odometry
+        from motionhint.fileio import atomic_open
+        from motionhint.kitti import KittiOdometry
+        from motionhint.plots import save_figure, trajectory_comparison_figure, training_curves_figure
+        from motionhint.reporting import reports_index
+        from motionhint.tracking import pipeline_id, stage_run
+        from motionhint.trajectory import read_trajectory
+
         params = load_params(args.params)
         report = params.get("report") or {}
         out = Path(report.get("out", "reports"))
@@ -86,4 +88,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    gc.disable()      # a short process: see stages/report.py
+    rc = main()
+    gc.freeze()
+    raise SystemExit(rc)

@@ -9,14 +9,12 @@ Reads params ``trajectories`` (the named source, ``import`` and ``quality``), im
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 from pathlib import Path
 
 from motionhint.config import load_params
 from motionhint.errors import MotionHintError
-from motionhint.importer import trajectories_params
-from motionhint.importer_cli import import_source, source_metrics
-from motionhint.tracking import stage_run
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -25,6 +23,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
     args = ap.parse_args(argv)
     try:
+        from motionhint.importer import trajectories_params
+        from motionhint.importer_cli import import_source, source_metrics
+        from motionhint.tracking import stage_run
+
         params = load_params(args.params)
         if "trajectories" not in params:
             raise MotionHintError("missing section 'trajectories'", args.params)
@@ -50,4 +52,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    gc.disable()      # a short process: see stages/report.py
+    rc = main()
+    gc.freeze()
+    raise SystemExit(rc)

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import gc
 import sys
 from pathlib import Path
 
 from motionhint.config import from_dict, load_params, require
 from motionhint.errors import MotionHintError
-from motionhint.fileio import atomic_open
-from motionhint.reporting import build_table, load_table_inputs, to_latex, to_markdown
-from motionhint.tracking import stage_run
 
 
 @dataclasses.dataclass
@@ -33,6 +31,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--params", default="params.yaml")
     args = ap.parse_args(argv)
     try:
+        from motionhint.fileio import atomic_open
+        from motionhint.reporting import build_table, load_table_inputs, to_latex, to_markdown
+        from motionhint.tracking import stage_run
+
         params = load_params(args.params)
         cfg = from_dict(ReportConfig, params.get("report"), "report")
         if args.table not in cfg.tables:
@@ -53,11 +55,11 @@ def main(argv: list[str] | None = None) -> int:
                 with atomic_open(out / f"{args.table}{suffix}", "w", encoding="utf-8") as fh:
                     fh.write(text)
                 run.log_artifact(out / f"{args.table}{suffix}", "reports")
-            for r in table.rows:
-                for s in seqs:
-                    for m, v in zip(("t_err_pct", "r_err_deg_per_100m", "ate_m"), r.values.get(s) or []):
-                        if v is not None:
-                            run.log_metrics({f"{r.key}.{s}.{m}": v})
+            # one batch: a log_metrics call per value was one sqlite transaction each (48 for table3, ~2 s of
+            # the stage's 10 s on the loaded 2-core machine)
+            run.log_metrics({f"{r.key}.{s}.{m}": v for r in table.rows for s in seqs
+                             for m, v in zip(("t_err_pct", "r_err_deg_per_100m", "ate_m"), r.values.get(s) or [])
+                             if v is not None})
             print(to_markdown(table, note))
     except MotionHintError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -66,4 +68,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # a short process: no cyclic garbage collection (MLflow's and SQLAlchemy's imports build ~10^6 objects that
+    # each full collection walks), and none of the heap at exit (see bench/stage_startup.py: CPU of the MLflow
+    # part -45 %, interpreter exit 2 s -> 0.1 s on the loaded 2-core machine)
+    gc.disable()
+    rc = main()
+    gc.freeze()
+    raise SystemExit(rc)
