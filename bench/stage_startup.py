@@ -262,9 +262,13 @@ def main() -> int:
             argv = commands[name]
             timed_stage(proj, argv, env)                      # warm-up
             phases = [timed_stage(proj, argv, env) for _ in range(args.repeat)]
-            plain = [run([sys.executable, *argv], proj, env) for _ in range(args.repeat)]
+            plain = []
+            for _ in range(args.repeat):
+                u: dict[str, float] = {}
+                plain.append((run([sys.executable, *argv], proj, env, u), u["cpu_s"]))
             fig = {k: round(statistics.median(p[k] for p in phases), 3) for k in phases[0]}
-            fig["plain_total_s"] = round(statistics.median(plain), 3)
+            fig["plain_total_s"] = round(statistics.median(w for w, _ in plain), 3)
+            fig["plain_cpu_s"] = round(statistics.median(c for _, c in plain), 3)
             if args.tracking_off:
                 off_env = {**env, "MOTIONHINT_TRACKING": "0"}
                 off = []
@@ -278,12 +282,16 @@ def main() -> int:
                 target = {"evaluate": "evaluate@monodepth2-baseline", "report": "report@table3",
                           "figures": "figures", "import_trajectories": "import_trajectories@bench_tum"}[name]
                 run([dvc, "repro", "--single-item", target], proj, env)       # runs it, writes dvc.lock
-                fig["dvc_up_to_date_s"] = round(statistics.median(
-                    run([dvc, "repro", "--single-item", target], proj, env) for _ in range(args.repeat)), 3)
-                fig["dvc_force_s"] = round(statistics.median(
-                    run([dvc, "repro", "--single-item", "--force", target], proj, env)
-                    for _ in range(args.repeat)), 3)
+                for key, extra in (("dvc_up_to_date", []), ("dvc_force", ["--force"])):
+                    walls, cpus = [], []
+                    for _ in range(args.repeat):
+                        u: dict[str, float] = {}
+                        walls.append(run([dvc, "repro", "--single-item", *extra, target], proj, env, u))
+                        cpus.append(u["cpu_s"])
+                    fig[f"{key}_s"] = round(statistics.median(walls), 3)
+                    fig[f"{key}_cpu_s"] = round(statistics.median(cpus), 3)
                 fig["dvc_adds_s"] = round(fig["dvc_force_s"] - fig["plain_total_s"], 3)
+                fig["dvc_adds_cpu_s"] = round(fig["dvc_force_cpu_s"] - fig["plain_cpu_s"], 3)
             stages[name] = fig
             print(f"{name}: " + ", ".join(f"{k} {v}" for k, v in fig.items()), file=sys.stderr, flush=True)
         python_alone = statistics.median(run([sys.executable, "-c", "pass"], proj, env) for _ in range(args.repeat))
