@@ -28,7 +28,8 @@ per stage, ``dvc repro --single-item <stage>`` of the up-to-date stage (DVC's ow
 parsing, dependency hashing: what DVC costs before it decides to run nothing) and with ``--force`` (DVC plus the
 stage; ``dvc_adds_s`` = that minus ``plain_total_s``). The ``--importtime`` stage (default report) also runs under
 ``python -X importtime``; its ten most expensive top-level imports (cumulative) go into the JSON. ``--tree DIR``
-measures another tree (e.g. ``git archive <commit>`` unpacked) for a before / after comparison side by side.
+measures another tree (e.g. ``git archive <commit>`` unpacked) for a before / after comparison side by side;
+``--server`` logs to a real MLflow tracking server over HTTP instead of the sqlite file.
 
 Usage: ``python bench/stage_startup.py [--repeat N] [--stages report,...] [--dvc] [--tracking-off] [--tree DIR]``;
 prints one JSON object on its last line. On a machine shared with other jobs every figure is inflated: compare
@@ -38,6 +39,7 @@ runs made side by side.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -234,6 +236,9 @@ def main() -> int:
     ap.add_argument("--importtime", default="report", help="the stage whose import-time top 10 is reported")
     ap.add_argument("--tracking-off", action="store_true",
                     help="also run each stage with MOTIONHINT_TRACKING=0 (no MLflow): what tracking costs")
+    ap.add_argument("--server", action="store_true",
+                    help="log to a real MLflow tracking server (HTTP, started here; tests/mlflow_server.py) instead "
+                         "of the default sqlite store: the stage's client then imports no SQLAlchemy store")
     ap.add_argument("--tree", default=str(REPO),
                     help="the project tree whose dvc.yaml, params.yaml, stages/ and src/ are measured (default: "
                          "this one; e.g. an export of an older commit for a side-by-side comparison)")
@@ -248,7 +253,17 @@ def main() -> int:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("MLFLOW_", "DVC_"))}
     env.update({"PYTHONPATH": str(proj / "src"), "PATH": f"{Path(sys.executable).parent}:{env.get('PATH', '')}",
                 "MOTIONHINT_TRACKING": "1", "OMP_NUM_THREADS": "1"})
+    server = contextlib.nullcontext(None)
+    if args.server:
+        sys.path.insert(0, str(REPO / "tests"))
+        from mlflow_server import mlflow_server
+
+        (tmp / "server").mkdir()
+        server = mlflow_server(tmp / "server")
     try:
+        url = server.__enter__()
+        if url:
+            env["MLFLOW_TRACKING_URI"] = url
         commands = build_project(proj, env, Path(args.tree).resolve())
         # the evaluate stage's output feeds the report stage; the first run also creates the MLflow store
         run([sys.executable, *commands["evaluate"]], proj, env)
@@ -298,11 +313,13 @@ def main() -> int:
         imports = top_imports(proj, commands[args.importtime], env) if args.importtime in commands else []
         load = os.getloadavg()
     finally:
+        server.__exit__(None, None, None)
         if args.keep:
             print(f"project kept at {proj}", file=sys.stderr)
         else:
             shutil.rmtree(tmp, ignore_errors=True)
-    print(json.dumps({"tree": str(Path(args.tree).resolve()), "repeat": args.repeat, "python_alone_s": round(python_alone, 3),
+    print(json.dumps({"tree": str(Path(args.tree).resolve()), "store": "server" if args.server else "sqlite",
+                      "repeat": args.repeat, "python_alone_s": round(python_alone, 3),
                       "load_average_1min": round(load[0], 2), "stages": stages,
                       f"importtime_top10_{args.importtime}": imports}))
     return 0
