@@ -23,6 +23,7 @@ reports show as mean +- std; the plots folder has the first seed's plots and a `
 from __future__ import annotations
 
 import argparse
+import gc
 import io
 import shutil
 import sys
@@ -283,4 +284,7 @@ def _num(v: Any) -> str:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    gc.disable()      # a short process: see stages/report.py
+    rc = main()
+    gc.freeze()
+    raise SystemExit(rc)
