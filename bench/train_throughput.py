@@ -200,7 +200,12 @@ def full_step(system, opt, batch) -> float:
 
 
 def side_by_side(name: str, system, batch, rounds: int) -> dict:
-    """Alternate reference and full steps on one batch; medians of the per-step times after one warm-up pair."""
+    """Alternate reference and full steps on one batch (the order flipping every round), after one warm-up pair.
+
+    Each step is timed by the wall clock and by the process's CPU time (all threads). On a machine shared
+    with other jobs the wall time of a step also counts the time the process waited for a core; its CPU
+    time does not, so the CPU-time ratio is the one that carries over (``full_vs_reference``).
+    """
     import statistics
 
     import torch
@@ -209,21 +214,27 @@ def side_by_side(name: str, system, batch, rounds: int) -> dict:
     ref = BareReference(name)
     system.train()
     opt = torch.optim.Adam([p for p in system.parameters() if p.requires_grad], lr=1e-4)
-    t_ref, t_full = [], []
+    wall: dict[str, list[float]] = {"ref": [], "full": []}
+    cpu: dict[str, list[float]] = {"ref": [], "full": []}
     for i in range(rounds + 1):
         order = (("ref", ref.step), ("full", lambda b: full_step(system, opt, b)))
         for label, fn in (order if i % 2 == 0 else order[::-1]):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             fn(batch)
-            dt = time.perf_counter() - t
+            dt, dc = time.perf_counter() - t, time.process_time() - c
             if i:
-                (t_ref if label == "ref" else t_full).append(dt)
+                wall[label].append(dt)
+                cpu[label].append(dc)
     b = batch["images"].shape[0]
-    ref_s, full_s = statistics.median(t_ref), statistics.median(t_full)
-    return {"rounds": rounds, "reference_samples_per_s": b / ref_s, "full_samples_per_s": b / full_s,
-            "full_vs_reference": ref_s / full_s,
-            "per_round_ratio": [r / f for r, f in zip(t_ref, t_full)],
-            "reference_step_s": t_ref, "full_step_s": t_full}
+    med = {k: {label: statistics.median(v) for label, v in d.items()} for k, d in (("wall", wall), ("cpu", cpu))}
+    return {"rounds": rounds,
+            "full_vs_reference": med["cpu"]["ref"] / med["cpu"]["full"],
+            "full_vs_reference_wall": med["wall"]["ref"] / med["wall"]["full"],
+            "reference_samples_per_cpu_s": b / med["cpu"]["ref"], "full_samples_per_cpu_s": b / med["cpu"]["full"],
+            "reference_samples_per_s": b / med["wall"]["ref"], "full_samples_per_s": b / med["wall"]["full"],
+            "per_round_cpu_ratio": [r / f for r, f in zip(cpu["ref"], cpu["full"])],
+            "reference_step_cpu_s": cpu["ref"], "full_step_cpu_s": cpu["full"],
+            "reference_step_s": wall["ref"], "full_step_s": wall["full"]}
 
 
 def run_one(args: argparse.Namespace) -> dict:
@@ -339,8 +350,8 @@ def main(argv: list[str] | None = None) -> int:
                 line += (f"  vs the authors' x{vs['samples_per_s']:.2f}" if vs["samples_per_s"] else "  vs the authors'")
                 line += f" (bare x{vs['bare_samples_per_s']:.2f})"
             if plain:
-                line += (f"  full {plain['full_samples_per_s']:.2f} / plain reference "
-                         f"{plain['reference_samples_per_s']:.2f} = {100 * plain['full_vs_reference']:.0f} %")
+                line += (f"  full / plain reference: {100 * plain['full_vs_reference']:.0f} % by CPU time"
+                         f" ({100 * plain['full_vs_reference_wall']:.0f} % by wall time)")
             print(line, file=sys.stderr, flush=True)
     print(json.dumps({"bench": "train_throughput", "default_size": default, "reference": REFERENCE,
                       "cpu_count": os.cpu_count(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
