@@ -63,9 +63,9 @@ def pinned_case(name: str) -> dict[str, object]:
     return {
         "loss": float(out.loss.detach()),
         "terms": {k: float(v) for k, v in sorted(out.terms.items())},
-        "sample_losses": [float(v) for v in out.sample_losses],
+        "sample_losses": [float(v) for v in out.sample_losses.detach()],
         "source_weights": [[float(v) for v in row] for row in out.source_weights],
-        "rel_prev": [[float(v) for v in row] for row in out.rel_prev],
+        "rel_prev": [[float(v) for v in row] for row in out.rel_prev.detach()],
         "disp_mean": float(out.disp.double().mean()),
         "grad_norms": grads,
     }

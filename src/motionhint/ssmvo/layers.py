@@ -19,7 +19,7 @@ from motionhint.geometry import axis_angle_to_matrix_torch
 __all__ = [
     "Conv3x3", "ConvBlock", "upsample_nearest", "disp_to_depth", "pixel_grid", "backproject", "project",
     "sample", "inverse_warp", "transformation_from_parameters", "euler_to_matrix", "pose_vec_euler_to_matrix",
-    "ssim_map", "box_mean3", "gradient_x", "gradient_y", "edge_aware_smoothness", "mean_normalise", "resize_area",
+    "ssim_map", "SSIMReference", "box_mean3", "gradient_x", "gradient_y", "edge_aware_smoothness", "mean_normalise", "resize_area",
     "normalise_image", "IMAGE_MEAN", "IMAGE_STD",
 ]
 
@@ -228,15 +228,20 @@ def box_mean3(x: torch.Tensor) -> torch.Tensor:
 
     Equal to the pooling up to rounding, and several times faster on the CPU, forward and backward.
     """
-    h = x[..., :, :-2] + x[..., :, 1:-1] + x[..., :, 2:]
-    return (h[..., :-2, :] + h[..., 1:-1, :] + h[..., 2:, :]) * (1.0 / 9.0)
+    h = x[..., :, :-2] + x[..., :, 1:-1]
+    h += x[..., :, 2:]
+    out = h[..., :-2, :] + h[..., 1:-1, :]
+    out += h[..., 2:, :]
+    return out.mul_(1.0 / 9.0)
 
 
-def ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Per-pixel SSIM dissimilarity ``clamp((1 - SSIM) / 2, 0, 1)`` (3x3 mean, reflection padding).
+def _box_mean3_transposed(g: torch.Tensor) -> torch.Tensor:
+    """The adjoint of :func:`box_mean3`: ``(..., H, W)`` -> ``(..., H + 2, W + 2)``."""
+    return box_mean3(F.pad(g, (2, 2, 2, 2)))
 
-    Same shape as the inputs (per channel); 0 where the 3x3 neighbourhoods agree.
-    """
+
+def _ssim_autograd(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """SSIM dissimilarity written as plain tensor operations (the case where both images need gradients)."""
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
     mu_x, mu_y = box_mean3(x), box_mean3(y)
@@ -246,6 +251,101 @@ def ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     num = (2 * mu_x * mu_y + _C1) * (2 * sigma_xy + _C2)
     den = (mu_x * mu_x + mu_y * mu_y + _C1) * (sigma_x + sigma_y + _C2)
     return torch.clamp((1 - num / den) / 2, 0, 1)
+
+
+class SSIMReference:
+    """The SSIM statistics of a fixed image ``y`` (no gradient), reused against any number of images ``x``.
+
+    ``ref(x)`` equals ``ssim_map(x, y)`` (the same operations in the same order: bitwise on one thread);
+    when ``x`` needs gradients it runs as one autograd node with a hand-written backward, which
+    on 2 CPU threads takes about half the time of differentiating the ~40 tensor operations one by one
+    (and never materialises the zero-filled gradients of the shifted slices). Build it once per target
+    and call it for every warp of that target (MonoDepth2: the identity errors and all four scales).
+    """
+
+    def __init__(self, y: torch.Tensor):
+        if y.dim() != 4:
+            raise ValueError(f"SSIMReference: expected (B, C, H, W), got {list(y.shape)}")
+        with torch.no_grad():
+            self.yp = F.pad(y.detach(), (1, 1, 1, 1), mode="reflect")
+            self.mu = box_mean3(self.yp)
+            self.mu_sq = self.mu * self.mu
+            self.sigma = box_mean3(self.yp * self.yp) - self.mu_sq
+        self.shape = tuple(y.shape)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        if tuple(x.shape) != self.shape:
+            raise ValueError(f"SSIMReference: image {list(x.shape)} against a reference of {list(self.shape)}")
+        if torch.is_grad_enabled() and x.requires_grad:
+            return _SSIMAgainst.apply(x, self)
+        with torch.no_grad():
+            return self.forward(x)[0]
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(dissimilarity, xp, mu_x, num1, num2, den1, den2, ratio, unclamped)`` (no autograd)."""
+        xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
+        mu_x = box_mean3(xp)
+        mu_x_sq = mu_x * mu_x
+        sigma_x = box_mean3(xp * xp).sub_(mu_x_sq)
+        sigma_xy = box_mean3(xp * self.yp).sub_(mu_x * self.mu)
+        num1 = (2 * mu_x).mul_(self.mu).add_(_C1)
+        num2 = (2 * sigma_xy).add_(_C2)
+        den1 = (mu_x_sq + self.mu_sq).add_(_C1)
+        den2 = (sigma_x + self.sigma).add_(_C2)
+        ratio = (num1 * num2).div_(den1 * den2)
+        unclamped = (1 - ratio).div_(2)
+        return torch.clamp(unclamped, 0, 1), xp, mu_x, num1, num2, den1, den2, ratio, unclamped
+
+
+class _SSIMAgainst(torch.autograd.Function):
+    """``SSIMReference(y)(x)`` differentiated by hand with respect to ``x``.
+
+    With ``S = N1 N2 / (D1 D2)``, ``N1 = 2 mu_x mu_y + C1``, ``N2 = 2 s_xy + C2``, ``D1 = mu_x^2 + mu_y^2 + C1``,
+    ``D2 = s_x + s_y + C2`` and ``r = dL/dS / (D1 D2)``: ``dL/dmu_x = 2 r (mu_y (N2 - N1) - mu_x S (D2 - D1))``,
+    ``dL/dE[xx] = -r S D1``, ``dL/dE[xy] = 2 r N1``, each taken back through the 3x3 mean (its adjoint), then
+    ``dL/dxp = g_mu + 2 xp g_xx + yp g_xy`` and back through the reflection padding.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, ref: SSIMReference) -> torch.Tensor:  # type: ignore[override]
+        out, xp, mu_x, num1, num2, den1, den2, ratio, unclamped = ref.forward(x)
+        # the clamp passes gradients where its input lies within [0, 1], bounds included (as torch.clamp)
+        pass_mask = (unclamped >= 0) & (unclamped <= 1)
+        ctx.ref = ref
+        ctx.save_for_backward(x, xp, mu_x, num1, num2, den1, den2, ratio, pass_mask)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
+        x, xp, mu_x, num1, num2, den1, den2, ratio, pass_mask = ctx.saved_tensors
+        ref: SSIMReference = ctx.ref
+        # dL/dS = -grad / 2 where the clamp passes; r = dL/dS / (D1 D2)
+        r = (grad * pass_mask).mul_(-0.5).div_(den1 * den2)
+        rs = r * ratio
+        g_mu = ((num2 - num1).mul_(ref.mu).mul_(r) - (den2 - den1).mul_(mu_x).mul_(rs)).mul_(2)
+        g_xx = (rs * den1).neg_()
+        g_xy = (r * num1).mul_(2)
+        gxp = _box_mean3_transposed(g_mu)
+        gxp += _box_mean3_transposed(g_xx).mul_(xp).mul_(2)
+        gxp += _box_mean3_transposed(g_xy).mul_(ref.yp)
+        gx = torch.ops.aten.reflection_pad2d_backward(gxp, x, [1, 1, 1, 1])
+        return gx, None
+
+
+def ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Per-pixel SSIM dissimilarity ``clamp((1 - SSIM) / 2, 0, 1)`` (3x3 mean, reflection padding).
+
+    Same shape as the inputs (per channel); 0 where the 3x3 neighbourhoods agree. Symmetric in ``x`` and
+    ``y`` (bitwise). When at most one of the two needs gradients (as in both systems' losses: a warped
+    image against a fixed one) it runs through :class:`SSIMReference`.
+    """
+    grad = torch.is_grad_enabled()
+    x_grad, y_grad = grad and x.requires_grad, grad and y.requires_grad
+    if x_grad and y_grad:
+        return _ssim_autograd(x, y)
+    if y_grad:
+        x, y = y, x
+    return SSIMReference(y)(x)
 
 
 def gradient_x(img: torch.Tensor) -> torch.Tensor:

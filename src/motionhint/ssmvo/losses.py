@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import torch
 
-from motionhint.ssmvo.layers import edge_aware_smoothness, mean_normalise, ssim_map
+from motionhint.ssmvo.layers import SSIMReference, edge_aware_smoothness, mean_normalise, ssim_map
 
 __all__ = [
     "ssim", "photometric_error", "min_reprojection", "source_shares", "smoothness",
@@ -36,12 +36,31 @@ ssim = ssim_map
 
 
 def photometric_error(pred: torch.Tensor, target: torch.Tensor, ssim_weight: float = 0.85,
-                      use_ssim: bool = True) -> torch.Tensor:
-    """MonoDepth2's reprojection error ``(B, 1, H, W)``: SSIM and L1 terms, each averaged over channels."""
+                      use_ssim: bool = True, target_ssim: SSIMReference | None = None) -> torch.Tensor:
+    """MonoDepth2's reprojection error ``(B, 1, H, W)``: SSIM and L1 terms, each averaged over channels.
+
+    ``target_ssim``: ``SSIMReference(target)``, built once when one target is compared with many images.
+    """
     l1 = (target - pred).abs().mean(1, keepdim=True)
     if not use_ssim:
         return l1
-    return ssim_weight * ssim_map(pred, target).mean(1, keepdim=True) + (1.0 - ssim_weight) * l1
+    dissimilarity = ssim_map(pred, target) if target_ssim is None else target_ssim(pred)
+    return ssim_weight * dissimilarity.mean(1, keepdim=True) + (1.0 - ssim_weight) * l1
+
+
+def _first_min(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``torch.min(x, 1)`` over a short dimension 1 as a running elementwise minimum (ties: the first index).
+
+    Gradients reach the chosen entries only, as with ``min``; several times faster on the CPU than a
+    reduction over the strided dimension.
+    """
+    value = x[:, 0]
+    index = torch.zeros(value.shape, dtype=torch.long, device=x.device)
+    for k in range(1, x.shape[1]):
+        better = x[:, k] < value
+        value = torch.where(better, x[:, k], value)
+        index = torch.where(better, k, index)
+    return value, index
 
 
 def min_reprojection(reprojection: torch.Tensor, identity: torch.Tensor | None = None,
@@ -55,15 +74,20 @@ def min_reprojection(reprojection: torch.Tensor, identity: torch.Tensor | None =
     ``tolerance`` (deterministic tie-breaking, see the module notes); the value is unshifted.
     """
     if identity is None:
-        value, index = torch.min(reprojection, dim=1)
-        return value, index
+        return _first_min(reprojection)
     if identity.shape != reprojection.shape:
         raise ValueError(f"min_reprojection: identity {list(identity.shape)} and reprojection "
                          f"{list(reprojection.shape)} differ")
-    combined = torch.cat([identity, reprojection], 1)
-    choice = torch.cat([identity - tolerance, reprojection], 1)
-    index = torch.argmin(choice, dim=1)
-    value = torch.gather(combined, 1, index.unsqueeze(1)).squeeze(1)
+    # the argmin over [identity - tolerance, reprojection], ties to the first (an identity): the identity
+    # wins where its shifted minimum is <= the warps' minimum
+    warped_value, warped_index = _first_min(reprojection)
+    identity = identity.detach()
+    with torch.no_grad():
+        id_shifted, id_index = _first_min(identity - tolerance)
+        use_identity = id_shifted <= warped_value
+        id_value = torch.gather(identity, 1, id_index.unsqueeze(1)).squeeze(1)
+        index = torch.where(use_identity, id_index, warped_index + reprojection.shape[1])
+    value = torch.where(use_identity, id_value, warped_value)
     return value, index
 
 

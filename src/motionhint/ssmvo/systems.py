@@ -58,7 +58,7 @@ from motionhint.fileio import read_json, write_json
 from motionhint.geometry import axis_angle_to_matrix_torch, invert_se3_torch, se3_to_vec_torch
 from motionhint.ssmvo import checkpoints as ckpt
 from motionhint.ssmvo.layers import (
-    disp_to_depth, inverse_warp, normalise_image, pose_vec_euler_to_matrix, resize_area,
+    SSIMReference, disp_to_depth, inverse_warp, normalise_image, pose_vec_euler_to_matrix, resize_area,
     transformation_from_parameters,
 )
 from motionhint.ssmvo.losses import (
@@ -337,9 +337,13 @@ class MonoDepth2System(System):
         K2 = K.unsqueeze(1).expand(b, 2, 3, 3).reshape(b * 2, 3, 3)
         Kinv2 = K_inv.unsqueeze(1).expand(b, 2, 3, 3).reshape(b * 2, 3, 3)
         T2 = T.reshape(b * 2, 4, 4)
+        # the target's SSIM statistics, shared by the identity errors and every scale's warps
+        target_ssim = SSIMReference(target2) if cfg.use_ssim else None
         identity = None
         if cfg.use_automask:
-            identity = photometric_error(sources, target2, cfg.ssim_weight, cfg.use_ssim).reshape(b, 2, h, w)
+            with torch.no_grad():               # images only: no gradient to carry
+                identity = photometric_error(sources, target2, cfg.ssim_weight, cfg.use_ssim,
+                                             target_ssim).reshape(b, 2, h, w)
 
         photo_sum = images.new_zeros(b)
         smooth_sum = images.new_zeros(b)
@@ -351,7 +355,8 @@ class MonoDepth2System(System):
             _, depth = disp_to_depth(up, cfg.min_depth, cfg.max_depth)
             depth2 = depth.unsqueeze(1).expand(b, 2, 1, h, w).reshape(b * 2, 1, h, w)
             warped, _, _, _ = inverse_warp(sources, depth2, T2, K2, Kinv2, cfg.padding_mode)
-            reproj = photometric_error(warped, target2, cfg.ssim_weight, cfg.use_ssim).reshape(b, 2, h, w)
+            reproj = photometric_error(warped, target2, cfg.ssim_weight, cfg.use_ssim,
+                                       target_ssim).reshape(b, 2, h, w)
             value, index = min_reprojection(reproj, identity, cfg.automask_tolerance)
             photo = value.mean(dim=(1, 2))
             smooth = cfg.smoothness_weight * smoothness(d, resize_area(target, tuple(d.shape[-2:]))) / (2 ** s)
