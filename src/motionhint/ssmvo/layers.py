@@ -151,7 +151,8 @@ _GRID_TOL = 1e-5
 
 def inverse_warp(src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: torch.Tensor, K_inv: torch.Tensor,
                  padding_mode: str = "border", min_z: float | None = None,
-                 extra: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+                 extra: torch.Tensor | None = None, with_valid: bool = True,
+                 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
     """Warp a source image into the target view.
 
     ``depth (B, 1, H, W)`` is the target's depth, ``T (B, 4, 4)`` maps target-frame points into the source
@@ -159,17 +160,22 @@ def inverse_warp(src: torch.Tensor, depth: torch.Tensor, T: torch.Tensor, K: tor
     ``valid`` marks pixels whose sampling point lies inside the source image, ``z`` is the depth of the
     target's points in the source frame, and ``extra`` (e.g. the source's own depth map) is sampled at the
     same points. With ``padding_mode="zeros"`` points outside are moved far outside, so that they read
-    exactly zero instead of a blend with the zero border (as SC-Depth does).
+    exactly zero instead of a blend with the zero border (as SC-Depth does). ``with_valid=False`` (border
+    padding only) skips the ``valid`` mask, returning ``None`` in its place.
     """
     b, _, h, w = depth.shape
     grid, z = project(backproject(depth, K_inv), K, T, h, w, min_z=min_z)
-    # inside the source image, allowing for rounding at the border pixels' centres (+-1 exactly)
-    inside = (grid.abs() <= 1 + _GRID_TOL).all(-1)                                  # (B, H, W)
+    inside = None
+    if with_valid or padding_mode == "zeros":
+        with torch.no_grad():
+            # inside the source image, allowing for rounding at the border pixels' centres (+-1 exactly)
+            inside = (grid.detach().abs() <= 1 + _GRID_TOL).all(-1)                  # (B, H, W)
     if padding_mode == "zeros":
         grid = torch.where(inside.unsqueeze(-1), grid, torch.full_like(grid, 2.0))
     warped = sample(src, grid, padding_mode)
     warped_extra = None if extra is None else sample(extra, grid, padding_mode)
-    return warped, inside.unsqueeze(1).to(depth.dtype), z, warped_extra
+    valid = inside.unsqueeze(1).to(depth.dtype) if with_valid else None
+    return warped, valid, z, warped_extra
 
 
 # --------------------------------------------------------------------------------------------------------------

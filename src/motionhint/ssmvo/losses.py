@@ -28,7 +28,8 @@ from motionhint.ssmvo.layers import SSIMReference, edge_aware_smoothness, mean_n
 
 __all__ = [
     "ssim", "photometric_error", "min_reprojection", "source_shares", "smoothness",
-    "depth_inconsistency", "scdepth_pair_maps", "masked_mean", "masked_mean_per_sample",
+    "depth_inconsistency", "scdepth_pair_maps", "masked_mean", "masked_mean_per_sample", "masked_sums",
+    "masked_mean_from_sums",
 ]
 
 ssim = ssim_map
@@ -166,3 +167,20 @@ def masked_mean_per_sample(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     count = m.sum(dim=(1, 2, 3))
     total = (x * m).sum(dim=(1, 2, 3))
     return torch.where(count > 0, total / count.clamp(min=1.0), torch.zeros_like(total))
+
+
+def masked_sums(x: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample masked totals and counts ``(N,)`` each of ``x (N, C, H, W)`` under ``mask (N, 1, H, W)``.
+
+    The count is that of the mask broadcast over the channels (exact: whole numbers). Pooled and
+    per-sample masked means both follow from these (:func:`masked_mean_from_sums`), so the products
+    and sums are formed once.
+    """
+    total = (x * mask).sum(dim=(1, 2, 3))
+    count = mask.sum(dim=(1, 2, 3)) * x.shape[1]
+    return total, count
+
+
+def masked_mean_from_sums(total: torch.Tensor, count: torch.Tensor, min_count: float = 0.0) -> torch.Tensor:
+    """``total / count`` where ``count > min_count``, else 0 (elementwise; a pooled mean from summed sums)."""
+    return torch.where(count > min_count, total / count.clamp(min=1.0), torch.zeros_like(total))

@@ -62,7 +62,7 @@ from motionhint.ssmvo.layers import (
     transformation_from_parameters,
 )
 from motionhint.ssmvo.losses import (
-    masked_mean, masked_mean_per_sample, min_reprojection, photometric_error, scdepth_pair_maps, smoothness,
+    masked_mean_from_sums, masked_sums, min_reprojection, photometric_error, scdepth_pair_maps, smoothness,
     source_shares,
 )
 from motionhint.ssmvo.networks import DepthDecoder, DispResNet, PoseDecoder, PoseResNet, ResnetEncoder
@@ -354,7 +354,7 @@ class MonoDepth2System(System):
             up = d if s == 0 else F.interpolate(d, (h, w), mode="bilinear", align_corners=False)
             _, depth = disp_to_depth(up, cfg.min_depth, cfg.max_depth)
             depth2 = depth.unsqueeze(1).expand(b, 2, 1, h, w).reshape(b * 2, 1, h, w)
-            warped, _, _, _ = inverse_warp(sources, depth2, T2, K2, Kinv2, cfg.padding_mode)
+            warped, _, _, _ = inverse_warp(sources, depth2, T2, K2, Kinv2, cfg.padding_mode, with_valid=False)
             reproj = photometric_error(warped, target2, cfg.ssim_weight, cfg.use_ssim,
                                        target_ssim).reshape(b, 2, h, w)
             value, index = min_reprojection(reproj, identity, cfg.automask_tolerance)
@@ -459,14 +459,14 @@ class SCDepthSystem(System):
             photo, geo, valid = scdepth_pair_maps(
                 tgt_img, src_img, warped, inside, computed, projected, cfg.ssim_weight, cfg.use_ssim,
                 cfg.use_automask, cfg.use_dynamic_mask)
-            for k in range(4):
-                sl = slice(k * b, (k + 1) * b)
-                photo_loss = photo_loss + masked_mean(photo[sl], valid[sl], cfg.min_valid_pixels)
-                geo_loss = geo_loss + masked_mean(geo[sl], valid[sl], cfg.min_valid_pixels)
-            photo_i = photo_i + masked_mean_per_sample(photo, valid).reshape(4, b).sum(0)
-            geo_i = geo_i + masked_mean_per_sample(geo, valid).reshape(4, b).sum(0)
-            with torch.no_grad():
-                counts += valid.sum(dim=(1, 2, 3)).reshape(4, b)
+            # per-sample masked sums, once: each pair's batch-pooled mean and every sample's own mean follow
+            p_tot, p_cnt = (t.reshape(4, b) for t in masked_sums(photo, valid))
+            g_tot, g_cnt = (t.reshape(4, b) for t in masked_sums(geo, valid))
+            photo_loss = photo_loss + masked_mean_from_sums(p_tot.sum(1), p_cnt.sum(1), cfg.min_valid_pixels).sum()
+            geo_loss = geo_loss + masked_mean_from_sums(g_tot.sum(1), g_cnt.sum(1), cfg.min_valid_pixels).sum()
+            photo_i = photo_i + masked_mean_from_sums(p_tot, p_cnt).sum(0)
+            geo_i = geo_i + masked_mean_from_sums(g_tot, g_cnt).sum(0)
+            counts += g_cnt.detach()
 
         # smoothness of the mean-normalised scale-0 *depth* of all three frames (as both SC-Depth releases)
         smooth_i = sum(smoothness(1.0 / disps[i][0], L[:, i]) for i in (1, 0, 2))
