@@ -241,9 +241,56 @@ def box_mean3(x: torch.Tensor) -> torch.Tensor:
     return out.mul_(1.0 / 9.0)
 
 
+def _sum3_transposed(g: torch.Tensor, dim: int) -> torch.Tensor:
+    """The adjoint of a valid 3-tap sum along ``dim``: ``out[j] = g[j - 2] + g[j - 1] + g[j]`` (zero outside)."""
+    n = g.shape[dim]
+    shape = list(g.shape)
+    shape[dim] = n + 2
+    out = g.new_empty(shape)
+
+    def o(a: int, b: int) -> torch.Tensor:
+        return out.narrow(dim, a, b - a)
+
+    def i(a: int, b: int) -> torch.Tensor:
+        return g.narrow(dim, a, b - a)
+
+    torch.add(i(0, n - 2), i(1, n - 1), out=o(2, n))
+    o(2, n).add_(i(2, n))
+    o(0, 1).copy_(i(0, 1))
+    torch.add(i(0, 1), i(1, 2), out=o(1, 2))
+    torch.add(i(n - 2, n - 1), i(n - 1, n), out=o(n, n + 1))
+    o(n + 1, n + 2).copy_(i(n - 1, n))
+    return out
+
+
 def _box_mean3_transposed(g: torch.Tensor) -> torch.Tensor:
-    """The adjoint of :func:`box_mean3`: ``(..., H, W)`` -> ``(..., H + 2, W + 2)``."""
-    return box_mean3(F.pad(g, (2, 2, 2, 2)))
+    """The adjoint of :func:`box_mean3`: ``(..., H, W)`` -> ``(..., H + 2, W + 2)`` (``H, W >= 2``).
+
+    The same sums as ``box_mean3`` of the zero-padded ``g``, without the padding: at 96x320 (batch 16, 3
+    channels, 2 threads) 3.4 ms of CPU against 13.6 ms for ``F.pad`` + ``box_mean3``.
+    """
+    return _sum3_transposed(_sum3_transposed(g, -1), -2).mul_(1.0 / 9.0)
+
+
+def _reflection_pad1_backward(g: torch.Tensor) -> torch.Tensor:
+    """The adjoint of ``F.pad(x, (1, 1, 1, 1), mode="reflect")``: ``(..., H + 2, W + 2)`` -> ``(..., H, W)``.
+
+    The padded border row / column 0 is a copy of row / column 1, the last one of row / column ``H - 2``
+    (``W - 2``); their gradients are added there. 4.4 ms of CPU for aten's kernel, about 1.5 ms here.
+    """
+    h, w = g.shape[-2] - 2, g.shape[-1] - 2
+    if h < 3 or w < 3:
+        return torch.ops.aten.reflection_pad2d_backward(g, g.new_empty(g.shape[:-2] + (h, w)), [1, 1, 1, 1])
+    out = g[..., 1:-1, 1:-1].clone()
+    out[..., :, 1] += g[..., 1:-1, 0]
+    out[..., :, w - 2] += g[..., 1:-1, w + 1]
+    out[..., 1, :] += g[..., 0, 1:-1]
+    out[..., h - 2, :] += g[..., h + 1, 1:-1]
+    out[..., 1, 1] += g[..., 0, 0]
+    out[..., 1, w - 2] += g[..., 0, w + 1]
+    out[..., h - 2, 1] += g[..., h + 1, 0]
+    out[..., h - 2, w - 2] += g[..., h + 1, w + 1]
+    return out
 
 
 def _ssim_autograd(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -307,9 +354,10 @@ class _SSIMAgainst(torch.autograd.Function):
     """``SSIMReference(y)(x)`` differentiated by hand with respect to ``x``.
 
     With ``S = N1 N2 / (D1 D2)``, ``N1 = 2 mu_x mu_y + C1``, ``N2 = 2 s_xy + C2``, ``D1 = mu_x^2 + mu_y^2 + C1``,
-    ``D2 = s_x + s_y + C2`` and ``r = dL/dS / (D1 D2)``: ``dL/dmu_x = 2 r (mu_y (N2 - N1) - mu_x S (D2 - D1))``,
-    ``dL/dE[xx] = -r S D1``, ``dL/dE[xy] = 2 r N1``, each taken back through the 3x3 mean (its adjoint), then
-    ``dL/dxp = g_mu + 2 xp g_xx + yp g_xy`` and back through the reflection padding.
+    ``D2 = s_x + s_y + C2``, the output ``(1 - S) / 2`` and ``q = dL/dout / (D1 D2)`` (0 where clamped):
+    ``dL/dmu_x = q (mu_y (N1 - N2) + mu_x S (D2 - D1))``, ``dL/dE[xx] = q S D1 / 2``, ``dL/dE[xy] = -q N1``;
+    each goes back through the 3x3 mean (its adjoint), then ``dL/dxp = g_mu + 2 xp g_xx + yp g_xy`` and back
+    through the reflection padding.
     """
 
     @staticmethod
@@ -318,24 +366,22 @@ class _SSIMAgainst(torch.autograd.Function):
         # the clamp passes gradients where its input lies within [0, 1], bounds included (as torch.clamp)
         pass_mask = (unclamped >= 0) & (unclamped <= 1)
         ctx.ref = ref
-        ctx.save_for_backward(x, xp, mu_x, num1, num2, den1, den2, ratio, pass_mask)
+        ctx.save_for_backward(xp, mu_x, num1, num2, den1, den2, ratio, pass_mask)
         return out
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
-        x, xp, mu_x, num1, num2, den1, den2, ratio, pass_mask = ctx.saved_tensors
+        xp, mu_x, num1, num2, den1, den2, ratio, pass_mask = ctx.saved_tensors
         ref: SSIMReference = ctx.ref
-        # dL/dS = -grad / 2 where the clamp passes; r = dL/dS / (D1 D2)
-        r = (grad * pass_mask).mul_(-0.5).div_(den1 * den2)
-        rs = r * ratio
-        g_mu = ((num2 - num1).mul_(ref.mu).mul_(r) - (den2 - den1).mul_(mu_x).mul_(rs)).mul_(2)
-        g_xx = (rs * den1).neg_()
-        g_xy = (r * num1).mul_(2)
+        q = (grad * pass_mask).div_(den1 * den2)
+        qs = q * ratio
+        g_mu = (num1 - num2).mul_(ref.mu).mul_(q)
+        g_mu += (den2 - den1).mul_(mu_x).mul_(qs)
         gxp = _box_mean3_transposed(g_mu)
-        gxp += _box_mean3_transposed(g_xx).mul_(xp).mul_(2)
-        gxp += _box_mean3_transposed(g_xy).mul_(ref.yp)
-        gx = torch.ops.aten.reflection_pad2d_backward(gxp, x, [1, 1, 1, 1])
-        return gx, None
+        del g_mu
+        gxp.addcmul_(_box_mean3_transposed(qs.mul_(den1)), xp)            # 2 xp * box^T(q S D1 / 2)
+        gxp.addcmul_(_box_mean3_transposed(q.mul_(num1)), ref.yp, value=-1.0)
+        return _reflection_pad1_backward(gxp), None
 
 
 def ssim_map(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
