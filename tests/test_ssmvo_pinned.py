@@ -150,3 +150,75 @@ def test_loss_and_gradients_match_the_reference_code(name):
     assert sorted(got["grad_norms"]) == sorted(want["grad_norms"])
     for k in want["grad_norms"]:
         _close(got["grad_norms"][k], want["grad_norms"][k], 1e-4)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# the hand-differentiated SSIM against the plain tensor-operation version
+# --------------------------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("case", ["random", "identical", "anti-correlated", "tiny"])
+def test_ssim_reference_matches_autograd(case):
+    from motionhint.ssmvo import layers
+
+    g = torch.Generator().manual_seed(3)
+    shape = (2, 3, 3, 4) if case == "tiny" else (2, 3, 17, 23)
+    y = torch.rand(shape, generator=g)
+    x = {"identical": y.clone(), "anti-correlated": 1 - y}.get(case, torch.rand(shape, generator=g))
+    xa, xb = x.clone().requires_grad_(), x.clone().requires_grad_()
+    want = layers._ssim_autograd(xa, y)
+    got = layers.SSIMReference(y)(xb)
+    assert torch.equal(got, want)                             # the same operations in the same order
+    assert torch.equal(layers.ssim_map(y, xb), want)          # symmetric, either argument differentiable
+    w = torch.rand(shape, generator=g)
+    ga, = torch.autograd.grad((want * w).sum(), xa)
+    gb, = torch.autograd.grad((got * w).sum(), xb)
+    # float32 sums in another order, and terms that cancel: both within 1e-3 of the largest entry of the
+    # float64 gradient (plus 1e-5: at identical images the true gradient is 0, float32 leaves ~1e-6)
+    x64 = x.double().requires_grad_()
+    g64, = torch.autograd.grad((layers._ssim_autograd(x64, y.double()) * w.double()).sum(), x64)
+    tol = 1e-3 * float(g64.abs().max()) + 1e-5
+    assert float((ga.double() - g64).abs().max()) < tol
+    assert float((gb.double() - g64).abs().max()) < tol
+    with torch.no_grad():
+        assert torch.equal(layers.SSIMReference(y)(x), want)
+
+
+def test_ssim_reference_backward_is_the_derivative():
+    from motionhint.ssmvo import layers
+
+    g = torch.Generator().manual_seed(4)
+    for shape in [(1, 2, 5, 9), (2, 1, 2, 4), (1, 1, 3, 3)]:
+        y = torch.rand(shape, generator=g, dtype=torch.float64)
+        x = torch.rand(shape, generator=g, dtype=torch.float64).requires_grad_()
+        assert torch.autograd.gradcheck(layers.SSIMReference(y), (x,), eps=1e-6, atol=1e-6)
+
+
+def test_ssim_reference_clamped_pixels_pass_no_gradient(monkeypatch):
+    """Where the clamp bites, the gradient is zero there (as torch.clamp's), elsewhere unchanged."""
+    from motionhint.ssmvo import layers
+
+    g = torch.Generator().manual_seed(5)
+    y = torch.rand(1, 1, 8, 8, generator=g)
+    x = torch.rand(1, 1, 8, 8, generator=g)
+    real = layers.SSIMReference.forward
+
+    def shifted(self, xin):                   # push a corner of the maps beyond the clamp's bounds
+        out = list(real(self, xin))
+        ratio = out[7]
+        ratio[..., :2, :2] = -1.5
+        unclamped = (1 - ratio) / 2
+        out[8] = (unclamped >= 0) & (unclamped <= 1)
+        out[0] = unclamped.clamp(0, 1)
+        return tuple(out)
+
+    monkeypatch.setattr(layers.SSIMReference, "forward", shifted)
+    xr = x.clone().requires_grad_()
+    out = layers.SSIMReference(y)(xr)
+    assert float(out[..., :2, :2].min()) == 1.0
+    monkeypatch.setattr(layers.SSIMReference, "forward", real)
+    mask = torch.ones(1, 1, 8, 8)
+    mask[..., :2, :2] = 0
+    (gx,) = torch.autograd.grad((out * 1.0).sum(), xr)
+    xs = x.clone().requires_grad_()
+    (gs,) = torch.autograd.grad((layers._ssim_autograd(xs, y) * mask).sum(), xs)
+    torch.testing.assert_close(gx, gs, rtol=1e-4, atol=1e-6)

@@ -335,7 +335,12 @@ class SSIMReference:
             return self.forward(x)[0]
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """``(dissimilarity, xp, mu_x, num1, num2, den1, den2, ratio, unclamped)`` (no autograd)."""
+        """``(dissimilarity, xp, mu_x, num1, num2, den1, den2, ratio, pass_mask)`` (no autograd).
+
+        ``pass_mask``: where the clamp's input lies within [0, 1] (bounds included, as ``torch.clamp``
+        passes gradients), ``None`` when that holds everywhere (then the clamp is skipped: one reduction
+        instead of a clamp and three comparisons over the maps).
+        """
         xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
         mu_x = box_mean3(xp)
         mu_x_sq = mu_x * mu_x
@@ -347,7 +352,11 @@ class SSIMReference:
         den2 = (sigma_x + self.sigma).add_(_C2)
         ratio = (num1 * num2).div_(den1 * den2)
         unclamped = (1 - ratio).div_(2)
-        return torch.clamp(unclamped, 0, 1), xp, mu_x, num1, num2, den1, den2, ratio, unclamped
+        lo, hi = torch.aminmax(unclamped)
+        if bool(lo >= 0) and bool(hi <= 1):
+            return unclamped, xp, mu_x, num1, num2, den1, den2, ratio, None
+        pass_mask = (unclamped >= 0) & (unclamped <= 1)
+        return torch.clamp(unclamped, 0, 1), xp, mu_x, num1, num2, den1, den2, ratio, pass_mask
 
 
 class _SSIMAgainst(torch.autograd.Function):
@@ -362,18 +371,17 @@ class _SSIMAgainst(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x: torch.Tensor, ref: SSIMReference) -> torch.Tensor:  # type: ignore[override]
-        out, xp, mu_x, num1, num2, den1, den2, ratio, unclamped = ref.forward(x)
-        # the clamp passes gradients where its input lies within [0, 1], bounds included (as torch.clamp)
-        pass_mask = (unclamped >= 0) & (unclamped <= 1)
+        out, xp, mu_x, num1, num2, den1, den2, ratio, pass_mask = ref.forward(x)
         ctx.ref = ref
-        ctx.save_for_backward(xp, mu_x, num1, num2, den1, den2, ratio, pass_mask)
+        ctx.clamped = pass_mask is not None
+        ctx.save_for_backward(xp, mu_x, num1, num2, den1, den2, ratio, *([pass_mask] if ctx.clamped else []))
         return out
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
-        xp, mu_x, num1, num2, den1, den2, ratio, pass_mask = ctx.saved_tensors
+        xp, mu_x, num1, num2, den1, den2, ratio, *pass_mask = ctx.saved_tensors
         ref: SSIMReference = ctx.ref
-        q = (grad * pass_mask).div_(den1 * den2)
+        q = (grad * pass_mask[0] if ctx.clamped else grad).div(den1 * den2)
         qs = q * ratio
         g_mu = (num1 - num2).mul_(ref.mu).mul_(q)
         g_mu += (den2 - den1).mul_(mu_x).mul_(qs)
