@@ -214,7 +214,7 @@ def test_ssim_reference_clamped_pixels_pass_no_gradient(monkeypatch):
     monkeypatch.setattr(layers.SSIMReference, "forward", shifted)
     xr = x.clone().requires_grad_()
     out = layers.SSIMReference(y)(xr)
-    assert float(out[..., :2, :2].min()) == 1.0
+    assert float(out.detach()[..., :2, :2].min()) == 1.0
     monkeypatch.setattr(layers.SSIMReference, "forward", real)
     mask = torch.ones(1, 1, 8, 8)
     mask[..., :2, :2] = 0
