@@ -341,15 +341,15 @@ class SSIMReference:
         passes gradients), ``None`` when that holds everywhere (then the clamp is skipped: one reduction
         instead of a clamp and three comparisons over the maps).
         """
+        # in place wherever an intermediate is not needed again (fewer fresh pages to fault in)
         xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
         mu_x = box_mean3(xp)
         mu_x_sq = mu_x * mu_x
         sigma_x = box_mean3(xp * xp).sub_(mu_x_sq)
-        sigma_xy = box_mean3(xp * self.yp).sub_(mu_x * self.mu)
+        num2 = box_mean3(xp * self.yp).sub_(mu_x * self.mu).mul_(2).add_(_C2)       # 2 sigma_xy + C2
         num1 = (2 * mu_x).mul_(self.mu).add_(_C1)
-        num2 = (2 * sigma_xy).add_(_C2)
-        den1 = (mu_x_sq + self.mu_sq).add_(_C1)
-        den2 = (sigma_x + self.sigma).add_(_C2)
+        den1 = mu_x_sq.add_(self.mu_sq).add_(_C1)
+        den2 = sigma_x.add_(self.sigma).add_(_C2)
         ratio = (num1 * num2).div_(den1 * den2)
         unclamped = (1 - ratio).div_(2)
         lo, hi = torch.aminmax(unclamped)
