@@ -310,9 +310,10 @@ class SSIMReference:
     """The SSIM statistics of a fixed image ``y`` (no gradient), reused against any number of images ``x``.
 
     ``ref(x)`` equals ``ssim_map(x, y)`` (the same operations in the same order: bitwise on one thread);
-    when ``x`` needs gradients it runs as one autograd node with a hand-written backward, which
-    on 2 CPU threads takes about half the time of differentiating the ~40 tensor operations one by one
-    (and never materialises the zero-filled gradients of the shifted slices). Build it once per target
+    when ``x`` needs gradients it runs as one autograd node with a hand-written backward: forward and
+    backward of a (16, 3, 96, 320) map took 72-79 ms of CPU on 2 threads against 147-159 ms for the ~40
+    tensor operations differentiated one by one (measured side by side on a loaded 2-core machine), and
+    the zero-filled gradients of the shifted slices are never materialised. Build it once per target
     and call it for every warp of that target (MonoDepth2: the identity errors and all four scales).
     """
 
