@@ -7,7 +7,9 @@ Odometry (:func:`evaluate_odometry`), step by step, as the toolbox that the Moti
 authors use computes it:
 
 1. Only frames present in both trajectories are evaluated (a prediction may miss frames, e.g. a
-   13-number KITTI file with a leading frame index).
+   13-number KITTI file with a leading frame index, or a SLAM run that lost track and stopped early).
+   ``n_frames`` (evaluated) and ``n_frames_gt`` (the ground truth's) say how much was evaluated, and the
+   command and the stage print :meth:`OdometryResult.coverage_note` on stderr when it is not everything.
 2. Both trajectories are re-based onto the first evaluated frame ``f0``: ``P <- inv(P_f0) P`` and
    ``G <- inv(G_f0) G``, with a general 4x4 inverse as in the toolbox (KITTI's first ground-truth pose
    is not exactly orthonormal, so a rigid inverse would change the last digits).
@@ -428,6 +430,23 @@ class OdometryResult:
     rpe_m: float | None
     rpe_deg: float | None
     n_rpe_pairs: int
+    n_frames_gt: int = 0            # frames of the ground truth (the evaluated ones are ``frames``)
+
+    @property
+    def partial(self) -> bool:
+        """True when the prediction covers fewer frames than the ground truth."""
+        return len(self.frames) < self.n_frames_gt
+
+    def coverage_note(self) -> str:
+        """``evaluated M of N ground-truth frames (...)``: said wherever a partial prediction is evaluated."""
+        m, n = int(len(self.frames)), self.n_frames_gt
+        text = f"evaluated {m} of {n} ground-truth frames"
+        if m < n:
+            first, last = int(self.frames[0]), int(self.frames[-1])
+            gaps = " with gaps" if m < last - first + 1 else ""
+            text += (f" ({100.0 * m / n:.1f} %: the prediction covers frames {first}-{last}{gaps}; "
+                     "the metrics describe those frames only)")
+        return text
 
     def summary(self) -> dict[str, Any]:
         """The JSON record (valid JSON: no NaN; ``None`` where a metric has no data)."""
@@ -441,6 +460,7 @@ class OdometryResult:
             "per_length": seg["per_length"],
             "n_segments": seg["n_segments"],
             "n_frames": int(len(self.frames)),
+            "n_frames_gt": int(self.n_frames_gt),
             "align": self.align,
             "scale": self.scale,
         }
@@ -489,7 +509,7 @@ def evaluate_odometry(gt: Any, pred: Any, align: str = "7dof",
     return OdometryResult(
         align=align, scale=float(s), lengths=lengths, frames=frames, gt=gt_eval, pred=P, segments=seg,
         ate_m=ate_m, rpe_m=None if n_pairs == 0 else rpe_m, rpe_deg=None if n_pairs == 0 else rpe_deg,
-        n_rpe_pairs=n_pairs,
+        n_rpe_pairs=n_pairs, n_frames_gt=int(len(G)),
     )
 
 

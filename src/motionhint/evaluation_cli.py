@@ -6,7 +6,10 @@ Example::
         --align 7dof --json metrics.json
 
 Both files are KITTI pose files: 12 numbers a line (frame = line number), or 13 with a leading frame
-index (frames may then be missing; only frames present in both files are evaluated). The summary goes
+index (frames may then be missing). Only frames present in both files are evaluated, as the
+kitti-odom-eval toolbox does; a prediction covering fewer frames than the ground truth (a truncated SLAM
+output) is still evaluated, with a warning on stderr saying how many of how many frames, and the JSON has
+``n_frames`` (evaluated) beside ``n_frames_gt``. The summary goes
 to stdout; ``--json`` writes the metrics atomically (``null`` where a metric has no data, e.g. no segment
 of the requested lengths). Unreadable files exit with status 2 and the reader's message (file, line).
 """
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from typing import Any
 
 from motionhint.errors import FormatError, MotionHintError
@@ -52,7 +56,7 @@ def _fmt(v: Any, digits: int = 4) -> str:
 def format_summary(summary: dict[str, Any]) -> str:
     """A readable multi-line summary of :meth:`OdometryResult.summary`."""
     lines = [
-        f"frames evaluated       {summary['n_frames']}",
+        f"frames evaluated       {summary['n_frames']} of {summary['n_frames_gt']}",
         f"alignment              {summary['align']} (scale {summary['scale']:.6g})",
         f"segments               {summary['n_segments']}",
         f"t_err (%)              {_fmt(summary['t_err_pct'])}",
@@ -99,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
     summary = result.summary()
     summary["gt"] = str(args.gt)
     summary["pred"] = str(args.pred)
+    if result.partial:
+        print(f"warning: {args.pred}: {result.coverage_note()}", file=sys.stderr)
     print(format_summary(summary))
     if args.json:
         write_json(args.json, summary)
