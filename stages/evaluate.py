@@ -124,7 +124,8 @@ def segment_errors_csv(per_sequence: dict[str, dict[str, Any]]) -> str:
     return _csv(rows, ["length", "t_err_pct", "r_err_deg_per_100m", "n_segments", "sequence"])
 
 
-_SEQ_KEYS = ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg", "n_segments", "n_frames", "scale")
+_SEQ_KEYS = ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg", "n_segments", "n_frames", "n_frames_gt",
+             "scale")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -168,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
                     raise MotionHintError(f"cannot evaluate against {dataset.pose_path(seq)}: {e}",
                                           pred_path) from None
                 summary = res.summary()
+                if res.partial:       # evaluated on the common frames, as kitti-odom-eval; never silently
+                    print(f"warning: {name} {seq}: {pred_path}: {res.coverage_note()}", file=sys.stderr)
                 npz = model_dir / "depth" / f"{seq}.npz"
                 if npz.is_file():
                     d = evaluate_depth(npz, dataset.sequence(seq), cfg.depth)
@@ -214,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             for seq, s in summaries.items():
                 print(f"{name} {seq}: t_err {_num(s['t_err_pct'])} %  r_err {_num(s['r_err_deg_per_100m'])} deg/100m  "
                       f"ATE {_num(s['ate_m'])} m  RPE {_num(s['rpe_m'])} m / {_num(s['rpe_deg'])} deg  "
-                      f"({s['n_segments']} segments, {s['n_frames']} frames)"
+                      f"({s['n_segments']} segments, {s['n_frames']} of {s['n_frames_gt']} frames)"
                       + (f"  depth abs_rel {s['depth']['abs_rel']:.4f}" if "depth" in s else ""))
             print(f"wrote {metrics_path} and {plots_dir}/")
     except MotionHintError as e:
