@@ -5,10 +5,17 @@ stages:
     cmd: python stages/synthesize.py
     deps:
       - stages/synthesize.py
-      - src/motionhint/synthetic
+      - src/motionhint/synthetic/benchmark.py
+      - src/motionhint/synthetic/motion.py
+      - src/motionhint/synthetic/orbslam_sim.py
+      - src/motionhint/synthetic/params.py
+      - src/motionhint/synthetic/render.py
+      - src/motionhint/synthetic/world.py
       - src/motionhint/kitti.py
       - src/motionhint/trajectory.py
       - src/motionhint/geometry.py
+      - src/motionhint/config.py
+      - src/motionhint/fileio.py
     params:
       - seed
       - synthesize
@@ -29,6 +36,8 @@ stages:
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py
         - src/motionhint/evaluation.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
         - ${item.path}
         - ${item.dataset}
       params:
@@ -49,6 +58,10 @@ stages:
         - src/motionhint/kitti.py
         - src/motionhint/evaluation.py
         - src/motionhint/trajectory.py
+        - src/motionhint/geometry.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
+        - src/motionhint/runtime.py
         - ${dataset.root}
       params:
         - seed
@@ -63,8 +76,21 @@ stages:
         - metrics/pretrain/${item}.json:
             cache: false
 
+  # One entry per variant of params ppnet.variants (tests/test_dag.py checks that both agree): t1, t2 are the
+  # trajectory folders its setup trains on, taken from the setup itself (so `-S ppnet.variants.<v>.setup=...`
+  # moves them); a one-source setup repeats it, the ground-truth setup names ${dataset.root} (every variant's dep:
+  # the test sequences' poses). A variant depends on no other import: swapping one source reruns its branch only.
   ppnet:
-    foreach: ${ppnet.variants}
+    foreach:
+      ground_truth: {t1: "${dataset.root}", t2: "${dataset.root}"}
+      paired: {t1: "data/trajectories/${ppnet.variants.paired.setup[0].source}",
+               t2: "data/trajectories/${ppnet.variants.paired.setup[0].source}"}
+      unpaired: {t1: "data/trajectories/${ppnet.variants.unpaired.setup[0].source}",
+                 t2: "data/trajectories/${ppnet.variants.unpaired.setup[0].source}"}
+      unpaired_no_centralization: {t1: "data/trajectories/${ppnet.variants.unpaired_no_centralization.setup[0].source}",
+                                   t2: "data/trajectories/${ppnet.variants.unpaired_no_centralization.setup[0].source}"}
+      unpaired_no_scale_aug: {t1: "data/trajectories/${ppnet.variants.unpaired_no_scale_aug.setup[0].source}",
+                              t2: "data/trajectories/${ppnet.variants.unpaired_no_scale_aug.setup[0].source}"}
     do:
       cmd: python stages/ppnet.py --variant ${key}
       deps:
@@ -73,14 +99,18 @@ stages:
         - src/motionhint/geometry.py
         - src/motionhint/trajectory.py
         - src/motionhint/kitti.py
-        - data/trajectories/orbslam2_paired
-        - data/trajectories/orbslam2_unpaired
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
+        - src/motionhint/runtime.py
+        - ${item.t1}
+        - ${item.t2}
         - ${dataset.root}
         - metrics/pretrain/monodepth2.json
         - metrics/pretrain/scdepth.json
       params:
         - seed
-        - dataset
+        - dataset.root
+        - dataset.test_sequences
         - ppnet.model
         - ppnet.train
         - ppnet.variants.${key}
@@ -102,6 +132,13 @@ stages:
         - src/motionhint/finetune.py
         - src/motionhint/ppnet.py
         - src/motionhint/ssmvo
+        - src/motionhint/evaluation.py
+        - src/motionhint/geometry.py
+        - src/motionhint/kitti.py
+        - src/motionhint/trajectory.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
+        - src/motionhint/runtime.py
         - models/pretrain/${item.system}
         - models/ppnet/${item.ppnet}
         - ${dataset.root}
@@ -110,8 +147,6 @@ stages:
         - device
         - num_threads
         - dataset
-        - pretrain.common
-        - pretrain.${item.system}
         - finetune
         - ablations.${key}
       outs:
@@ -126,6 +161,10 @@ stages:
         - src/motionhint/evaluation.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
+        - src/motionhint/geometry.py
+        - src/motionhint/kitti.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
         - models/pretrain/${item}
         - ${dataset.root}
       params:
@@ -147,6 +186,10 @@ stages:
         - src/motionhint/evaluation.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
+        - src/motionhint/geometry.py
+        - src/motionhint/kitti.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
         - models/finetune/${key}
         - ${dataset.root}
       params:
@@ -176,6 +219,8 @@ stages:
         - stages/report.py
         - src/motionhint/reporting.py
         - src/motionhint/paper_numbers.yaml
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
         - metrics/eval/${item.v1}.json
         - metrics/eval/${item.v2}.json
         - metrics/eval/${item.v3}.json
@@ -197,6 +242,14 @@ stages:
     deps:
       - stages/figures.py
       - src/motionhint/plots.py
+      - src/motionhint/reporting.py
+      - src/motionhint/evaluation.py
+      - src/motionhint/geometry.py
+      - src/motionhint/kitti.py
+      - src/motionhint/trajectory.py
+      - src/motionhint/config.py
+      - src/motionhint/fileio.py
+      - src/motionhint/tracking.py
       - models/finetune/monodepth2-baseline
       - models/finetune/monodepth2-unpaired
       - models/finetune/scdepth-baseline

@@ -28,7 +28,13 @@ def main(argv: list[str] | None = None) -> int:
         params = load_params(args.params)
         if "trajectories" not in params:
             raise MotionHintError("missing section 'trajectories'", args.params)
-        tp = trajectories_params(params["trajectories"])
+        section = params["trajectories"]
+        sources = section.get("sources") if isinstance(section, dict) else None
+        if isinstance(sources, dict) and args.source in sources:
+            # only this source's settings: another source's keys are no input of this stage (dvc.yaml declares
+            # trajectories.sources.<this source>), so they are neither validated nor read here
+            section = {**section, "sources": {args.source: sources[args.source]}}
+        tp = trajectories_params(section)
         src = tp.source(args.source)
         section = {"out": tp.out, "source": tp.as_dict()["sources"][args.source],
                    "import": tp.as_dict()["import"], "quality": tp.as_dict()["quality"]}

@@ -45,7 +45,11 @@ def main(argv: list[str] | None = None) -> int:
         from motionhint.tracking import stage_run
 
         params = load_params(args.params)
-        section = ppnet.parse_ppnet_params(get_section(params, "ppnet"))
+        raw = get_section(params, "ppnet")
+        variants = raw.get("variants") if isinstance(raw, dict) else None
+        if isinstance(variants, dict) and args.variant in variants:   # only this variant is read (its stage's params)
+            raw = {**raw, "variants": {args.variant: variants[args.variant]}}
+        section = ppnet.parse_ppnet_params(raw)
         if args.variant not in section.variants:
             raise ParamsError(f"ppnet.variants: no variant '{args.variant}' "
                               f"(known: {', '.join(sorted(section.variants))})", args.params)

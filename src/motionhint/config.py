@@ -8,9 +8,12 @@ that a typo in ``params.yaml`` fails before any work starts.
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import hashlib
 import json
+import os
+import sys
 import types
 import typing
 from pathlib import Path
@@ -23,6 +26,15 @@ from motionhint.errors import ParamsError
 T = TypeVar("T")
 
 DEFAULT_PARAMS = "params.yaml"
+
+# Set to a file path, every process that loads params appends one JSON line to it at exit:
+# {"stage": $DVC_STAGE, "argv": [...], "cwd": ..., "params": <file>, "keys": [dotted keys whose values it read]}.
+# tests/test_dag_params.py compares those keys with the params each dvc.yaml stage declares.
+PARAMS_LOG_ENV = "MOTIONHINT_PARAMS_LOG"
+
+# Reads from these modules are not recorded: they log params to MLflow (every key, flattened) and
+# choose the tracking store, neither of which changes a stage's outputs.
+_UNRECORDED_MODULES = ("motionhint.tracking",)
 
 
 def load_params(path: str | Path = DEFAULT_PARAMS) -> dict[str, Any]:
@@ -40,7 +52,81 @@ def load_params(path: str | Path = DEFAULT_PARAMS) -> dict[str, Any]:
         data = {}
     if not isinstance(data, dict):
         raise ParamsError("the top level must be a mapping", path)
+    log = os.environ.get(PARAMS_LOG_ENV)
+    if log:
+        return _RecordedParams(data, "", _recorder(log, path))
     return data
+
+
+class _Recorder:
+    def __init__(self, log: str, params: Path) -> None:
+        self.log, self.params, self.keys = log, str(params), set()
+        atexit.register(self.write)
+
+    def read(self, key: str) -> None:
+        frame = sys._getframe(2)
+        while frame is not None:
+            if str(frame.f_globals.get("__name__", "")).startswith(_UNRECORDED_MODULES):
+                return
+            frame = frame.f_back
+        self.keys.add(key)
+
+    def write(self) -> None:
+        line = json.dumps({"stage": os.environ.get("DVC_STAGE"), "argv": sys.argv, "cwd": os.getcwd(),
+                           "params": self.params,
+                           "keys": sorted(self.keys)}) + "\n"
+        fd = os.open(self.log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        try:
+            os.write(fd, line.encode())     # one write of an O_APPEND file: lines of processes do not mix
+        finally:
+            os.close(fd)
+
+
+_RECORDERS: dict[tuple[str, str], _Recorder] = {}
+
+
+def _recorder(log: str, params: Path) -> _Recorder:
+    key = (log, str(params))
+    if key not in _RECORDERS:
+        _RECORDERS[key] = _Recorder(log, params)
+    return _RECORDERS[key]
+
+
+class _RecordedParams(dict):
+    """A params mapping that records the dotted key of every value read from it (mappings are walked into;
+    a list, a scalar or an empty mapping is a value). Keys only tested (``in``) or listed, and keys that are
+    absent (a default is used), are not recorded."""
+
+    def __init__(self, data: dict, prefix: str, recorder: _Recorder) -> None:
+        super().__init__()
+        self._prefix, self._recorder = prefix, recorder
+        for k, v in data.items():
+            sub = f"{prefix}.{k}" if prefix else str(k)
+            dict.__setitem__(self, k, _RecordedParams(v, sub, recorder) if isinstance(v, dict) else v)
+
+    def __reduce_ex__(self, protocol: int):      # copies and pickles are plain dicts (all values read)
+        return dict, (dict(self.items()),)
+
+    def __getitem__(self, key: Any) -> Any:
+        value = dict.__getitem__(self, key)
+        if not isinstance(value, dict) or not value:       # an empty mapping is a value too
+            self._recorder.read(f"{self._prefix}.{key}" if self._prefix else str(key))
+        return value
+
+    def get(self, key: Any, default: Any = None) -> Any:
+        return self[key] if dict.__contains__(self, key) else default
+
+    def __iter__(self):                           # not dict's own iterator: {**p} and dict(p) go through [] then
+        return iter(list(dict.keys(self)))
+
+    def items(self):
+        return [(k, self[k]) for k in dict.keys(self)]
+
+    def values(self):
+        return [self[k] for k in dict.keys(self)]
+
+    def copy(self) -> dict:
+        return dict(self.items())
 
 
 def get_section(params: dict[str, Any], dotted: str) -> Any:

@@ -1,0 +1,63 @@
+"""Every dvc.yaml stage's code deps are complete and minimal: they cover the import closure of the stage's script
+inside src/motionhint (computed from the code, tests/dag_closure.py), and every code dep is in that closure.
+Otherwise an edit to, say, the pose maths would rerun nothing downstream and `dvc status` would say all is well.
+"""
+
+from __future__ import annotations
+
+import ast
+import copy
+
+import pytest
+
+from dag_closure import EXEMPT, NOT_EXEMPT_FOR, ROOT, check_code_deps, closure, load_dvc, stage_bodies, stage_script
+
+DVC = load_dvc()
+
+
+@pytest.mark.parametrize("stage", sorted(stage_bodies(DVC)))
+def test_code_deps_are_the_import_closure(stage):
+    assert check_code_deps(stage, stage_bodies(DVC)[stage]) == []
+
+
+def test_the_check_finds_a_missing_and_a_needless_dep():
+    body = copy.deepcopy(stage_bodies(DVC)["evaluate"])
+    body["deps"].remove("src/motionhint/geometry.py")
+    body["deps"].append("src/motionhint/ppnet.py")
+    problems = check_code_deps("evaluate", body)
+    assert "evaluate: stages/evaluate.py imports src/motionhint/geometry.py, which is not a dep" in problems
+    assert "evaluate: dep src/motionhint/ppnet.py is not imported by stages/evaluate.py (needless reruns)" in problems
+    body = copy.deepcopy(stage_bodies(DVC)["synthesize"])
+    body["deps"].append("src/motionhint/synthetic")
+    assert any("synthetic/ holds modules the stage never imports: src/motionhint/synthetic/cli.py" in p
+               for p in check_code_deps("synthesize", body))
+
+
+def test_closure_follows_lazy_and_relative_imports():
+    # stages/pretrain.py imports the library inside run(); ssmvo.systems imports its siblings relatively or not
+    mods = closure(ROOT / "stages" / "pretrain.py", set(EXEMPT))
+    assert {"src/motionhint/ssmvo/trainer.py", "src/motionhint/ssmvo/networks.py", "src/motionhint/ssmvo/layers.py",
+            "src/motionhint/geometry.py", "src/motionhint/ssmvo/__init__.py"} <= mods
+    assert "src/motionhint/ppnet.py" not in mods
+
+
+def test_exemptions_hold():
+    for rel, reason in EXEMPT.items():
+        assert (ROOT / rel).is_file(), rel
+        assert reason
+        if rel.endswith("__init__.py"):       # docstring and constant assignments only: nothing to run
+            tree = ast.parse((ROOT / rel).read_text())
+            for node in tree.body:
+                ok = (isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)) or (
+                    isinstance(node, ast.Assign) and isinstance(node.value, ast.Constant))
+                assert ok, f"{rel}:{node.lineno}: more than a docstring or a constant; remove the exemption"
+    # errors.py defines exception classes and imports nothing of the package
+    tree = ast.parse((ROOT / "src/motionhint/errors.py").read_text())
+    assert not [n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and (n.module or "").startswith("motionhint")]
+    for stage, mods in NOT_EXEMPT_FOR.items():
+        assert stage in DVC["stages"] and set(mods) <= set(EXEMPT)
+
+
+def test_every_stage_names_one_script():
+    scripts = {stage_script(b) for b in stage_bodies(DVC).values()}
+    assert scripts == {f"stages/{p.name}" for p in (ROOT / "stages").glob("*.py")}
