@@ -64,3 +64,23 @@ def test_cli_help_lists_commands():
     assert out.returncode == 0
     for cmd in ("synthesize", "import-trajectories", "evaluate", "profile", "ui"):
         assert cmd in out.stdout
+
+
+def test_ppnet_variants_depend_on_the_imports_their_setup_names():
+    """A swap of one trajectory source reruns only the PPnets that train on it (dvc.yaml's t1/t2 slots)."""
+    from dvc.repo import Repo
+
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    assert set(dvc["stages"]["ppnet"]["foreach"]) == set(params["ppnet"]["variants"])
+    sources = set(params["trajectories"]["sources"])
+    with Repo(str(ROOT)) as repo:
+        stages = {s.addressing: s for s in repo.index.stages}
+        for v, spec in params["ppnet"]["variants"].items():
+            deps = {str(d.def_path) for d in stages[f"ppnet@{v}"].deps}
+            named = {e["source"] for e in spec["setup"]} - {"ground_truth"}
+            assert {d for d in deps if d.startswith("data/trajectories")} == {f"data/trajectories/{s}" for s in named}, v
+            assert named <= sources
+            assert params["dataset"]["root"] in deps          # the test sequences' poses (and the ground-truth setup)
+        for name, st in stages.items():        # nothing else reads the imports' folder as a whole
+            assert "data/trajectories" not in {str(d.def_path) for d in st.deps}, name
