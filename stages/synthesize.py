@@ -8,6 +8,13 @@ Logs the frame counts, path lengths and rendering speed to MLflow.
 
 from __future__ import annotations
 
+try:                                     # the interpreter that DVC ran must be the project's environment
+    import motionhint  # noqa: F401
+except ModuleNotFoundError:
+    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
+                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
+                     "outputs DVC removed before running this stage") from None
+
 import argparse
 import sys
 from pathlib import Path

@@ -84,3 +84,14 @@ def test_ppnet_variants_depend_on_the_imports_their_setup_names():
             assert params["dataset"]["root"] in deps          # the test sequences' poses (and the ground-truth setup)
         for name, st in stages.items():        # nothing else reads the imports' folder as a whole
             assert "data/trajectories" not in {str(d.def_path) for d in st.deps}, name
+
+
+def test_stage_scripts_say_when_the_environment_is_missing():
+    """A stage run by an interpreter without the project's environment stops at once with what to do."""
+    for script in sorted((ROOT / "stages").glob("*.py")):
+        # -I -S: no site-packages and no PYTHONPATH, i.e. a python that has not got the environment
+        out = subprocess.run([sys.executable, "-I", "-S", str(script), "--help"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=60)
+        assert out.returncode != 0, script.name
+        assert "cannot import motionhint: activate the project's environment first (`. .venv/bin/activate`" in \
+            out.stderr and "Traceback" not in out.stderr, f"{script.name}: {out.stderr[-1500:]}"
