@@ -168,6 +168,7 @@ stages:
         - models/pretrain/${item}
         - ${dataset.root}
       params:
+        - dataset.root
         - dataset.test_sequences
         - evaluate
       metrics:
@@ -193,8 +194,10 @@ stages:
         - models/finetune/${key}
         - ${dataset.root}
       params:
+        - dataset.root
         - dataset.test_sequences
         - evaluate
+        - ablations.${key}.system        # the MLflow tag
       metrics:
         - metrics/eval/${key}.json:
             cache: false
@@ -231,6 +234,9 @@ stages:
         - metrics/eval/${item.v8}.json
       params:
         - report
+        - dataset.root                   # the tables' caption names the data, the sequences and the alignment
+        - dataset.test_sequences
+        - evaluate.align
       outs:
         - reports/${key}.md:
             cache: false
@@ -256,7 +262,12 @@ stages:
       - models/finetune/scdepth-unpaired
       - ${dataset.root}
     params:
-      - report
+      - report.out
+      - report.tables
+      - report.profile
+      - dataset.root
+      - dataset.test_sequences
+      - evaluate.align
     outs:
       - reports/figures/fig1_trajectories.png:
           cache: false

@@ -4,6 +4,8 @@ Reads params ``trajectories`` (the named source, ``import`` and ``quality``), im
 (running the SLAM executable first where the source names one) and writes ``<out>/<source>/`` atomically:
 ``NN.txt`` (frame index + 3x4, every frame of the kept segments) for kept sequences, ``segments.json`` and
 ``report.json`` (figures, errors, kept / dropped with the reason for every sequence). Logs to MLflow.
+
+Your own SLAM trajectories: README.md, section 'Use your own SLAM trajectories'.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pathlib import Path
 from motionhint.config import load_params
 from motionhint.errors import MotionHintError
 from motionhint.importer import trajectories_params
-from motionhint.importer_cli import import_source, source_metrics
+from motionhint.importer_cli import README_SECTION, import_source, source_metrics
 from motionhint.tracking import stage_run
 
 
@@ -58,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({', '.join(report['kept']) or 'none'}); wrote {Path(tp.out) / args.source}")
     except MotionHintError as e:
         print(f"error: {e}", file=sys.stderr)
+        print(f"(how to point a source at your own SLAM trajectories: {README_SECTION})", file=sys.stderr)
         return 2
     return 0
 

@@ -17,7 +17,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from dag_closure import params_problems
 from mlflow_server import mlflow_server
+from motionhint.config import PARAMS_LOG_ENV
 from motionhint.tracking import stage_runs
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,6 +64,25 @@ def stage_names(cwd: Path) -> list[str]:
     return [line.strip() for line in out.splitlines() if line.strip()]
 
 
+def params_log(proj: Path) -> Path:
+    return proj.parent / "params_read.jsonl"
+
+
+def declared_params(cwd: Path) -> dict[str, list[str]]:
+    """``{stage: the params keys it declares}`` as DVC resolves dvc.yaml."""
+    from dvc.dependency.param import ParamsDependency
+    from dvc.repo import Repo
+
+    with Repo(str(cwd)) as repo:
+        return {st.addressing: [k for d in st.deps if isinstance(d, ParamsDependency) for k in (d.params or [])]
+                for st in repo.index.stages}
+
+
+def dry_run(cwd: Path, *args: str) -> set[str]:
+    out = sh([sys.executable, "-m", "dvc", "repro", "--dry", *args], cwd).stdout
+    return set(re.findall(r"Running stage '([^']+)'", out))
+
+
 def changed_stages(cwd: Path) -> set[str]:
     out = sh([sys.executable, "-m", "dvc", "status", "--json"], cwd).stdout
     return set(json.loads(out or "{}"))
@@ -72,7 +93,9 @@ def smoke(tmp_path_factory):
     proj = make_copy(tmp_path_factory.mktemp("e2e") / "proj")
     work = tmp_path_factory.mktemp("mlflow")
     with mlflow_server(work) as url:
-        r = sh([sys.executable, "-m", "dvc", "repro"], proj, env=_env({"MLFLOW_TRACKING_URI": url}))
+        # every stage records the params keys it reads (test_stage_params_are_the_keys_they_read)
+        r = sh([sys.executable, "-m", "dvc", "repro"], proj,
+               env=_env({"MLFLOW_TRACKING_URI": url, PARAMS_LOG_ENV: str(params_log(proj))}))
         runs = stage_runs(url)
     # a snapshot of the results of the first run, before later tests change the workspace
     snap = tmp_path_factory.mktemp("snapshot")
@@ -118,6 +141,21 @@ def test_mlflow_has_a_run_for_every_stage(smoke):
     assert any(k.endswith("ate_m") for r in ev for k in r["metrics"])
 
 
+def test_stage_params_are_the_keys_they_read(smoke):
+    """Each stage declares exactly the params it reads (recorded by the strict loader while the DAG ran)."""
+    proj, _, _, _ = smoke
+    read: dict[str, set[str]] = {}
+    for line in params_log(proj).read_text().splitlines():
+        rec = json.loads(line)
+        if rec["stage"]:                 # the stage's own process (DVC_STAGE); not e.g. a nested tool
+            read.setdefault(rec["stage"], set()).update(rec["keys"])
+    declared = declared_params(proj)
+    assert set(read) == set(declared), f"stages without a record: {sorted(set(declared) - set(read))}"
+    params = yaml.safe_load((proj / "params.yaml").read_text())
+    problems = [p for stage in sorted(declared) for p in params_problems(stage, declared[stage], read[stage], params)]
+    assert problems == []
+
+
 def test_second_repro_runs_nothing(smoke):
     proj, _, _, _ = smoke
     r = sh([sys.executable, "-m", "dvc", "repro"], proj)
@@ -149,6 +187,108 @@ def test_one_ablation_change_reruns_only_its_branch(smoke):
     assert ran <= {"finetune@monodepth2-no_mlra", "evaluate@monodepth2-no_mlra", "report@table3"}, ran
     show = sh([sys.executable, "-m", "dvc", "exp", "show", "--no-pager", "--csv"], proj).stdout
     assert "thr09" in show
+
+
+def _branch_of(proj: Path, source: str) -> set[str]:
+    """What swapping ``source`` must rerun: its import, the PPnets whose setup names it, the rows using those
+    PPnets (fine-tune and evaluation), the tables listing those rows, and figures if it shows one of them."""
+    params = yaml.safe_load((proj / "params.yaml").read_text())
+    variants = {v for v, spec in params["ppnet"]["variants"].items() if any(e["source"] == source for e in spec["setup"])}
+    rows = {a for a, row in params["ablations"].items() if row["ppnet"] in variants and row.get("motion_loss", True)
+            and row.get("label_source", "ppnet") == "ppnet"}
+    # a row that does not use its PPnet (baseline, w/o PPnet) still names it: dvc.yaml's finetune deps say so
+    named = {a for a, row in params["ablations"].items() if row["ppnet"] in variants}
+    tables = {t for t, tab_rows in params["report"]["tables"].items() if set(tab_rows) & named}
+    figure_rows = {f"{s}-{v}" for s in ("monodepth2", "scdepth") for v in ("baseline", "unpaired")}
+    assert rows <= named
+    return ({f"import_trajectories@{source}"} | {f"ppnet@{v}" for v in variants} | {f"finetune@{a}" for a in named}
+            | {f"evaluate@{a}" for a in named} | {f"report@{t}" for t in tables}
+            | ({"figures"} if named & figure_rows else set()))
+
+
+@pytest.mark.parametrize("source", ["orbslam2_paired", "orbslam2_unpaired"])
+def test_swapping_a_source_reruns_exactly_its_branch(smoke, source):
+    """Point one trajectory source at a copy of its files with different content: DVC names that source's import and
+    its branch downstream, and nothing of the other source's or the ground-truth branch."""
+    proj, _, _, _ = smoke
+    params_path = proj / "params.yaml"
+    original = params_path.read_text()
+    params = yaml.safe_load(original)
+    src = params["trajectories"]["sources"][source]
+    mine = proj.parent / f"my_slam_{source}"
+    shutil.rmtree(mine, ignore_errors=True)
+    shutil.copytree(proj / src["path"], mine)
+    seq = src["sequences"][0]
+    kf = mine / src["pattern"].format(seq=seq)
+    lines = kf.read_text().splitlines()
+    kf.write_text("\n".join(lines[:-1]) + "\n")            # another run: its last keyframe lost
+    params["trajectories"]["sources"][source]["path"] = str(mine)
+    params_path.write_text(json.dumps(params, indent=1))
+    try:
+        assert changed_stages(proj) == {f"import_trajectories@{source}"}
+        assert dry_run(proj) == {f"import_trajectories@{source}"}
+        expected = _branch_of(proj, source)
+        assert "ppnet@ground_truth" not in expected and len(expected) > 6
+        assert dry_run(proj, "--force-downstream") == expected
+    finally:
+        params_path.write_text(original)
+    assert changed_stages(proj) == set()
+
+
+def test_experiments_carry_their_metrics(smoke):
+    """`dvc exp show` / `dvc metrics diff` compare an experiment with its baseline commit, numbers included, and
+    `dvc plots diff` renders both revisions' trajectories."""
+    proj, _, _, _ = smoke
+    sh(["git", "add", "-A"], proj)
+    sh(["git", "commit", "-qm", "baseline results", "--allow-empty"], proj)
+    tracked = sh(["git", "ls-files", "metrics", "plots"], proj).stdout.split()
+    assert "metrics/eval/monodepth2-unpaired.json" in tracked
+    assert "plots/eval/monodepth2-unpaired/trajectory_09.csv" in tracked
+    base = json.loads((proj / "metrics/eval/monodepth2-unpaired.json").read_text())
+    # threshold 0.9 is the change the README shows; on the smoke profile no PPnet confidence passes any threshold
+    # (2 training epochs: measured 0.000), so c = 1 (use_uncertainty false) is set too, which lets labels pass
+    sh([sys.executable, "-m", "dvc", "exp", "run", "-n", "unpaired-thr09",
+        "-S", "ablations.monodepth2-unpaired.threshold=0.9",
+        "-S", "+ablations.monodepth2-unpaired.use_uncertainty=false"], proj)
+    new = json.loads((proj / "metrics/eval/monodepth2-unpaired.json").read_text())
+    assert new["sequences"]["09"]["ate_m"] != base["sequences"]["09"]["ate_m"]
+
+    import csv
+    import io
+
+    show = sh([sys.executable, "-m", "dvc", "exp", "show", "--no-pager", "--csv"], proj).stdout
+    rows = list(csv.DictReader(io.StringIO(show)))
+    col = "metrics/eval/monodepth2-unpaired.json:sequences.09.ate_m"
+    assert col in rows[0], sorted(k for k in rows[0] if "monodepth2-unpaired" in k)[:20]
+    by_name = {r["Experiment"] or r["rev"]: r for r in rows}
+    assert float(by_name["workspace"][col]) == pytest.approx(new["sequences"]["09"]["ate_m"], rel=1e-5)
+    assert float(by_name["unpaired-thr09"][col]) == pytest.approx(new["sequences"]["09"]["ate_m"], rel=1e-5)
+    baseline_row = next(r for r in rows if r["rev"] not in ("workspace",) and r["Experiment"] in ("", None))
+    assert float(baseline_row[col]) == pytest.approx(base["sequences"]["09"]["ate_m"], rel=1e-5)
+
+    diff = json.loads(sh([sys.executable, "-m", "dvc", "metrics", "diff", "--json", "HEAD", "unpaired-thr09"],
+                         proj).stdout)
+    d = diff["metrics/eval/monodepth2-unpaired.json"]["sequences.09.ate_m"]
+    assert d["old"] == pytest.approx(base["sequences"]["09"]["ate_m"]) and d["new"] == pytest.approx(
+        new["sequences"]["09"]["ate_m"]) and d["diff"] != 0
+    untouched = "metrics/eval/scdepth-unpaired.json"
+    assert untouched not in diff or all(v.get("diff") in (0, None) for v in diff[untouched].values())
+
+    plots = json.loads(sh([sys.executable, "-m", "dvc", "plots", "diff", "HEAD", "unpaired-thr09", "--json",
+                           "--targets", "eval/monodepth2-unpaired/trajectories"], proj).stdout)
+    (plot,) = plots["data"]["eval/monodepth2-unpaired/trajectories"]
+    assert plot["revisions"] == ["HEAD", "unpaired-thr09"]
+    values = plot["content"]["data"]["values"]
+    pred = {rev: [(v["filename"], v["frame"], v["x"], v["z"]) for v in values if v["rev"] == rev and v["source"] == "pred"]
+            for rev in plot["revisions"]}
+    assert {f for f, *_ in pred["HEAD"]} == {"trajectory_09.csv", "trajectory_10.csv"}
+    assert len(pred["HEAD"]) == len(pred["unpaired-thr09"]) > 0 and pred["HEAD"] != pred["unpaired-thr09"]
+    sh(["git", "checkout", "-q", "--", "."], proj)           # back to the baseline commit's results
+    sh([sys.executable, "-m", "dvc", "checkout", "-q"], proj)
+    # reports/ (git-ignored, not cached) is all that is left to rebuild
+    ran = set(re.findall(r"Running stage '([^']+)'", sh([sys.executable, "-m", "dvc", "repro"], proj).stdout))
+    assert ran <= {"report@table1", "report@table3", "figures"}, ran
+    assert changed_stages(proj) == set()
 
 
 def test_smoke_pipeline_is_bit_reproducible(smoke, tmp_path_factory):

@@ -459,8 +459,13 @@ def source_metrics(report: dict[str, Any]) -> dict[str, Any]:
 # the CLI
 # ----------------------------------------------------------------------------------------------------------
 
+README_SECTION = "README.md, section 'Use your own SLAM trajectories'"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d_imp, d_q = ImportParams(), QualityParams()
+    parser.epilog = (f"To train the pipeline's PPnets on your own SLAM runs (a folder of KeyFrameTrajectory.txt, a "
+                     f"KITTI file per sequence, or a SLAM executable), see {README_SECTION}.")
     parser.add_argument("--input", required=True, help="the trajectory file (e.g. KeyFrameTrajectory.txt)")
     parser.add_argument("--format", default="auto", choices=importer.FORMATS,
                         help="input format (default: auto, from the first data line)")
