@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: setup run test test-fast ui smoke bench clean-venv
+.PHONY: setup run repro test test-fast ui smoke bench clean-venv
 
 $(BIN)/python:
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)"; exit 1; }
@@ -21,6 +21,10 @@ setup: $(STAMP)
 run: $(STAMP)
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m motionhint tracking-init
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/dvc repro
+
+# `dvc repro $(ARGS)` in the environment, without activating it (`make repro ARGS=report@table2`)
+repro: $(STAMP)
+	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/dvc repro $(ARGS)
 
 test: $(STAMP)
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m pytest $(PYTEST_ARGS)

@@ -1,6 +1,7 @@
 """The DAG's wiring: dvc.yaml and params.yaml agree; every stage script answers --help; the CLI lists commands."""
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -95,3 +96,14 @@ def test_stage_scripts_say_when_the_environment_is_missing():
         assert out.returncode != 0, script.name
         assert "cannot import motionhint: activate the project's environment first (`. .venv/bin/activate`" in \
             out.stderr and "Traceback" not in out.stderr, f"{script.name}: {out.stderr[-1500:]}"
+
+
+def test_readme_blocks_are_found():
+    """The blocks tests/test_e2e.py runs: the activation first, the DVC commands, no placeholder, no make."""
+    from readme_blocks import readme_blocks
+
+    blocks = readme_blocks((ROOT / "README.md").read_text())
+    assert blocks[0][1].strip().startswith(". .venv/bin/activate")   # the environment first
+    text = "\n".join(code for _, code in blocks)
+    assert "dvc repro report@table2" in text and "dvc exp run" in text and "dvc metrics diff" in text
+    assert not re.search(r"^\s*make ", text, re.M) and "/path/to/" not in text

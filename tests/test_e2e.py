@@ -18,6 +18,7 @@ import pytest
 import yaml
 
 from dag_closure import params_problems
+from readme_blocks import readme_blocks
 from mlflow_server import mlflow_server
 from motionhint.config import PARAMS_LOG_ENV
 from motionhint.tracking import stage_runs
@@ -160,6 +161,30 @@ def test_second_repro_runs_nothing(smoke):
     proj, _, _, _ = smoke
     r = sh([sys.executable, "-m", "dvc", "repro"], proj)
     assert "Running stage" not in r.stdout
+    assert changed_stages(proj) == set()
+
+
+def test_readme_commands_run_as_typed(smoke):
+    """The README's blocks, run literally in a fresh shell whose PATH has no environment but what the README sets."""
+    proj, _, _, _ = smoke
+    venv = Path(sys.executable).parent.parent
+    (proj / ".venv").symlink_to(venv)                 # what `make run` leaves in a clone
+    path = "/usr/local/bin:/usr/bin:/bin"
+    assert shutil.which("dvc", path=path) is None and shutil.which("motionhint", path=path) is None
+    blocks = readme_blocks((ROOT / "README.md").read_text())
+    script = "set -e\n" + "\n".join(f"echo '== README.md:{line}'\n{code}" for line, code in blocks) + "\n"
+    env = {"PATH": path, "HOME": str(proj.parent), "LANG": "C.UTF-8", "PYTHONHASHSEED": "0",
+           # the environment's editable install of this clone (the shared test environment installs another tree)
+           "PYTHONPATH": str(proj / "src"),
+           **{k: v for k, v in _env().items() if k.startswith("GIT_")}}
+    r = subprocess.run(["bash", "--noprofile", "--norc", "-c", script], cwd=proj, env=env, capture_output=True,
+                       text=True, timeout=3600)
+    assert r.returncode == 0, f"STDOUT:\n{r.stdout[-6000:]}\nSTDERR:\n{r.stderr[-6000:]}"
+    out = r.stdout
+    assert "Running stage 'finetune@monodepth2-unpaired'" in out          # the experiment ran its branch
+    assert "my-threshold" in out and "metrics/eval/monodepth2-unpaired.json" in out
+    assert (proj / "dvc_plots" / "index.html").stat().st_size > 1000
+    assert "['11', '12', '13'" in out                                    # the import report's kept sequences
     assert changed_stages(proj) == set()
 
 
