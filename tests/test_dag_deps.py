@@ -61,3 +61,13 @@ def test_exemptions_hold():
 def test_every_stage_names_one_script():
     scripts = {stage_script(b) for b in stage_bodies(DVC).values()}
     assert scripts == {f"stages/{p.name}" for p in (ROOT / "stages").glob("*.py")}
+
+
+def test_bytecode_caches_do_not_change_code_deps(tmp_path):
+    """A folder dep (src/motionhint/ssmvo) hashes the same once Python has written __pycache__/ into it."""
+    from dvc.repo import Repo
+
+    with Repo(str(ROOT)) as repo:
+        for name in ("src/motionhint/ssmvo/__pycache__/x.cpython-311.pyc", "src/motionhint/x.pyc"):
+            assert repo.dvcignore.is_ignored_file(str(ROOT / name)) or repo.dvcignore.is_ignored(
+                repo.fs, str(ROOT / name)), name
