@@ -76,7 +76,7 @@ def test_ppnet_variants_depend_on_the_imports_their_setup_names():
     assert set(dvc["stages"]["ppnet"]["foreach"]) == set(params["ppnet"]["variants"])
     sources = set(params["trajectories"]["sources"])
     with Repo(str(ROOT)) as repo:
-        stages = {s.addressing: s for s in repo.index.stages}
+        stages = {s.name: s for s in repo.index.stages}
         for v, spec in params["ppnet"]["variants"].items():
             deps = {str(d.def_path) for d in stages[f"ppnet@{v}"].deps}
             named = {e["source"] for e in spec["setup"]} - {"ground_truth"}

@@ -75,7 +75,7 @@ def declared_params(cwd: Path) -> dict[str, list[str]]:
     from dvc.repo import Repo
 
     with Repo(str(cwd)) as repo:
-        return {st.addressing: [k for d in st.deps if isinstance(d, ParamsDependency) for k in (d.params or [])]
+        return {st.name: [k for d in st.deps if isinstance(d, ParamsDependency) for k in (d.params or [])]
                 for st in repo.index.stages}
 
 
