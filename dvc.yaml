@@ -5,10 +5,17 @@ stages:
     cmd: python stages/synthesize.py
     deps:
       - stages/synthesize.py
-      - src/motionhint/synthetic
+      - src/motionhint/synthetic/benchmark.py
+      - src/motionhint/synthetic/motion.py
+      - src/motionhint/synthetic/orbslam_sim.py
+      - src/motionhint/synthetic/params.py
+      - src/motionhint/synthetic/render.py
+      - src/motionhint/synthetic/world.py
       - src/motionhint/kitti.py
       - src/motionhint/trajectory.py
       - src/motionhint/geometry.py
+      - src/motionhint/config.py
+      - src/motionhint/fileio.py
     params:
       - seed
       - synthesize
@@ -29,6 +36,8 @@ stages:
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py
         - src/motionhint/evaluation.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
         - ${item.path}
         - ${item.dataset}
       params:
@@ -49,6 +58,10 @@ stages:
         - src/motionhint/kitti.py
         - src/motionhint/evaluation.py
         - src/motionhint/trajectory.py
+        - src/motionhint/geometry.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
+        - src/motionhint/runtime.py
         - ${dataset.root}
       params:
         - seed
@@ -63,8 +76,21 @@ stages:
         - metrics/pretrain/${item}.json:
             cache: false
 
+  # One entry per variant of params ppnet.variants (tests/test_dag.py checks that both agree): t1, t2 are the
+  # trajectory folders its setup trains on, taken from the setup itself (so `-S ppnet.variants.<v>.setup=...`
+  # moves them); a one-source setup repeats it, the ground-truth setup names ${dataset.root} (every variant's dep:
+  # the test sequences' poses). A variant depends on no other import: swapping one source reruns its branch only.
   ppnet:
-    foreach: ${ppnet.variants}
+    foreach:
+      ground_truth: {t1: "${dataset.root}", t2: "${dataset.root}"}
+      paired: {t1: "data/trajectories/${ppnet.variants.paired.setup[0].source}",
+               t2: "data/trajectories/${ppnet.variants.paired.setup[0].source}"}
+      unpaired: {t1: "data/trajectories/${ppnet.variants.unpaired.setup[0].source}",
+                 t2: "data/trajectories/${ppnet.variants.unpaired.setup[0].source}"}
+      unpaired_no_centralization: {t1: "data/trajectories/${ppnet.variants.unpaired_no_centralization.setup[0].source}",
+                                   t2: "data/trajectories/${ppnet.variants.unpaired_no_centralization.setup[0].source}"}
+      unpaired_no_scale_aug: {t1: "data/trajectories/${ppnet.variants.unpaired_no_scale_aug.setup[0].source}",
+                              t2: "data/trajectories/${ppnet.variants.unpaired_no_scale_aug.setup[0].source}"}
     do:
       cmd: python stages/ppnet.py --variant ${key}
       deps:
@@ -73,14 +99,18 @@ stages:
         - src/motionhint/geometry.py
         - src/motionhint/trajectory.py
         - src/motionhint/kitti.py
-        - data/trajectories/orbslam2_paired
-        - data/trajectories/orbslam2_unpaired
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
+        - src/motionhint/runtime.py
+        - ${item.t1}
+        - ${item.t2}
         - ${dataset.root}
         - metrics/pretrain/monodepth2.json
         - metrics/pretrain/scdepth.json
       params:
         - seed
-        - dataset
+        - dataset.root
+        - dataset.test_sequences
         - ppnet.model
         - ppnet.train
         - ppnet.variants.${key}
@@ -100,14 +130,12 @@ stages:
       cmd: python stages/fill.py --system ${item}
       deps:
         - stages/fill.py
-        - src/motionhint/__init__.py
         - src/motionhint/finetune.py
         - src/motionhint/ppnet.py
         - src/motionhint/config.py
-        - src/motionhint/errors.py
         - src/motionhint/fileio.py
+        - src/motionhint/seeds.py
         - src/motionhint/runtime.py
-        - src/motionhint/tracking.py
         - src/motionhint/geometry.py
         - src/motionhint/evaluation.py
         - src/motionhint/kitti.py
@@ -132,8 +160,16 @@ stages:
       deps:
         - stages/finetune.py
         - src/motionhint/finetune.py
+        - src/motionhint/seeds.py
         - src/motionhint/ppnet.py
         - src/motionhint/ssmvo
+        - src/motionhint/evaluation.py
+        - src/motionhint/geometry.py
+        - src/motionhint/kitti.py
+        - src/motionhint/trajectory.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
+        - src/motionhint/runtime.py
         - models/pretrain/${item.system}
         - models/fill/${item.system}
         - models/ppnet/${item.ppnet}
@@ -143,8 +179,6 @@ stages:
         - device
         - num_threads
         - dataset
-        - pretrain.common
-        - pretrain.${item.system}
         - finetune
         - ablations.${key}
       outs:
@@ -160,11 +194,17 @@ stages:
       deps:
         - stages/evaluate.py
         - src/motionhint/evaluation.py
+        - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
+        - src/motionhint/geometry.py
+        - src/motionhint/kitti.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
         - models/pretrain/${item}
         - ${dataset.root}
       params:
+        - dataset.root
         - dataset.test_sequences
         - evaluate
       metrics:
@@ -181,13 +221,20 @@ stages:
       deps:
         - stages/evaluate.py
         - src/motionhint/evaluation.py
+        - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
+        - src/motionhint/geometry.py
+        - src/motionhint/kitti.py
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
         - models/finetune/${key}
         - ${dataset.root}
       params:
+        - dataset.root
         - dataset.test_sequences
         - evaluate
+        - ablations.${key}.system        # the MLflow tag
       metrics:
         - metrics/eval/${key}.json:
             cache: false
@@ -212,7 +259,10 @@ stages:
       deps:
         - stages/report.py
         - src/motionhint/reporting.py
+        - src/motionhint/seeds.py
         - src/motionhint/paper_numbers.yaml
+        - src/motionhint/config.py
+        - src/motionhint/fileio.py
         - metrics/eval/${item.v1}.json
         - metrics/eval/${item.v2}.json
         - metrics/eval/${item.v3}.json
@@ -224,6 +274,9 @@ stages:
         - metrics/eval/${item.v9}.json
       params:
         - report
+        - dataset.root                   # the tables' caption names the data, the sequences and the alignment
+        - dataset.test_sequences
+        - evaluate.align
       outs:
         - reports/${key}.md:
             cache: false
@@ -235,13 +288,27 @@ stages:
     deps:
       - stages/figures.py
       - src/motionhint/plots.py
+      - src/motionhint/seeds.py
+      - src/motionhint/reporting.py
+      - src/motionhint/evaluation.py
+      - src/motionhint/geometry.py
+      - src/motionhint/kitti.py
+      - src/motionhint/trajectory.py
+      - src/motionhint/config.py
+      - src/motionhint/fileio.py
+      - src/motionhint/tracking.py
       - models/finetune/monodepth2-baseline
       - models/finetune/monodepth2-unpaired
       - models/finetune/scdepth-baseline
       - models/finetune/scdepth-unpaired
       - ${dataset.root}
     params:
-      - report
+      - report.out
+      - report.tables
+      - report.profile
+      - dataset.root
+      - dataset.test_sequences
+      - evaluate.align
     outs:
       - reports/figures/fig1_trajectories.png:
           cache: false

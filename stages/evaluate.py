@@ -22,6 +22,13 @@ reports show as mean +- std; the plots folder has the first seed's plots and a `
 
 from __future__ import annotations
 
+try:                                     # the interpreter that DVC ran must be the project's environment
+    import motionhint  # noqa: F401
+except ModuleNotFoundError:
+    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
+                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
+                     "outputs DVC removed before running this stage") from None
+
 import argparse
 import gc
 import io
@@ -133,7 +140,8 @@ def segment_errors_csv(per_sequence: dict[str, dict[str, Any]]) -> str:
     return _csv(rows, ["length", "t_err_pct", "r_err_deg_per_100m", "n_segments", "sequence"])
 
 
-_SEQ_KEYS = ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg", "n_segments", "n_frames", "scale")
+_SEQ_KEYS = ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg", "n_segments", "n_frames", "n_frames_gt",
+             "scale")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -185,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
                     raise MotionHintError(f"cannot evaluate against {dataset.pose_path(seq)}: {e}",
                                           pred_path) from None
                 summary = res.summary()
+                if res.partial:       # evaluated on the common frames, as kitti-odom-eval; never silently
+                    print(f"warning: {name} {seq}: {pred_path}: {res.coverage_note()}", file=sys.stderr)
                 npz = model_dir / "depth" / f"{seq}.npz"
                 if npz.is_file():
                     d = evaluate_depth(npz, dataset.sequence(seq), cfg.depth)
@@ -235,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             for seq, s in summaries.items():
                 print(f"{name} {seq}: t_err {_num(s['t_err_pct'])} %  r_err {_num(s['r_err_deg_per_100m'])} deg/100m  "
                       f"ATE {_num(s['ate_m'])} m  RPE {_num(s['rpe_m'])} m / {_num(s['rpe_deg'])} deg  "
-                      f"({s['n_segments']} segments, {s['n_frames']} frames)"
+                      f"({s['n_segments']} segments, {s['n_frames']} of {s['n_frames_gt']} frames)"
                       + (f"  depth abs_rel {s['depth']['abs_rel']:.4f}" if "depth" in s else ""))
             print(f"wrote {metrics_path} and {plots_dir}/")
         if scratch is not None:
@@ -251,7 +261,7 @@ def _evaluate_other_seeds(args: argparse.Namespace, model_dir: Path) -> tuple[li
     ``(seed folders, {seed: record}, scratch)``; the records are None when one of them failed (its error is
     printed)."""
     from motionhint.fileio import read_json
-    from motionhint.finetune import read_seed_folders
+    from motionhint.seeds import read_seed_folders
 
     seed_dirs = [] if args.one_seed else read_seed_folders(model_dir)
     if len(seed_dirs) < 2:
@@ -272,7 +282,7 @@ def _evaluate_other_seeds(args: argparse.Namespace, model_dir: Path) -> tuple[li
 
 def _with_seeds(record: dict[str, Any], first_seed: int, others: dict[int, Any]) -> dict[str, Any]:
     """The first seed's record with ``seeds`` and ``over_seeds`` beside it."""
-    from motionhint.reporting import over_seeds
+    from motionhint.seeds import over_seeds
 
     every = {int(first_seed): record, **{int(s): r for s, r in others.items()}}
     return {**record, "seeds": {str(s): {k: r[k] for k in ("sequences", "mean", "pooled")} for s, r in every.items()},

@@ -29,6 +29,13 @@ writes everything.
 
 from __future__ import annotations
 
+try:                                     # the interpreter that DVC ran must be the project's environment
+    import motionhint  # noqa: F401
+except ModuleNotFoundError:
+    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
+                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
+                     "outputs DVC removed before running this stage") from None
+
 import argparse
 import shutil
 import sys
@@ -80,7 +87,7 @@ def seeds_metrics(records: dict[int, dict]) -> dict:
     """metrics/finetune/<ablation>.json: the first seed's record as it is (the single-seed file); with several
     seeds also ``seeds`` (each seed's record) and ``over_seeds`` (mean, std and count of every number)."""
     from motionhint.config import flatten
-    from motionhint.reporting import seed_statistics
+    from motionhint.seeds import seed_statistics
 
     first = next(iter(records.values()))
     if len(records) == 1:

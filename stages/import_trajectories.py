@@ -4,9 +4,18 @@ Reads params ``trajectories`` (the named source, ``import`` and ``quality``), im
 (running the SLAM executable first where the source names one) and writes ``<out>/<source>/`` atomically:
 ``NN.txt`` (frame index + 3x4, every frame of the kept segments) for kept sequences, ``segments.json`` and
 ``report.json`` (figures, errors, kept / dropped with the reason for every sequence). Logs to MLflow.
+
+Your own SLAM trajectories: README.md, section 'Use your own SLAM trajectories'.
 """
 
 from __future__ import annotations
+
+try:                                     # the interpreter that DVC ran must be the project's environment
+    import motionhint  # noqa: F401
+except ModuleNotFoundError:
+    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
+                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
+                     "outputs DVC removed before running this stage") from None
 
 import argparse
 import gc
@@ -30,7 +39,13 @@ def main(argv: list[str] | None = None) -> int:
         params = load_params(args.params)
         if "trajectories" not in params:
             raise MotionHintError("missing section 'trajectories'", args.params)
-        tp = trajectories_params(params["trajectories"])
+        section = params["trajectories"]
+        sources = section.get("sources") if isinstance(section, dict) else None
+        if isinstance(sources, dict) and args.source in sources:
+            # only this source's settings: another source's keys are no input of this stage (dvc.yaml declares
+            # trajectories.sources.<this source>), so they are neither validated nor read here
+            section = {**section, "sources": {args.source: sources[args.source]}}
+        tp = trajectories_params(section)
         src = tp.source(args.source)
         section = {"out": tp.out, "source": tp.as_dict()["sources"][args.source],
                    "import": tp.as_dict()["import"], "quality": tp.as_dict()["quality"]}
@@ -46,7 +61,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.source}: kept {len(report['kept'])} of {len(src.sequences)} sequences "
               f"({', '.join(report['kept']) or 'none'}); wrote {Path(tp.out) / args.source}")
     except MotionHintError as e:
+        from motionhint.importer_cli import README_SECTION
+
         print(f"error: {e}", file=sys.stderr)
+        print(f"(how to point a source at your own SLAM trajectories: {README_SECTION})", file=sys.stderr)
         return 2
     return 0
 

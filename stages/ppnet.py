@@ -8,6 +8,13 @@ metrics/ppnet/<variant>.json and reports/figures/ppnet_<variant>.png, each atomi
 
 from __future__ import annotations
 
+try:                                     # the interpreter that DVC ran must be the project's environment
+    import motionhint  # noqa: F401
+except ModuleNotFoundError:
+    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
+                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
+                     "outputs DVC removed before running this stage") from None
+
 import argparse
 import sys
 from pathlib import Path
@@ -45,7 +52,11 @@ def main(argv: list[str] | None = None) -> int:
         from motionhint.tracking import stage_run
 
         params = load_params(args.params)
-        section = ppnet.parse_ppnet_params(get_section(params, "ppnet"))
+        raw = get_section(params, "ppnet")
+        variants = raw.get("variants") if isinstance(raw, dict) else None
+        if isinstance(variants, dict) and args.variant in variants:   # only this variant is read (its stage's params)
+            raw = {**raw, "variants": {args.variant: variants[args.variant]}}
+        section = ppnet.parse_ppnet_params(raw)
         if args.variant not in section.variants:
             raise ParamsError(f"ppnet.variants: no variant '{args.variant}' "
                               f"(known: {', '.join(sorted(section.variants))})", args.params)

@@ -1,6 +1,7 @@
 """The DAG's wiring: dvc.yaml and params.yaml agree; every stage script answers --help; the CLI lists commands."""
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -128,3 +129,43 @@ def test_fill_stage_runs_under_dvc_and_its_run_names_the_locked_output(tmp_path,
     assert run["tags"]["motionhint.dataset.dvc_md5"] == dep["md5"]
     assert run["metrics"]["fill/filled_fraction"] == 1.0
     assert data.is_dir()
+def test_ppnet_variants_depend_on_the_imports_their_setup_names():
+    """A swap of one trajectory source reruns only the PPnets that train on it (dvc.yaml's t1/t2 slots)."""
+    from dvc.repo import Repo
+
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    assert set(dvc["stages"]["ppnet"]["foreach"]) == set(params["ppnet"]["variants"])
+    sources = set(params["trajectories"]["sources"])
+    with Repo(str(ROOT)) as repo:
+        stages = {s.name: s for s in repo.index.stages}
+        for v, spec in params["ppnet"]["variants"].items():
+            deps = {str(d.def_path) for d in stages[f"ppnet@{v}"].deps}
+            named = {e["source"] for e in spec["setup"]} - {"ground_truth"}
+            assert {d for d in deps if d.startswith("data/trajectories")} == {f"data/trajectories/{s}" for s in named}, v
+            assert named <= sources
+            assert params["dataset"]["root"] in deps          # the test sequences' poses (and the ground-truth setup)
+        for name, st in stages.items():        # nothing else reads the imports' folder as a whole
+            assert "data/trajectories" not in {str(d.def_path) for d in st.deps}, name
+
+
+def test_stage_scripts_say_when_the_environment_is_missing():
+    """A stage run by an interpreter without the project's environment stops at once with what to do."""
+    for script in sorted((ROOT / "stages").glob("*.py")):
+        # -I -S: no site-packages and no PYTHONPATH, i.e. a python that has not got the environment
+        out = subprocess.run([sys.executable, "-I", "-S", str(script), "--help"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=60)
+        assert out.returncode != 0, script.name
+        assert "cannot import motionhint: activate the project's environment first (`. .venv/bin/activate`" in \
+            out.stderr and "Traceback" not in out.stderr, f"{script.name}: {out.stderr[-1500:]}"
+
+
+def test_readme_blocks_are_found():
+    """The blocks tests/test_e2e.py runs: the activation first, the DVC commands, no placeholder, no make."""
+    from readme_blocks import readme_blocks
+
+    blocks = readme_blocks((ROOT / "README.md").read_text())
+    assert blocks[0][1].strip().startswith(". .venv/bin/activate")   # the environment first
+    text = "\n".join(code for _, code in blocks)
+    assert "dvc repro report@table2" in text and "dvc exp run" in text and "dvc metrics diff" in text
+    assert not re.search(r"^\s*make ", text, re.M) and "/path/to/" not in text

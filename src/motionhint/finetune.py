@@ -79,6 +79,7 @@ import numpy as np
 
 from motionhint.config import require
 from motionhint.errors import DatasetError, FormatError, ParamsError
+from motionhint.seeds import SEEDS_FILE, read_seed_folders, seed_folder, write_seed_index  # noqa: F401
 
 __all__ = [
     "AblationConfig", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
@@ -1406,55 +1407,6 @@ def fill_pose_manager(pm: PoseManager, system: Any, dataset: Any, batch_size: in
         written += n - 1
     return {"mode": mode, "entries_written": written, "filled_fraction": pm.filled_fraction(),
             "seconds": time.perf_counter() - t0}
-
-
-# --------------------------------------------------------------------------------------------------------------
-# several seeds: the layout of a row's outputs
-# --------------------------------------------------------------------------------------------------------------
-
-SEEDS_FILE = "seeds.json"
-
-
-def seed_folder(row_dir: str | Path, index: int, seed: int) -> Path:
-    """Where the ``index``-th seed of a row writes: the first seed in ``row_dir`` itself (the single-seed
-    layout, which the figures and every single-seed reader keep using), seed ``s`` after it in
-    ``row_dir/seed-<s>/``."""
-    return Path(row_dir) if index == 0 else Path(row_dir) / f"seed-{int(seed)}"
-
-
-def write_seed_index(row_dir: str | Path, seeds: Sequence[int]) -> None:
-    """``row_dir/seeds.json``: ``{"seeds": [...], "folders": {"<seed>": "<folder relative to row_dir>"}}``,
-    written only for several seeds (a single-seed row's outputs are exactly those of before)."""
-    from motionhint.fileio import write_json
-
-    if len(seeds) > 1:
-        write_json(Path(row_dir) / SEEDS_FILE, {
-            "seeds": [int(s) for s in seeds],
-            "folders": {str(s): str(seed_folder(".", i, s)) for i, s in enumerate(seeds)}})
-
-
-def read_seed_folders(row_dir: str | Path) -> list[tuple[int, Path]]:
-    """``[(seed, folder)]`` of a row's fine-tunes in order, from ``seeds.json``; ``[]`` where there is none (one
-    seed: the row folder holds that fine-tune, as before)."""
-    import json
-
-    row_dir = Path(row_dir)
-    path = row_dir / SEEDS_FILE
-    if not path.is_file():
-        return []
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        seeds = [int(s) for s in data["seeds"]]
-        folders = [row_dir / data["folders"][str(s)] for s in seeds]
-    except json.JSONDecodeError as e:
-        raise FormatError(f"invalid JSON: {e.msg}", path, e.lineno) from None
-    except (KeyError, TypeError, ValueError) as e:
-        raise FormatError(f"expected {{'seeds': [...], 'folders': {{seed: folder}}}} ({type(e).__name__}: {e})",
-                          path) from None
-    for f in folders:
-        if not f.is_dir():
-            raise FormatError(f"lists the folder {f.name}, which does not exist", path)
-    return list(zip(seeds, folders))
 
 
 def save_pose_manager(pm: PoseManager, path: str | Path, stats: Mapping[str, Any]) -> None:

@@ -25,6 +25,7 @@ from typing import Any, Sequence
 import yaml
 
 from motionhint.errors import FormatError
+from motionhint.seeds import SEED_METRICS, over_seeds, seed_statistics  # noqa: F401
 
 METRICS = ("t_err_pct", "r_err_deg_per_100m", "ate_m")
 METRIC_HEADERS = {"t_err_pct": "t_err (%)", "r_err_deg_per_100m": "r_err (°/100m)", "ate_m": "ATE (m)"}
@@ -65,36 +66,6 @@ class Table:
 def paper_numbers() -> dict[str, Any]:
     text = resources.files("motionhint").joinpath("paper_numbers.yaml").read_text(encoding="utf-8")
     return yaml.safe_load(text)
-
-
-def seed_statistics(values: Sequence[float | None]) -> dict[str, Any]:
-    """``{"mean", "std", "n"}`` of one metric over seeds: the values that exist (None, NaN and inf are left
-    out); ``std`` is the sample standard deviation (``ddof=1``), None below two values; ``mean`` None for none."""
-    vals = [float(v) for v in values if v is not None and math.isfinite(float(v))]
-    n = len(vals)
-    if n == 0:
-        return {"mean": None, "std": None, "n": 0}
-    mean = math.fsum(vals) / n
-    std = math.sqrt(math.fsum((v - mean) ** 2 for v in vals) / (n - 1)) if n > 1 else None
-    return {"mean": mean, "std": std, "n": n}
-
-
-SEED_METRICS = ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg")
-
-
-def over_seeds(records: dict[int, dict[str, Any]]) -> dict[str, Any]:
-    """``over_seeds`` of an evaluation of several seeds: ``records[seed]`` is one seed's evaluation record
-    (``sequences`` and ``mean``); returns ``{"seeds": [...], "sequences": {seq: {metric: {"mean", "std", "n"}}},
-    "mean": {metric: {...}}}`` (:func:`seed_statistics` of :data:`SEED_METRICS`)."""
-    seeds = list(records)
-    seqs = list(next(iter(records.values()))["sequences"]) if records else []
-    out: dict[str, Any] = {"seeds": seeds, "sequences": {}, "mean": {}}
-    for seq in seqs:
-        out["sequences"][seq] = {m: seed_statistics([(r["sequences"].get(seq) or {}).get(m)
-                                                     for r in records.values()]) for m in SEED_METRICS}
-    out["mean"] = {m: seed_statistics([(r.get("mean") or {}).get(m) for r in records.values()])
-                   for m in SEED_METRICS}
-    return out
 
 
 def _ranks(rows: list[Row], sequences: Sequence[str]) -> None:
