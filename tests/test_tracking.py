@@ -257,8 +257,11 @@ def test_failed_or_killed_stage_ends_its_parent_so(project, server, mode):
     (project / "data" / "ds").mkdir(parents=True)
     (project / "data" / "ds" / "f.txt").write_text("x")
     env = {**_stage_env(server), "DVC_EXP_NAME": f"exp-{mode}", "DVC_STAGE": "train"}
+    # SIGINT back to its default in the child: a test run started in the background (`pytest ... &`) inherits
+    # SIGINT ignored, and Python then never raises KeyboardInterrupt
     proc = subprocess.Popen([sys.executable, str(script), "fail" if mode == "fail" else "wait"], cwd=project,
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         if mode != "fail":
             deadline = time.time() + 120
