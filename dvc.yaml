@@ -95,7 +95,17 @@ stages:
       cmd: python stages/ppnet.py --variant ${key}
       deps:
         - stages/ppnet.py
-        - src/motionhint/ppnet.py
+        - src/motionhint/ppnet/params.py
+        - src/motionhint/ppnet/model.py
+        - src/motionhint/ppnet/labels.py
+        - src/motionhint/ppnet/windows.py
+        - src/motionhint/ppnet/data.py
+        - src/motionhint/ppnet/scales.py
+        - src/motionhint/ppnet/train.py
+        - src/motionhint/ppnet/evaluate.py
+        - src/motionhint/ppnet/checkpoints.py
+        - src/motionhint/ppnet/variant.py
+        - src/motionhint/plots.py
         - src/motionhint/geometry.py
         - src/motionhint/trajectory.py
         - src/motionhint/kitti.py
@@ -131,7 +141,8 @@ stages:
       deps:
         - stages/fill.py
         - src/motionhint/finetune.py
-        - src/motionhint/ppnet.py
+        - src/motionhint/ppnet/model.py
+        - src/motionhint/ppnet/labels.py
         - src/motionhint/config.py
         - src/motionhint/fileio.py
         - src/motionhint/seeds.py
@@ -161,7 +172,9 @@ stages:
         - stages/finetune.py
         - src/motionhint/finetune.py
         - src/motionhint/seeds.py
-        - src/motionhint/ppnet.py
+        - src/motionhint/ppnet/model.py
+        - src/motionhint/ppnet/labels.py
+        - src/motionhint/ppnet/checkpoints.py
         - src/motionhint/ssmvo
         - src/motionhint/evaluation.py
         - src/motionhint/geometry.py

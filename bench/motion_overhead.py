@@ -62,7 +62,7 @@ def main() -> int:
     import torch
 
     from motionhint.finetune import MLRA, AblationConfig, MotionHint, PoseManager
-    from motionhint.ppnet import PPNet
+    from motionhint.ppnet.model import PPNet
     from motionhint.runtime import resolve_device, seed_everything
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import SystemConfig, build_system

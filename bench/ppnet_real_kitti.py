@@ -47,10 +47,11 @@ def _score(model, ws, seqs, factor: float) -> dict:
     """Per test sequence: errors of ``model`` (None: constant velocity only) at ``factor``, and pass rates."""
     import numpy as np
 
-    from motionhint import ppnet
+    from motionhint.ppnet.evaluate import evaluate_windows
+    from motionhint.ppnet.labels import confidence
 
-    _, a = ppnet.evaluate_windows(model, ws, factor)
-    conf = ppnet.confidence(a["u"])
+    _, a = evaluate_windows(model, ws, factor)
+    conf = confidence(a["u"])
     out = {}
     for s in sorted(set(seqs.tolist())):
         m = seqs == s
@@ -92,35 +93,39 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
     import torch
 
-    from motionhint import ppnet
     from motionhint.config import load_params
+    from motionhint.ppnet.checkpoints import load_ppnet
+    from motionhint.ppnet.data import GROUND_TRUTH, load_segments
+    from motionhint.ppnet.params import SetupEntry, parse_ppnet_params
+    from motionhint.ppnet.train import train_ppnet
+    from motionhint.ppnet.windows import make_windows, split_windows
     from motionhint.profiles import deep_merge, profile_files
 
     full = load_params(Path(args.params))
     if args.profile:
         for f in profile_files(REPO, args.profile):
             deep_merge(full, load_params(f))
-    params = ppnet.parse_ppnet_params(full.get("ppnet", {}))
+    params = parse_ppnet_params(full.get("ppnet", {}))
     epochs = args.epochs
     tp = dataclasses.replace(params.train, epochs=epochs, progress=False, threads=args.threads,
                              mirror=params.train.mirror if args.mirror is None else args.mirror)
     mp = params.model
 
-    segs, _ = ppnet.load_segments([ppnet.SetupEntry(ppnet.GROUND_TRUTH, TRAIN_SEQUENCES)], kitti)
-    windows = ppnet.make_windows(segs, mp.seq_len, True)
-    train_idx, val_idx = ppnet.split_windows(windows, tp.val_every, tp.val_block)
+    segs, _ = load_segments([SetupEntry(GROUND_TRUTH, TRAIN_SEQUENCES)], kitti)
+    windows = make_windows(segs, mp.seq_len, True)
+    train_idx, val_idx = split_windows(windows, tp.val_every, tp.val_block)
     cpu0 = time.process_time()
-    res = ppnet.train_ppnet(windows.subset(train_idx), windows.subset(val_idx), mp, tp, None, args.seed)
+    res = train_ppnet(windows.subset(train_idx), windows.subset(val_idx), mp, tp, None, args.seed)
     cpu = time.process_time() - cpu0
 
-    test_segs, _ = ppnet.load_segments([ppnet.SetupEntry(ppnet.GROUND_TRUTH, TEST_SEQUENCES)], kitti)
-    test = ppnet.make_windows(test_segs, mp.seq_len, True)
+    test_segs, _ = load_segments([SetupEntry(GROUND_TRUTH, TEST_SEQUENCES)], kitti)
+    test = make_windows(test_segs, mp.seq_len, True)
     seqs = test.sequence_of()
     val = windows.subset(val_idx)
     vseq = np.full(len(val), "val", dtype=object)
     models = {"ours": res.model}
     if released.is_file():
-        models["released_gt"] = ppnet.load_ppnet(released)
+        models["released_gt"] = load_ppnet(released)
     torch.set_num_threads(max(args.threads, 1))
     recipe = {"model": dataclasses.asdict(mp), "epochs": epochs, "batch_size": tp.batch_size, "lr": tp.lr,
               "lr_schedule": tp.lr_schedule, "lr_final": tp.lr_final, "mirror": tp.mirror,

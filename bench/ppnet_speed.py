@@ -57,24 +57,28 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from motionhint import ppnet
     from motionhint.config import load_params
+    from motionhint.ppnet.data import GROUND_TRUTH
+    from motionhint.ppnet.labels import pseudo_label
+    from motionhint.ppnet.model import PPNet
+    from motionhint.ppnet.params import SetupEntry, parse_ppnet_params
+    from motionhint.ppnet.variant import run_variant
 
     torch.set_num_threads(args.threads)
     out: dict = {"threads": args.threads, "torch": torch.__version__}
 
     # ---- forward and pseudo-label timings -------------------------------------------------------------------
     torch.manual_seed(args.seed)
-    model = ppnet.PPNet().eval()
+    model = PPNet().eval()
     x = torch.randn(12, 20, 6)
     rel = torch.randn(12, 19, 6) * torch.tensor([0.05, 0.01, 1.0, 0.002, 0.02, 0.002])
     with torch.no_grad():
         out["forward_ms_batch12"] = _time_call(lambda: model(x), args.reps)
-        out["pseudo_label_ms_batch12"] = _time_call(lambda: ppnet.pseudo_label(model, rel), max(args.reps // 5, 20))
+        out["pseudo_label_ms_batch12"] = _time_call(lambda: pseudo_label(model, rel), max(args.reps // 5, 20))
     rel_g = rel.clone().requires_grad_(True)
 
     def with_grad():
-        label, u = ppnet.pseudo_label(model, rel_g)
+        label, u = pseudo_label(model, rel_g)
         (label.sum() + u.sum()).backward()
 
     out["pseudo_label_fwd_bwd_ms_batch12"] = _time_call(with_grad, max(args.reps // 10, 10))
@@ -85,21 +89,21 @@ def main(argv: list[str] | None = None) -> int:
         out["training"] = f"skipped: no KITTI poses under {kitti}"
         print(json.dumps(out))
         return 0
-    params = ppnet.parse_ppnet_params(load_params(args.params)["ppnet"])
+    params = parse_ppnet_params(load_params(args.params)["ppnet"])
     gt = params.variants.get("ground_truth")
     if gt is None:
         print("error: params.yaml has no ppnet.variants.ground_truth", file=sys.stderr)
         return 2
     epochs = args.epochs or (params.train.epochs if args.real else 3)
     variant = dataclasses.replace(
-        gt, setup=[ppnet.SetupEntry(ppnet.GROUND_TRUTH, [f"{i:02d}" for i in range(9)])],
+        gt, setup=[SetupEntry(GROUND_TRUTH, [f"{i:02d}" for i in range(9)])],
         scale_augmentation=args.scale_range is not None,
         scale_range=list(args.scale_range) if args.scale_range else [1.0, 1.0])
     run_params = dataclasses.replace(params, train=dataclasses.replace(params.train, epochs=epochs, progress=False),
                                      variants={"ground_truth": variant})
     t0 = time.perf_counter()
-    res = ppnet.run_variant("ground_truth", run_params, args.seed, kitti, ["09", "10"], pretrain_dir=REPO / "_none",
-                            progress=False)
+    res = run_variant("ground_truth", run_params, args.seed, kitti, ["09", "10"], pretrain_dir=REPO / "_none",
+                      progress=False)
     total = time.perf_counter() - t0
     m = res.metrics
     per_epoch = m["train_seconds"] / epochs

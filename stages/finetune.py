@@ -157,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         height, width = system.cfg.height, system.cfg.width
         ppnet_model, centralize = None, "middle"
         if row.motion_loss and row.label_source == "ppnet":
-            from motionhint.ppnet import centralize_mode, load_ppnet, read_ppnet_info
+            from motionhint.ppnet.checkpoints import load_ppnet, read_ppnet_info
+            from motionhint.ppnet.labels import centralize_mode
 
             ppnet_dir = Path(args.ppnet) / row.ppnet
             ppnet_model = load_ppnet(ppnet_dir)

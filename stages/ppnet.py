@@ -46,8 +46,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--figures", default="reports/figures", help="output folder of the figures")
     args = ap.parse_args(argv)
     try:
-        from motionhint import ppnet
         from motionhint.fileio import atomic_dir, atomic_path, write_json
+        from motionhint.ppnet.checkpoints import save_ppnet
+        from motionhint.ppnet.params import parse_ppnet_params
+        from motionhint.ppnet.variant import run_variant
         from motionhint.runtime import seed_everything
         from motionhint.tracking import stage_run
 
@@ -56,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
         variants = raw.get("variants") if isinstance(raw, dict) else None
         if isinstance(variants, dict) and args.variant in variants:   # only this variant is read (its stage's params)
             raw = {**raw, "variants": {args.variant: variants[args.variant]}}
-        section = ppnet.parse_ppnet_params(raw)
+        section = parse_ppnet_params(raw)
         if args.variant not in section.variants:
             raise ParamsError(f"ppnet.variants: no variant '{args.variant}' "
                               f"(known: {', '.join(sorted(section.variants))})", args.params)
@@ -70,12 +72,12 @@ def main(argv: list[str] | None = None) -> int:
         with stage_run("ppnet", params=logged, tags={"variant": args.variant}, all_params=params,
                        dataset=root) as run:
             run.log_params({"seed": seed, "dataset.root": root, "dataset.test_sequences": tests})
-            res = ppnet.run_variant(args.variant, section, seed, root, tests, args.trajectories,
-                                    args.pretrain_metrics,
-                                    on_epoch=lambda epoch, m: run.log_metrics(m, step=epoch))
+            res = run_variant(args.variant, section, seed, root, tests, args.trajectories,
+                              args.pretrain_metrics,
+                              on_epoch=lambda epoch, m: run.log_metrics(m, step=epoch))
             model_dir = Path(args.models) / args.variant
             with atomic_dir(model_dir) as tmp:
-                ppnet.save_ppnet(tmp, res.model, res.info)
+                save_ppnet(tmp, res.model, res.info)
             run.tag_output(model_dir)
             metrics_path = Path(args.metrics) / f"{args.variant}.json"
             write_json(metrics_path, res.metrics)

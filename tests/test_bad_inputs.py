@@ -237,7 +237,8 @@ def test_short_sequences_give_no_ppnet_windows(tmp_path, monkeypatch, capsys):
 
 # ------------------------------------------------------------------------------------------------ checkpoints
 def _ppnet_dir(tmp_path):
-    from motionhint.ppnet import PPNet, save_ppnet
+    from motionhint.ppnet.checkpoints import save_ppnet
+    from motionhint.ppnet.model import PPNet
 
     d = tmp_path / "ppnet"
     save_ppnet(d, PPNet(), {"centralize": True})
@@ -245,7 +246,7 @@ def _ppnet_dir(tmp_path):
 
 
 def test_ppnet_checkpoint_wrong_keys(tmp_path):
-    from motionhint.ppnet import load_ppnet
+    from motionhint.ppnet.checkpoints import load_ppnet
 
     d = _ppnet_dir(tmp_path)
     sd = torch.load(d / "ppnet.pth", weights_only=True)
@@ -256,7 +257,7 @@ def test_ppnet_checkpoint_wrong_keys(tmp_path):
 
 
 def test_ppnet_checkpoint_wrong_shapes(tmp_path):
-    from motionhint.ppnet import load_ppnet
+    from motionhint.ppnet.checkpoints import load_ppnet
 
     d = _ppnet_dir(tmp_path)
     sd = torch.load(d / "ppnet.pth", weights_only=True)
@@ -267,7 +268,7 @@ def test_ppnet_checkpoint_wrong_shapes(tmp_path):
 
 
 def test_ppnet_checkpoint_truncated(tmp_path):
-    from motionhint.ppnet import load_ppnet
+    from motionhint.ppnet.checkpoints import load_ppnet
 
     d = _ppnet_dir(tmp_path)
     data = (d / "ppnet.pth").read_bytes()

@@ -23,10 +23,11 @@ def test_code_deps_are_the_import_closure(stage):
 def test_the_check_finds_a_missing_and_a_needless_dep():
     body = copy.deepcopy(stage_bodies(DVC)["evaluate"])
     body["deps"].remove("src/motionhint/geometry.py")
-    body["deps"].append("src/motionhint/ppnet.py")
+    body["deps"].append("src/motionhint/ppnet/model.py")
     problems = check_code_deps("evaluate", body)
     assert "evaluate: stages/evaluate.py imports src/motionhint/geometry.py, which is not a dep" in problems
-    assert "evaluate: dep src/motionhint/ppnet.py is not imported by stages/evaluate.py (needless reruns)" in problems
+    assert ("evaluate: dep src/motionhint/ppnet/model.py is not imported by stages/evaluate.py (needless reruns)"
+            in problems)
     body = copy.deepcopy(stage_bodies(DVC)["synthesize"])
     body["deps"].append("src/motionhint/synthetic")
     assert any("synthetic/ holds modules the stage never imports: src/motionhint/synthetic/cli.py" in p
@@ -38,7 +39,18 @@ def test_closure_follows_lazy_and_relative_imports():
     mods = closure(ROOT / "stages" / "pretrain.py", set(EXEMPT))
     assert {"src/motionhint/ssmvo/trainer.py", "src/motionhint/ssmvo/networks.py", "src/motionhint/ssmvo/layers.py",
             "src/motionhint/geometry.py", "src/motionhint/ssmvo/__init__.py"} <= mods
-    assert "src/motionhint/ppnet.py" not in mods
+    assert not [m for m in mods if m.startswith("src/motionhint/ppnet/")]
+
+
+def test_fill_and_finetune_read_only_the_model_labels_and_checkpoints_of_ppnet():
+    """A change to PPnet's training, evaluation or figure code reruns the ppnet stage, not every fill and fine-tune."""
+    base = "src/motionhint/ppnet/"
+    ppnet_mods = {s: {m for m in closure(ROOT / "stages" / f"{s}.py", set(EXEMPT)) if m.startswith(base)}
+                  for s in ("fill", "finetune", "ppnet")}
+    assert ppnet_mods["fill"] == {base + "__init__.py", base + "model.py", base + "labels.py"}
+    assert ppnet_mods["finetune"] == ppnet_mods["fill"] | {base + "checkpoints.py"}
+    assert ppnet_mods["ppnet"] == {str(f.relative_to(ROOT)) for f in (ROOT / base).glob("*.py")}
+    assert "src/motionhint/plots.py" not in closure(ROOT / "stages" / "finetune.py", set(EXEMPT))
 
 
 def test_exemptions_hold():

@@ -152,7 +152,7 @@ def test_state_round_trip():
 # --------------------------------------------------------------------------------------------------------------
 
 def test_centred_last_pose_matches_ppnet_centralization():
-    from motionhint.ppnet import centralize_relative
+    from motionhint.ppnet.labels import centralize_relative
 
     rel = random_motions(19 * 3, seed=4).reshape(3, 19, 6)
     centred = centralize_relative(rel)                       # [3, 20, 6]
@@ -362,7 +362,7 @@ def one_thread():
 
 def confident_ppnet(seed: int = 0):
     """A real PPNet whose variance head predicts log-variances of -20 (u ~ 1e-8, c ~ 1)."""
-    from motionhint.ppnet import PPNet
+    from motionhint.ppnet.model import PPNet
 
     torch.manual_seed(seed)
     net = PPNet()
@@ -443,7 +443,7 @@ def test_flipped_sample_gets_the_mirrored_label(tmp_kitti, one_thread):
 
 
 def _write_pretrained_and_ppnet(tmp_path: Path, system_name: str) -> tuple[Path, Path]:
-    from motionhint.ppnet import save_ppnet
+    from motionhint.ppnet.checkpoints import save_ppnet
     from motionhint.ssmvo.systems import SystemConfig, build_system
 
     torch.manual_seed(1)

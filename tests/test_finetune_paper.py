@@ -304,7 +304,7 @@ class RecordingPPNet(torch.nn.Module):
 
     def __init__(self):
         super().__init__()
-        from motionhint.ppnet import PPNet
+        from motionhint.ppnet.model import PPNet
 
         torch.manual_seed(0)
         self.net = PPNet()
@@ -320,14 +320,15 @@ def test_training_windows_without_centralization_start_at_the_sequence_start():
     from test_ppnet import car_poses
 
     from motionhint import geometry as geo
-    from motionhint import ppnet
+    from motionhint.ppnet.labels import centralize_mode
+    from motionhint.ppnet.windows import Segment, make_windows
 
     G = car_poses(80, seed=5)
     G = np.linalg.inv(G[7])[None] @ G                 # frame 0 is not the identity
-    seg = ppnet.Segment("s", "00", G)
-    start = ppnet.make_windows([seg], 20, centralize=False)
-    first = ppnet.make_windows([seg], 20, centralize="first")
-    middle = ppnet.make_windows([seg], 20, centralize=True)
+    seg = Segment("s", "00", G)
+    start = make_windows([seg], 20, centralize=False)
+    first = make_windows([seg], 20, centralize="first")
+    middle = make_windows([seg], 20, centralize=True)
     for s in (0, 13, len(start) - 1):
         from0 = np.linalg.inv(G[0]) @ G[s: s + 21]
         np.testing.assert_allclose(start.inputs[s], geo.se3_to_vec(from0[:20]), atol=1e-9)
@@ -338,28 +339,29 @@ def test_training_windows_without_centralization_start_at_the_sequence_start():
         np.testing.assert_allclose(middle.inputs[s, 10], 0.0, atol=1e-12)
     # the start form grows with the distance travelled; the first-frame form stays bounded
     assert np.abs(start.inputs[-1, :, 2]).max() > 3 * np.abs(first.inputs[-1, :, 2]).max()
-    assert ppnet.centralize_mode(False) == "start" and ppnet.centralize_mode(True) == "middle"
+    assert centralize_mode(False) == "start" and centralize_mode(True) == "middle"
     with pytest.raises(ValueError, match="true or false"):
-        ppnet.centralize_mode("none")
+        centralize_mode("none")
 
 
 def test_pseudo_label_from_the_sequence_start_recovers_constant_velocity():
     from motionhint import geometry as geo
-    from motionhint import ppnet
+    from motionhint.ppnet.labels import pseudo_label
+    from motionhint.ppnet.model import PPNet
 
     v = np.array([0.05, -0.01, 1.2, 0.003, 0.04, -0.002])
     rel = torch.tensor(np.tile(v, (2, 19, 1)))
     k = np.array([3, 40])                                      # the windows start at frames 3 and 40
     step = geo.vec_to_se3(v)
     origin = np.stack([np.linalg.matrix_power(step, int(i)) for i in k])
-    model = ppnet.PPNet().double()
+    model = PPNet().double()
     for target_k in k:
         with torch.no_grad():
             for head in (model.fn_mean, model.fn_variance):
                 head.weight.zero_()
             model.fn_mean.bias.copy_(torch.tensor(geo.se3_to_vec(np.linalg.matrix_power(step, int(target_k) + 20))))
             model.fn_variance.bias.fill_(-8.0)
-            label, _ = ppnet.pseudo_label(model, rel, centralize="start", origin=torch.tensor(origin))
+            label, _ = pseudo_label(model, rel, centralize="start", origin=torch.tensor(origin))
         row = int(np.flatnonzero(k == target_k)[0])
         np.testing.assert_allclose(label[row].numpy(), v, atol=1e-8)
 
@@ -372,7 +374,7 @@ def test_fine_tuning_feeds_ppnet_the_training_form(mode):
     from test_ppnet import car_poses
 
     from motionhint import geometry as geo
-    from motionhint import ppnet
+    from motionhint.ppnet.windows import Segment, make_windows
 
     n = 90
     G = car_poses(n, seed=9)
@@ -384,7 +386,7 @@ def test_fine_tuning_feeds_ppnet_the_training_form(mode):
     _, _, valid = mh.labels(np.array([4, 4, 4]), targets)
     assert valid.all()
     fed = net.seen[-1].double().numpy()
-    ws = ppnet.make_windows([ppnet.Segment("s", "04", G)], 20, centralize=mode)
+    ws = make_windows([Segment("s", "04", G)], 20, centralize=mode)
     np.testing.assert_allclose(fed, ws.inputs[targets - 20], rtol=1e-4, atol=2e-3)
     if mode is False:
         assert np.abs(fed[2, -1, 2]) > 50                      # ~ the distance driven since frame 0
@@ -425,7 +427,8 @@ def resolved_paper_values(params: dict) -> dict:
 
     from motionhint.config import from_dict, get_section, to_dict
     from motionhint.finetune import FinetuneConfig
-    from motionhint.ppnet import centralize_mode, centre_index, parse_ppnet_params
+    from motionhint.ppnet.labels import centralize_mode, centre_index
+    from motionhint.ppnet.params import parse_ppnet_params
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.trainer import PretrainCommon, load_pretrain_settings
 

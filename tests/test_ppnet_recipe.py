@@ -13,8 +13,15 @@ import pytest
 import torch
 
 from motionhint import geometry as geo
-from motionhint import ppnet
 from motionhint.errors import CheckpointError, ParamsError
+from motionhint.ppnet.checkpoints import load_ppnet, save_ppnet
+from motionhint.ppnet.data import GROUND_TRUTH, load_segments
+from motionhint.ppnet.evaluate import constant_velocity, evaluate_windows
+from motionhint.ppnet.labels import pseudo_label, window_inputs
+from motionhint.ppnet.model import STATE_DICT_KEYS, PPNet, window_scale
+from motionhint.ppnet.params import ModelParams, SetupEntry, TrainParams, parse_ppnet_params
+from motionhint.ppnet.train import epoch_lr, mirror_windows, train_ppnet
+from motionhint.ppnet.windows import Segment, make_windows, split_windows
 
 REPO = Path(__file__).resolve().parents[1]
 RELEASED = REPO.parent / "shared" / "ppnet_authors"
@@ -36,16 +43,16 @@ def car_windows(n: int = 16, seed: int = 0) -> torch.Tensor:
     rel[..., 4] = rng.uniform(-0.05, 0.05, (n, 1)) + 0.01 * rng.standard_normal((n, 19))
     rel[..., 0] = 0.02 * rng.standard_normal((n, 19))
     rel[..., 3] = 0.003 * rng.standard_normal((n, 19))
-    return torch.from_numpy(ppnet.window_inputs(rel, centralize=True))
+    return torch.from_numpy(window_inputs(rel, centralize=True))
 
 
 def scaled(x: torch.Tensor, f: float) -> torch.Tensor:
     return torch.cat([x[..., :3] * f, x[..., 3:]], -1)
 
 
-def model_of(seed: int = 0, **form) -> ppnet.PPNet:
+def model_of(seed: int = 0, **form) -> PPNet:
     torch.manual_seed(seed)
-    return ppnet.PPNet(**form).double().eval()
+    return PPNet(**form).double().eval()
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -77,7 +84,7 @@ def test_step_normalisation_feeds_the_lstm_unit_steps():
     """The LSTM sees the window divided by its mean step length, whatever the input's scale."""
     model = model_of(input_norm="step")
     x = car_windows()
-    s = ppnet.window_scale(x)
+    s = window_scale(x)
     steps = torch.linalg.vector_norm(x[:, 1:, :3] - x[:, :-1, :3], dim=-1)
     torch.testing.assert_close(s, steps.mean(-1))
     seen = []
@@ -102,7 +109,7 @@ def test_constant_velocity_residual_starts_at_constant_velocity():
     x = car_windows()
     with torch.no_grad():
         mean, _ = model(x)
-    cv = geo.se3_to_vec(ppnet.constant_velocity(x.numpy()))
+    cv = geo.se3_to_vec(constant_velocity(x.numpy()))
     np.testing.assert_allclose(mean.numpy(), cv, rtol=0, atol=1e-10)
     # and that pose is the last one moved by the last motion again
     last, prev = geo.vec_to_se3(x[:, -1].numpy()), geo.vec_to_se3(x[:, -2].numpy())
@@ -118,33 +125,33 @@ def test_pseudo_label_confidence_scales_with_the_system():
     rel[..., 4] = 0.02 * rng.standard_normal((4, 19))
     rel = torch.from_numpy(rel)
     with torch.no_grad():
-        lab1, _ = ppnet.pseudo_label(model, rel)
+        lab1, _ = pseudo_label(model, rel)
         small = rel.clone()
         small[..., :3] /= 70
-        lab2, _ = ppnet.pseudo_label(model, small)
+        lab2, _ = pseudo_label(model, small)
     torch.testing.assert_close(lab2[:, :3], lab1[:, :3] / 70, rtol=1e-4, atol=1e-7)
     torch.testing.assert_close(lab2[:, 3:], lab1[:, 3:], rtol=1e-4, atol=1e-6)
 
 
 def test_cosine_schedule():
-    tp = ppnet.TrainParams(epochs=11, lr=1e-3, lr_schedule="cosine", lr_final=0.01)
-    lrs = [ppnet.epoch_lr(tp, e) for e in range(1, 12)]
+    tp = TrainParams(epochs=11, lr=1e-3, lr_schedule="cosine", lr_final=0.01)
+    lrs = [epoch_lr(tp, e) for e in range(1, 12)]
     assert lrs[0] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-5) and lrs[5] == pytest.approx(0.505e-3)
     assert all(a > b for a, b in zip(lrs, lrs[1:]))
     flat = dataclasses.replace(tp, lr_schedule="constant")
-    assert {ppnet.epoch_lr(flat, e) for e in range(1, 12)} == {1e-3}
+    assert {epoch_lr(flat, e) for e in range(1, 12)} == {1e-3}
 
 
 def test_params_reject_unknown_forms():
     with pytest.raises(ParamsError, match="input_norm"):
-        ppnet.parse_ppnet_params({"model": {"input_norm": "window"}})
+        parse_ppnet_params({"model": {"input_norm": "window"}})
     with pytest.raises(ParamsError, match="residual"):
-        ppnet.parse_ppnet_params({"model": {"residual": "cv"}})
+        parse_ppnet_params({"model": {"residual": "cv"}})
     with pytest.raises(ParamsError, match="lr_schedule"):
-        ppnet.parse_ppnet_params({"train": {"lr_schedule": "step"}})
+        parse_ppnet_params({"train": {"lr_schedule": "step"}})
     with pytest.raises(ParamsError, match="lr_final"):
-        ppnet.parse_ppnet_params({"train": {"lr_final": 0.0}})
-    p = ppnet.parse_ppnet_params({"model": {"input_norm": "step", "residual": "constant_velocity"}})
+        parse_ppnet_params({"train": {"lr_final": 0.0}})
+    p = parse_ppnet_params({"model": {"input_norm": "step", "residual": "constant_velocity"}})
     assert p.model.input_norm == "step" and p.model.residual == "constant_velocity"
 
 
@@ -154,24 +161,24 @@ def test_params_reject_unknown_forms():
 
 def test_round_trip_records_the_form(tmp_path):
     model = model_of(5, input_norm="step", residual="constant_velocity").float()
-    ppnet.save_ppnet(tmp_path / "m", model, {"centralize": True, "scale_range_used": None})
+    save_ppnet(tmp_path / "m", model, {"centralize": True, "scale_range_used": None})
     info = json.loads((tmp_path / "m" / "ppnet.json").read_text())
     assert info["input_norm"] == "step" and info["residual"] == "constant_velocity"
-    back = ppnet.load_ppnet(tmp_path / "m")
+    back = load_ppnet(tmp_path / "m")
     assert back.input_norm == "step" and back.residual == "constant_velocity"
     x = car_windows().float()
     with torch.no_grad():
         for a, b in zip(model(scaled(x, 0.03)), back(scaled(x, 0.03))):
             assert torch.equal(a, b)
     # the same weights in the paper's form answer differently: the form is part of the checkpoint
-    paper = ppnet.PPNet()
+    paper = PPNet()
     paper.load_state_dict(model.state_dict())
     with torch.no_grad():
         assert not torch.allclose(paper(x)[0], back(x)[0])
     info["input_norm"] = "median"
     (tmp_path / "m" / "ppnet.json").write_text(json.dumps(info))
     with pytest.raises(CheckpointError, match="input_norm"):
-        ppnet.load_ppnet(tmp_path / "m")
+        load_ppnet(tmp_path / "m")
 
 
 def test_released_weights_load_in_the_papers_form():
@@ -179,9 +186,9 @@ def test_released_weights_load_in_the_papers_form():
     if not path.is_file():
         pytest.skip(f"the authors' released weights are not at {path} (a fresh clone has no ../shared)")
     for name in ("gt", "paired", "unpaired"):
-        m = ppnet.load_ppnet(RELEASED / f"ppnet_origin_{name}.pth")
+        m = load_ppnet(RELEASED / f"ppnet_origin_{name}.pth")
         assert m.input_norm == "none" and m.residual == "none"
-        assert set(m.state_dict()) == set(ppnet.STATE_DICT_KEYS)
+        assert set(m.state_dict()) == set(STATE_DICT_KEYS)
 
 
 def test_released_gt_gives_the_readme_figures(shared_data):
@@ -189,10 +196,10 @@ def test_released_gt_gives_the_readme_figures(shared_data):
     path = RELEASED / "ppnet_origin_gt.pth"
     if not path.is_file():
         pytest.skip(f"the authors' released weights are not at {path}")
-    model = ppnet.load_ppnet(path)
-    segs, _ = ppnet.load_segments([ppnet.SetupEntry(ppnet.GROUND_TRUTH, ["09", "10"])], shared_data / "kitti_odometry")
-    test = ppnet.make_windows(segs, 20, True)
-    _, a = ppnet.evaluate_windows(model, test, 1.0)
+    model = load_ppnet(path)
+    segs, _ = load_segments([SetupEntry(GROUND_TRUTH, ["09", "10"])], shared_data / "kitti_odometry")
+    test = make_windows(segs, 20, True)
+    _, a = evaluate_windows(model, test, 1.0)
     seq = test.sequence_of()
     assert round(float(a["trans_err"][seq == "09"].mean()), 4) == 0.0094
     assert round(float(a["trans_err"][seq == "10"].mean()), 4) == 0.0101
@@ -209,18 +216,18 @@ def test_step_normalised_recipe_beats_constant_velocity_on_real_validation(share
 
     (The full accuracy claim, against the released weights on 09 / 10, is bench/ppnet_real_kitti.py's.)
     """
-    segs, _ = ppnet.load_segments([ppnet.SetupEntry(ppnet.GROUND_TRUTH, [f"{i:02d}" for i in range(9)])],
-                                  shared_data / "kitti_odometry")
-    ws = ppnet.make_windows(segs, 20, True)
-    tr, va = ppnet.split_windows(ws, 10, 250)
-    mp = ppnet.ModelParams(input_norm="step", residual="constant_velocity")
-    tp = ppnet.TrainParams(epochs=3, batch_size=64, lr=1e-3, lr_schedule="cosine", progress=False)
-    res = ppnet.train_ppnet(ws.subset(tr[::3]), ws.subset(va), mp, tp, None, seed=0)
-    summary, _ = ppnet.evaluate_windows(res.model, ws.subset(va), 1.0)
+    segs, _ = load_segments([SetupEntry(GROUND_TRUTH, [f"{i:02d}" for i in range(9)])],
+                            shared_data / "kitti_odometry")
+    ws = make_windows(segs, 20, True)
+    tr, va = split_windows(ws, 10, 250)
+    mp = ModelParams(input_norm="step", residual="constant_velocity")
+    tp = TrainParams(epochs=3, batch_size=64, lr=1e-3, lr_schedule="cosine", progress=False)
+    res = train_ppnet(ws.subset(tr[::3]), ws.subset(va), mp, tp, None, seed=0)
+    summary, _ = evaluate_windows(res.model, ws.subset(va), 1.0)
     assert math.isfinite(summary["trans_err_m"])
     assert summary["trans_err_m"] < summary["cv_trans_err_m"]
     # scale-invariant: the same error in metres at the SSM-VO systems' scale
-    small, _ = ppnet.evaluate_windows(res.model, ws.subset(va), 1 / 70)
+    small, _ = evaluate_windows(res.model, ws.subset(va), 1 / 70)
     assert small["trans_err_m"] == pytest.approx(summary["trans_err_m"], rel=1e-4)
 
 
@@ -233,10 +240,10 @@ def test_mirror_is_the_reflected_drive():
     rel[:, :2] = 0.05 * rng.standard_normal((40, 2))
     poses = geo.relative_to_absolute(geo.vec_to_se3(rel))
     M = np.diag([-1.0, 1.0, 1.0, 1.0])
-    ws = ppnet.make_windows([ppnet.Segment("a", "00", poses)], 20, True)
-    wm = ppnet.make_windows([ppnet.Segment("a", "00", M @ poses @ M)], 20, True)
+    ws = make_windows([Segment("a", "00", poses)], 20, True)
+    wm = make_windows([Segment("a", "00", M @ poses @ M)], 20, True)
     which = torch.tensor([True, False] * (len(ws) // 2) + [True] * (len(ws) % 2))
-    x, y = ppnet.mirror_windows(torch.from_numpy(ws.inputs), torch.from_numpy(ws.targets), which)
+    x, y = mirror_windows(torch.from_numpy(ws.inputs), torch.from_numpy(ws.targets), which)
     w = which.numpy()
     np.testing.assert_allclose(x.numpy()[w], wm.inputs[w], atol=1e-12)
     np.testing.assert_allclose(y.numpy()[w], wm.targets[w], atol=1e-12)

@@ -83,7 +83,8 @@ def _stage(name: str, monkeypatch):
 def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     """finetune (two rows x two seeds) -> evaluate -> report: different models per seed, mean +- std in the
     table, and the same seeds give the same numbers again."""
-    from motionhint.ppnet import PPNet, save_ppnet
+    from motionhint.ppnet.checkpoints import save_ppnet
+    from motionhint.ppnet.model import PPNet
     from motionhint.ssmvo.systems import SystemConfig, build_system
 
     torch.set_num_threads(1)

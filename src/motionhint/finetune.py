@@ -625,10 +625,10 @@ def constant_velocity_labels(rel_window: Any) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------------------
 
 def confidence_from_uncertainty(u: Any, use_uncertainty: bool = True) -> Any:
-    """``c = 1000 ** (-1000 u)`` (:func:`motionhint.ppnet.confidence`), or 1 where uncertainties are not used."""
+    """``c = 1000 ** (-1000 u)`` (:func:`motionhint.ppnet.labels.confidence`), or 1 where uncertainties are not used."""
     import torch
 
-    from motionhint.ppnet import confidence
+    from motionhint.ppnet.labels import confidence
 
     u = torch.as_tensor(u, dtype=torch.float32)
     return confidence(u) if use_uncertainty else torch.ones_like(u)
@@ -1026,7 +1026,7 @@ class MotionHint:
         self.pm = pose_manager
         self.mlra = mlra
         self.ppnet = ppnet
-        from motionhint.ppnet import centralize_mode
+        from motionhint.ppnet.labels import centralize_mode
 
         self.centralize = centralize_mode(centralize)
         self.side = int(side)
@@ -1076,7 +1076,7 @@ class MotionHint:
             return label, conf, valid
         idx = np.flatnonzero(valid)
         if self.ablation.label_source == "ppnet":
-            from motionhint.ppnet import pseudo_label
+            from motionhint.ppnet.labels import pseudo_label
 
             p = next(self.ppnet.parameters())
             with torch.no_grad():

@@ -18,7 +18,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 __all__ = ["new_figure", "save_figure", "trajectory_figure", "segment_error_figure",
-           "trajectory_comparison_figure", "training_curves_figure"]
+           "trajectory_comparison_figure", "training_curves_figure", "predicted_positions", "prediction_figure"]
 
 GT_COLOR = "#222222"
 PRED_COLOR = "#d62728"
@@ -198,4 +198,44 @@ def training_curves_figure(curves: Mapping[str, Mapping[str, Sequence[float]]], 
         fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), fontsize=7)
     if title:
         fig.suptitle(title)
+    return fig
+
+
+# --------------------------------------------------------------------------------------------------------------
+# PPnet's predictions (like the paper's Fig. 4)
+# --------------------------------------------------------------------------------------------------------------
+
+def predicted_positions(ws: Any, mean: np.ndarray, factor: float) -> np.ndarray:
+    """World positions ``[W, 3]`` of PPnet's next-pose predictions made on windows scaled by ``factor``.
+
+    ``ws`` is a :class:`motionhint.ppnet.windows.WindowSet` (only its ``refs`` are read).
+    """
+    t_ref = mean[:, :3] / factor
+    return np.einsum("wij,wj->wi", ws.refs[:, :3, :3], t_ref) + ws.refs[:, :3, 3]
+
+
+def prediction_figure(gt_positions: np.ndarray, pred_positions: np.ndarray, u: np.ndarray,
+                      title: str = "") -> Any:
+    """GT path (black, top view x-z) with predicted next positions coloured by uncertainty (redder = larger)."""
+    from matplotlib.colors import LogNorm, Normalize
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 6.0), dpi=120)
+    ax = fig.add_subplot(1, 1, 1)
+    ax.plot(gt_positions[:, 0], gt_positions[:, 2], color="black", lw=0.6, label="ground truth", zorder=3)
+    u = np.asarray(u, dtype=np.float64)
+    pos = u[u > 0]
+    norm = LogNorm(vmin=pos.min(), vmax=max(pos.max(), pos.min() * 1.0001)) if len(pos) == len(u) and len(u) \
+        else Normalize()
+    order = np.argsort(u)       # the most uncertain points on top
+    sc = ax.scatter(pred_positions[order, 0], pred_positions[order, 2], c=u[order], cmap="RdYlBu_r", norm=norm,
+                    s=5, linewidths=0, zorder=2, label="PPnet next position")
+    fig.colorbar(sc, ax=ax, label="uncertainty u = sum exp(logvar)")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=8)
+    if title:
+        ax.set_title(title, fontsize=9)
+    fig.tight_layout()
     return fig
