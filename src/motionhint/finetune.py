@@ -999,7 +999,7 @@ class MotionHint:
     ``ppnet``: the frozen PPnet (labels from ``label_source="ppnet"``), run in eval mode without gradients;
     ``centralize``: the reference frame that PPnet was trained with (``ppnet.json``; true = ``middle``, false
     = ``start``: the window's poses measured from the sequence start, chained by the Pose Manager from frame 1
-    on; ``first``: from the window's first frame, see :mod:`motionhint.ppnet`). ``gt_poses``:
+    on; ``first``: from the window's first frame, see :mod:`motionhint.ppnet.windows`). ``gt_poses``:
     ``{sequence number: [N, 4, 4] ground-truth poses}`` for ``label_source="ground_truth"``, and for the label
     diagnostics of every motion row (sequences without ground truth are left out of them).
     With ``ablation.motion_loss`` off (the baseline) the hook returns ``output.loss`` unchanged and only logs.
