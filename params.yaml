@@ -1,4 +1,4 @@
-# MotionHint pipeline parameters: the default profile (embedded synthetic benchmark, ~34 min on 2 CPU cores).
+# MotionHint pipeline parameters: the default profile (embedded synthetic benchmark, within an hour on 2 CPU cores).
 # Every stage reads its own section; unknown keys and wrong types are errors.
 # Profiles: `motionhint profile smoke|default|paper` rewrites this file (see profiles/).
 
