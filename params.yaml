@@ -146,7 +146,8 @@ ppnet:
 
 # ---- pretrain: the SSM-VO systems -------------------------------------------------------------------------------
 pretrain:
-  # Sized for the default pipeline (~34 min on 2 CPU cores): 6-7 minutes per system, from scratch.
+  # Sized for the default pipeline (within an hour on 2 CPU cores): 6-7 minutes per system from scratch on an
+  # idle machine (13-15 minutes on a shared one, docs/performance.md).
   # 64x192 keeps KITTI's 3.3:1 aspect at 40% of the pixels of the rendered 96x320 frames (64 is the least
   # height the stride-32 encoders take). Measured on the default benchmark (2255 training samples): both
   # systems learn depth within 250 steps of 8 (abs_rel ~0.18 against 0.50 for a constant depth), but
