@@ -30,6 +30,11 @@ WORKER = textwrap.dedent('''
 
     root, out, global_batch = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
     rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+    # double precision: in float32, Adam's first steps (about +-lr whatever a gradient's size) turn the rounding
+    # of gradients that are zero up to rounding (summed in another order over two processes) into moves of
+    # +-lr, 1.5 % of the distance the weights travel here; in float64 that rounding is ~1e-16 and far below
+    # Adam's eps, so the two runs must agree to float64 tolerance (measured: 3e-10 of the distance travelled)
+    torch.set_default_dtype(torch.float64)
     seed_everything(0)
     system = build_system("monodepth2", SystemConfig(height=64, width=64))
     # batch norm on its running statistics: a sample's numbers then do not depend on which others share its
@@ -38,7 +43,13 @@ WORKER = textwrap.dedent('''
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
             m.eval()
             m.train = types.MethodType(lambda self, mode=True: self, m)
-    ds = TripletDataset(root, ["00"], 64, 64, augment=True, seed=0)
+
+    class Float64Triplets(TripletDataset):
+        def __getitem__(self, i):
+            return {k: v.double() if torch.is_tensor(v) and v.is_floating_point() else v
+                    for k, v in super().__getitem__(i).items()}
+
+    ds = Float64Triplets(root, ["00"], 64, 64, augment=True, seed=0)
     pm = PoseManager.for_dataset(ds)
     pm.set_motions(0, random_motions(39, seed=7), np.full(39, 10.0))
     mlra = MLRA(samples=4, mode="periodic", lam=1.0, lam_slope=-1.0, lam_end=-2.0, normalise=False)
@@ -100,22 +111,24 @@ def test_fine_tuning_on_two_processes_equals_one(tmp_kitti, tmp_path):
     # computed the same function at every step, to float rounding
     worst = max(float((a["pose_manager"][k].double() - b["pose_manager"][k].double()).abs().max())
                 for k in a["pose_manager"] if a["pose_manager"][k].is_floating_point())
-    assert worst < 1e-4, worst
-    np.testing.assert_allclose(r0["mlra"], one["mlra"], rtol=1e-6)
+    assert worst < 1e-9, worst
+    np.testing.assert_allclose(r0["mlra"], one["mlra"], rtol=1e-10)
     assert r0["updates"] == one["updates"] and r0["skipped"] == one["skipped"]
-    # the weights: Adam's first steps move every weight by about +-lr whatever its gradient's size, so
-    # gradients that are zero up to rounding (summed in another order over two processes) move their
-    # weights either way; measured: 1.5 % of the distance the weights moved (the same samples
-    # split into batches of 2 instead of 4 gives 88 %). The bulk of the weights must agree.
+    # the weights: the same to float64 rounding (relative to how far they moved from the initial weights)
     from motionhint.runtime import seed_everything
     from motionhint.ssmvo.systems import SystemConfig, build_system
 
-    seed_everything(0)
-    init = build_system("monodepth2", SystemConfig(height=64, width=64)).state_dict()
+    torch.set_default_dtype(torch.float64)
+    try:
+        seed_everything(0)
+        init = build_system("monodepth2", SystemConfig(height=64, width=64)).state_dict()
+    finally:
+        torch.set_default_dtype(torch.float32)
     keys = [k for k in a["weights"] if a["weights"][k].is_floating_point()]
-    diff = sum(float(((a["weights"][k].double() - b["weights"][k].double()) ** 2).sum()) for k in keys) ** 0.5
-    moved = sum(float(((b["weights"][k].double() - init[k].double()) ** 2).sum()) for k in keys) ** 0.5
-    assert moved > 0.1 and diff < 0.05 * moved, (diff, moved)
+    assert all(a["weights"][k].dtype == torch.float64 for k in keys)
+    diff = sum(float(((a["weights"][k] - b["weights"][k]) ** 2).sum()) for k in keys) ** 0.5
+    moved = sum(float(((b["weights"][k] - init[k]) ** 2).sum()) for k in keys) ** 0.5
+    assert moved > 0.1 and diff < 1e-8 * moved, (diff, moved)
 
 
 def test_finetune_stage_under_torchrun(tmp_kitti, tmp_path):
