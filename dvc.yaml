@@ -164,6 +164,9 @@ stages:
       outs:
         - models/fill/${item}
 
+  # models/ppnet/${item.ppnet}: the PPnet whose labels the row uses, or for a row that uses none (ppnet: none: the
+  # baselines, w/o PPnet, cv_hint) the git-tracked marker models/ppnet/none that no stage writes; the stage refuses
+  # a row whose ppnet disagrees with what it loads. A retrained PPnet reruns only the rows that use it.
   finetune:
     foreach: ${ablations}
     do:

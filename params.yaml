@@ -233,9 +233,11 @@ finetune:
 ablations:
   # keys: system, ppnet (variant), motion_loss (false = baseline), use_uncertainty (false: c = 1),
   # use_threshold (false: keep every label, weighted by c), label_source (ppnet | ground_truth: w/o PPnet |
-  # constant_velocity: the previous predicted motion, confidence 1, ppnet unused), mlra (false: w1 = w2 = 1),
+  # constant_velocity: the previous predicted motion, confidence 1, ppnet none), mlra (false: w1 = w2 = 1),
   # threshold on the confidence (0.825 ground truth / unpaired, 0.85 paired)
-  monodepth2-baseline: {system: monodepth2, ppnet: unpaired, motion_loss: false}
+  # ppnet: none where the row loads no PPnet (baselines, w/o PPnet, cv_hint; the stage refuses any other value):
+  # its dvc.yaml dep is then the unchanging marker models/ppnet/none, so a retrained PPnet reruns only its users
+  monodepth2-baseline: {system: monodepth2, ppnet: none, motion_loss: false}
   monodepth2-ground_truth: {system: monodepth2, ppnet: ground_truth, threshold: 0.825}
   monodepth2-paired: {system: monodepth2, ppnet: paired, threshold: 0.85}
   monodepth2-unpaired: {system: monodepth2, ppnet: unpaired, threshold: 0.825}
@@ -243,15 +245,15 @@ ablations:
   monodepth2-no_scale_aug: {system: monodepth2, ppnet: unpaired_no_scale_aug, threshold: 0.825}
   monodepth2-no_uncertainty: {system: monodepth2, ppnet: unpaired, use_uncertainty: false, threshold: 0.825}
   monodepth2-no_threshold: {system: monodepth2, ppnet: unpaired, use_threshold: false, threshold: 0.825}
-  monodepth2-no_ppnet: {system: monodepth2, ppnet: unpaired, label_source: ground_truth, threshold: 0.825}
+  monodepth2-no_ppnet: {system: monodepth2, ppnet: none, label_source: ground_truth, threshold: 0.825}
   monodepth2-no_mlra: {system: monodepth2, ppnet: unpaired, mlra: false, threshold: 0.825}
-  scdepth-baseline: {system: scdepth, ppnet: unpaired, motion_loss: false}
+  scdepth-baseline: {system: scdepth, ppnet: none, motion_loss: false}
   scdepth-ground_truth: {system: scdepth, ppnet: ground_truth, threshold: 0.825}
   scdepth-paired: {system: scdepth, ppnet: paired, threshold: 0.85}
   scdepth-unpaired: {system: scdepth, ppnet: unpaired, threshold: 0.825}
   # beyond the paper: a constant-velocity hint in place of PPnet (what PPnet adds over the simplest motion model)
-  monodepth2-cv_hint: {system: monodepth2, ppnet: unpaired, label_source: constant_velocity}
-  scdepth-cv_hint: {system: scdepth, ppnet: unpaired, label_source: constant_velocity}
+  monodepth2-cv_hint: {system: monodepth2, ppnet: none, label_source: constant_velocity}
+  scdepth-cv_hint: {system: scdepth, ppnet: none, label_source: constant_velocity}
 
 # ---- evaluate: KITTI odometry metrics on the test sequences --------------------------------------------------------
 evaluate:

@@ -1,7 +1,10 @@
 """DVC stage finetune@<ablation>: MotionHint phase 3 (or the baseline's continued training) for one table row.
 
 Reads params.yaml (seed, device, num_threads, dataset, finetune, ablations.<ablation>), the pre-trained system
-models/pretrain/<system>/ and the PPnet models/ppnet/<ppnet>/ (its ppnet.json says whether it centralizes).
+models/pretrain/<system>/ and the PPnet models/ppnet/<ppnet>/ (its ppnet.json says whether it centralizes) where
+the row's labels come from PPnet. A row that uses none says ``ppnet: none`` (its dvc.yaml dep is then the
+unchanging marker models/ppnet/none); a row naming a PPnet it does not load, or loading one it does not name, is
+refused before anything runs (:class:`motionhint.finetune.AblationConfig`).
 Fills the Pose Manager with one pass of the pre-trained system, fine-tunes with the shared trainer (motion loss
 + MLRA as its loss hook, the Pose Manager update as its step callback), predicts the test sequences and writes
 models/finetune/<ablation>/ atomically: the native checkpoint (+ system.json, train_history.json),
@@ -156,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         system = load_system(pre_dir, row.system)
         height, width = system.cfg.height, system.cfg.width
         ppnet_model, centralize = None, "middle"
-        if row.motion_loss and row.label_source == "ppnet":
+        if row.uses_ppnet:
             from motionhint.ppnet.checkpoints import load_ppnet, read_ppnet_info
             from motionhint.ppnet.labels import centralize_mode
 

@@ -35,7 +35,7 @@ def test_label_is_the_previous_motion():
 
 
 def test_params_accept_the_source_and_reject_others():
-    row = from_dict(AblationConfig, {"system": "scdepth", "ppnet": "unpaired", "label_source": "constant_velocity"},
+    row = from_dict(AblationConfig, {"system": "scdepth", "ppnet": "none", "label_source": "constant_velocity"},
                     "ablations.x")
     assert row.label_source == "constant_velocity" and row.motion_loss
     with pytest.raises(ParamsError, match="label_source"):

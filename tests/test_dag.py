@@ -35,7 +35,7 @@ def test_ablations_name_existing_systems_and_ppnets():
     for name, ab in params["ablations"].items():
         assert name.startswith(ab["system"] + "-")
         assert ab["system"] in ("monodepth2", "scdepth")
-        assert ab["ppnet"] in params["ppnet"]["variants"], name
+        assert ab["ppnet"] in params["ppnet"]["variants"] or ab["ppnet"] == "none", name   # none: uses no PPnet
 
 
 def test_stage_list_expands():

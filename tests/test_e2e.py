@@ -215,26 +215,29 @@ def test_one_ablation_change_reruns_only_its_branch(smoke):
 
 
 def _branch_of(proj: Path, source: str) -> set[str]:
-    """What swapping ``source`` must rerun: its import, the PPnets whose setup names it, the rows using those
+    """What swapping ``source`` must rerun: its import, the PPnets whose setup names it, the rows that use those
     PPnets (fine-tune and evaluation), the tables listing those rows, and figures if it shows one of them."""
+    from motionhint.config import from_dict
+    from motionhint.finetune import AblationConfig
+
     params = yaml.safe_load((proj / "params.yaml").read_text())
     variants = {v for v, spec in params["ppnet"]["variants"].items() if any(e["source"] == source for e in spec["setup"])}
-    rows = {a for a, row in params["ablations"].items() if row["ppnet"] in variants and row.get("motion_loss", True)
-            and row.get("label_source", "ppnet") == "ppnet"}
-    # a row that does not use its PPnet (baseline, w/o PPnet) still names it: dvc.yaml's finetune deps say so
-    named = {a for a, row in params["ablations"].items() if row["ppnet"] in variants}
-    tables = {t for t, tab_rows in params["report"]["tables"].items() if set(tab_rows) & named}
+    parsed = {a: from_dict(AblationConfig, row, f"ablations.{a}") for a, row in params["ablations"].items()}
+    rows = {a for a, row in parsed.items() if row.uses_ppnet and row.ppnet in variants}
+    # a row that names a PPnet uses it: the baselines, w/o PPnet and cv_hint name none (AblationConfig refuses more)
+    assert rows == {a for a, row in parsed.items() if row.ppnet in variants}
+    tables = {t for t, tab_rows in params["report"]["tables"].items() if set(tab_rows) & rows}
     figure_rows = {f"{s}-{v}" for s in ("monodepth2", "scdepth") for v in ("baseline", "unpaired")}
-    assert rows <= named
-    return ({f"import_trajectories@{source}"} | {f"ppnet@{v}" for v in variants} | {f"finetune@{a}" for a in named}
-            | {f"evaluate@{a}" for a in named} | {f"report@{t}" for t in tables}
-            | ({"figures"} if named & figure_rows else set()))
+    return ({f"import_trajectories@{source}"} | {f"ppnet@{v}" for v in variants} | {f"finetune@{a}" for a in rows}
+            | {f"evaluate@{a}" for a in rows} | {f"report@{t}" for t in tables}
+            | ({"figures"} if rows & figure_rows else set()))
 
 
 @pytest.mark.parametrize("source", ["orbslam2_paired", "orbslam2_unpaired"])
 def test_swapping_a_source_reruns_exactly_its_branch(smoke, source):
     """Point one trajectory source at a copy of its files with different content: DVC names that source's import and
-    its branch downstream, and nothing of the other source's or the ground-truth branch."""
+    its branch downstream (the fine-tunes that use its PPnets), and nothing of the other source's or the
+    ground-truth branch, nor any row that uses no PPnet (baselines, w/o PPnet, cv_hint)."""
     proj, _, _, _ = smoke
     params_path = proj / "params.yaml"
     original = params_path.read_text()
@@ -249,12 +252,21 @@ def test_swapping_a_source_reruns_exactly_its_branch(smoke, source):
     kf.write_text("\n".join(lines[:-1]) + "\n")            # another run: its last keyframe lost
     params["trajectories"]["sources"][source]["path"] = str(mine)
     params_path.write_text(json.dumps(params, indent=1))
+    no_ppnet = [a for a, row in params["ablations"].items() if row["ppnet"] == "none"]
+    assert {"monodepth2-baseline", "scdepth-baseline", "monodepth2-no_ppnet", "monodepth2-cv_hint",
+            "scdepth-cv_hint"} <= set(no_ppnet)
     try:
         assert changed_stages(proj) == {f"import_trajectories@{source}"}
         assert dry_run(proj) == {f"import_trajectories@{source}"}
         expected = _branch_of(proj, source)
         assert "ppnet@ground_truth" not in expected and len(expected) > 6
-        assert dry_run(proj, "--force-downstream") == expected
+        if source == "orbslam2_unpaired":
+            assert {"finetune@monodepth2-unpaired", "finetune@scdepth-unpaired", "finetune@monodepth2-no_mlra",
+                    "evaluate@scdepth-unpaired", "report@table1", "report@table2", "report@table3",
+                    "figures"} <= expected
+        ran = dry_run(proj, "--force-downstream")
+        assert ran == expected, (sorted(ran - expected), sorted(expected - ran))
+        assert not ran & {f"{stage}@{a}" for a in no_ppnet for stage in ("finetune", "evaluate")}
     finally:
         params_path.write_text(original)
     assert changed_stages(proj) == set()

@@ -473,7 +473,7 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, capsys, o
         "finetune": {"train": {"epochs": 1, "max_steps_per_epoch": 3, "batch_size": 4, "lr": 1e-4},
                      "mlra_samples": 8, "predict_batch": 4, "depth_stride": 2},
         "ablations": {"md-unpaired": {"system": "monodepth2", "ppnet": "unpaired", "threshold": 0.825},
-                      "md-baseline": {"system": "monodepth2", "ppnet": "unpaired", "motion_loss": False}},
+                      "md-baseline": {"system": "monodepth2", "ppnet": "none", "motion_loss": False}},
     }
     pfile = tmp_path / "params.yaml"
     pfile.write_text(yaml.safe_dump(params))

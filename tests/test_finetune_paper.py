@@ -454,8 +454,10 @@ def resolved_paper_values(params: dict) -> dict:
         out[f"finetune.baseline.train.{k}"] = v
     pp = parse_ppnet_params(params["ppnet"])
     for row, spec in params["ablations"].items():
-        out[f"ablations.{row}.threshold"] = from_dict(AblationConfig, spec, f"ablations.{row}").threshold
-        out[f"ablations.{row}.centralize"] = centralize_mode(pp.variants[spec["ppnet"]].centralize)
+        ab = from_dict(AblationConfig, spec, f"ablations.{row}")
+        out[f"ablations.{row}.threshold"] = ab.threshold
+        if ab.uses_ppnet:                        # a row without PPnet labels has no PPnet reference frame
+            out[f"ablations.{row}.centralize"] = centralize_mode(pp.variants[ab.ppnet].centralize)
     for k, v in to_dict(pp.model).items():
         out[f"ppnet.model.{k}"] = v
     for k, v in to_dict(pp.train).items():

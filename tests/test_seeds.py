@@ -105,7 +105,7 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
         "dataset": {"root": str(root), "train_sequences": ["00"], "test_sequences": ["09"]},
         "finetune": {"train": {"epochs": 1, "max_steps_per_epoch": 2, "batch_size": 4, "lr": 1e-3},
                      "mlra_samples": 4, "predict_batch": 4, "depth_stride": 4, "fill": "pose", "seeds": [3, 4]},
-        "ablations": {"monodepth2-baseline": {"system": "monodepth2", "ppnet": "unpaired", "motion_loss": False},
+        "ablations": {"monodepth2-baseline": {"system": "monodepth2", "ppnet": "none", "motion_loss": False},
                       "monodepth2-unpaired": {"system": "monodepth2", "ppnet": "unpaired"}},
         "evaluate": {"align": "7dof", "segment_lengths": [2, 4], "step_size": 1},
         "report": {"tables": {"table1": ["monodepth2-baseline", "monodepth2-unpaired"]}},

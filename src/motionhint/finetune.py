@@ -82,7 +82,7 @@ from motionhint.errors import DatasetError, FormatError, ParamsError
 from motionhint.seeds import SEEDS_FILE, read_seed_folders, seed_folder, write_seed_index  # noqa: F401
 
 __all__ = [
-    "AblationConfig", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
+    "AblationConfig", "NO_PPNET", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
     "centred_last_pose", "ground_truth_labels", "constant_velocity_labels", "CV_CONFIDENCE", "gt_target_in_centre",
     "confidence_from_uncertainty", "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights",
     "lambda_update", "lambda_at",
@@ -100,6 +100,10 @@ MIRROR = np.array([-1.0, 1.0, 1.0, 1.0, -1.0, -1.0], dtype=np.float32)
 PAPER_THRESHOLD_PAIRED = 0.85
 PAPER_THRESHOLD = 0.825
 CV_CONFIDENCE = 1.0  # the constant-velocity hint's fixed confidence: every full-window pair passes any threshold < 1
+# ``ablations.<row>.ppnet`` of a row that loads no PPnet. dvc.yaml's finetune dep models/ppnet/${item.ppnet} is then
+# models/ppnet/none, a git-tracked marker that no stage writes, so no PPnet's retraining reruns such a row
+# (motionhint.ppnet.params reserves the name: no variant may be called so).
+NO_PPNET = "none"
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -117,9 +121,13 @@ class AblationConfig:
     there is no uncertainty then (``c = 1``). ``label_source: constant_velocity`` (a row beyond the paper) labels
     the motion ``T-1 -> T`` with the previous predicted motion ``T-2 -> T-1`` from the same Pose Manager
     (:func:`constant_velocity_labels`), at the fixed confidence :data:`CV_CONFIDENCE` = 1 on every pair with a
-    full window, so it isolates what PPnet adds over the simplest motion model; ``ppnet`` is then unused.
+    full window, so it isolates what PPnet adds over the simplest motion model.
     ``mlra: false`` sums both losses (``w1 = w2 = 1``).
     ``threshold`` on the confidence: 0.825 for the ground-truth and unpaired setups, 0.85 for the paired one.
+    ``ppnet``: the variant whose labels the row uses (the fine-tune's dvc.yaml dep ``models/ppnet/<ppnet>``), and
+    :data:`NO_PPNET` exactly where it uses none (the baselines, ``label_source`` ground_truth or
+    constant_velocity): a row that names a PPnet it does not load would rerun whenever that PPnet is retrained,
+    and a row that loads one must depend on it, so either mismatch is an error.
     """
 
     system: Literal["monodepth2", "scdepth"]
@@ -131,8 +139,23 @@ class AblationConfig:
     mlra: bool = True
     threshold: float = PAPER_THRESHOLD
 
+    @property
+    def uses_ppnet(self) -> bool:
+        """Whether the fine-tune loads models/ppnet/<ppnet> (its labels come from PPnet)."""
+        return self.motion_loss and self.label_source == "ppnet"
+
     def validate(self, where: str) -> None:
-        require(bool(self.ppnet), f"{where}.ppnet", "must name a PPnet variant")
+        require(bool(self.ppnet), f"{where}.ppnet", f"must name a PPnet variant, or '{NO_PPNET}'")
+        if self.uses_ppnet:
+            require(self.ppnet != NO_PPNET, f"{where}.ppnet",
+                    f"'{NO_PPNET}', but the row's labels come from PPnet (label_source: ppnet): name the variant "
+                    "it uses (ppnet.variants), whose output models/ppnet/<variant> is then its dvc.yaml dep")
+        else:
+            why = "motion_loss: false" if not self.motion_loss else f"label_source: {self.label_source}"
+            require(self.ppnet == NO_PPNET, f"{where}.ppnet",
+                    f"'{self.ppnet}', but the row loads no PPnet ({why}): set it to '{NO_PPNET}' (dvc.yaml's dep "
+                    f"models/ppnet/{self.ppnet} would rerun the row whenever that PPnet is retrained, which cannot "
+                    "change it)")
         require(0.0 <= self.threshold < 1.0, f"{where}.threshold", f"must be in [0, 1), got {self.threshold}")
 
 

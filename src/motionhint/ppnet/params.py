@@ -124,6 +124,9 @@ class PPnetParams:
     def validate(self, where: str) -> None:
         for name in self.variants:
             require(bool(_NAME_RE.match(name)), f"{where}.variants", f"not a valid variant name: {name!r}")
+            # motionhint.finetune.NO_PPNET: the ablation rows that use no PPnet, whose dep models/ppnet/none is a
+            # git-tracked marker (a variant of that name would write over it)
+            require(name != "none", f"{where}.variants", "'none' is reserved for the rows that use no PPnet")
 
 
 def parse_ppnet_params(section: Any, where: str = "ppnet") -> PPnetParams:
