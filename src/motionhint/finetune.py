@@ -82,10 +82,10 @@ from motionhint.errors import DatasetError, FormatError, ParamsError
 from motionhint.seeds import SEEDS_FILE, read_seed_folders, seed_folder, write_seed_index  # noqa: F401
 
 __all__ = [
-    "AblationConfig", "NO_PPNET", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
+    "AblationConfig", "FinetuneConfig", "TRAIN_DEFAULTS", "MIRROR", "mirror", "PoseManager", "WINDOW", "CENTRE",
     "centred_last_pose", "ground_truth_labels", "constant_velocity_labels", "CV_CONFIDENCE", "gt_target_in_centre",
     "confidence_from_uncertainty", "label_gate", "pair_errors", "combine_sources", "MLRA", "equalise_weights",
-    "lambda_update", "lambda_at",
+    "lambda_update", "lambda_at", "NO_PPNET",
     "normalise_weights", "MotionHint", "LOG_KEYS", "FinetuneResult", "run_finetune", "fill_pose_manager",
     "write_predictions", "ground_truth_poses", "folder_digest", "save_pose_manager", "load_pose_manager",
     "FillConfig", "FILL_FILE", "FILL_INFO", "make_fill", "fill_identity", "write_fill", "read_fill",
