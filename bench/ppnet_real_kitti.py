@@ -67,9 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shared", default=str(SHARED), help="the reference material (default ../shared)")
     ap.add_argument("--params", default=str(REPO / "params.yaml"), help="params.yaml whose ppnet section to use")
     ap.add_argument("--profile", default=None, help="merge profiles/<name>/ppnet.yaml over it (e.g. paper)")
-    ap.add_argument("--epochs", type=int, default=600,
-                    help="training epochs on real 00-08 (default 600, 42k steps of 256 windows, ~0.44 s of CPU "
-                         "each; the recipe's ppnet.train.epochs is sized for the ~1.8k synthetic windows)")
+    ap.add_argument("--epochs", type=int, default=2000,
+                    help="training epochs on real 00-08 (default 2000, 140k steps of 256 windows, ~0.45 s of CPU "
+                         "an epoch: ~15 min on one idle core; 600 epochs reach 2 %% less)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1; the tiny LSTM "
                                                           "is fastest on one)")
     ap.add_argument("--scales", type=float, nargs="+", default=list(DEFAULT_SCALES),
