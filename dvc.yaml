@@ -140,18 +140,23 @@ stages:
       cmd: python stages/fill.py --system ${item}
       deps:
         - stages/fill.py
-        - src/motionhint/finetune.py
-        - src/motionhint/ppnet/model.py
-        - src/motionhint/ppnet/labels.py
+        - src/motionhint/finetune/fill.py
+        - src/motionhint/finetune/pose_manager.py
+        - src/motionhint/finetune/vectors.py
         - src/motionhint/config.py
         - src/motionhint/fileio.py
-        - src/motionhint/seeds.py
         - src/motionhint/runtime.py
         - src/motionhint/geometry.py
         - src/motionhint/evaluation.py
         - src/motionhint/kitti.py
         - src/motionhint/trajectory.py
-        - src/motionhint/ssmvo
+        - src/motionhint/ssmvo/checkpoints.py
+        - src/motionhint/ssmvo/data.py
+        - src/motionhint/ssmvo/inference.py
+        - src/motionhint/ssmvo/layers.py
+        - src/motionhint/ssmvo/losses.py
+        - src/motionhint/ssmvo/networks.py
+        - src/motionhint/ssmvo/systems.py
         - models/pretrain/${item}
         - ${dataset.root}
       params:
@@ -170,7 +175,16 @@ stages:
       cmd: python stages/finetune.py --ablation ${key}
       deps:
         - stages/finetune.py
-        - src/motionhint/finetune.py
+        - src/motionhint/finetune/options.py
+        - src/motionhint/finetune/vectors.py
+        - src/motionhint/finetune/pose_manager.py
+        - src/motionhint/finetune/pseudo_labels.py
+        - src/motionhint/finetune/mlra.py
+        - src/motionhint/finetune/diagnostics.py
+        - src/motionhint/finetune/objective.py
+        - src/motionhint/finetune/fill.py
+        - src/motionhint/finetune/run.py
+        - src/motionhint/finetune/files.py
         - src/motionhint/seeds.py
         - src/motionhint/ppnet/model.py
         - src/motionhint/ppnet/labels.py

@@ -61,7 +61,10 @@ def main() -> int:
 
     import torch
 
-    from motionhint.finetune import MLRA, AblationConfig, MotionHint, PoseManager
+    from motionhint.finetune.mlra import MLRA
+    from motionhint.finetune.objective import MotionHint
+    from motionhint.finetune.options import AblationConfig
+    from motionhint.finetune.pose_manager import PoseManager
     from motionhint.ppnet.model import PPNet
     from motionhint.runtime import resolve_device, seed_everything
     from motionhint.ssmvo.data import TripletDataset

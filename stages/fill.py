@@ -44,7 +44,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
-    from motionhint import finetune as ft
+    from motionhint.finetune.fill import FILL_INFO, FillConfig, fill_identity, folder_digest, make_fill, write_fill
+    from motionhint.finetune.pose_manager import PoseManager
     from motionhint.config import get_section, load_params, to_dict
     from motionhint.errors import ParamsError
     from motionhint.fileio import atomic_dir
@@ -54,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.tracking import stage_run
 
     params = load_params(args.params)
-    cfg = ft.FillConfig.from_finetune(params.get("finetune"), "finetune")
+    cfg = FillConfig.from_finetune(params.get("finetune"), "finetune")
     num_threads = params.get("num_threads", 0)
     if isinstance(num_threads, bool) or not isinstance(num_threads, int):
         raise ParamsError(f"num_threads: expected an integer, got {num_threads!r}", args.params)
@@ -72,20 +73,20 @@ def run(args: argparse.Namespace) -> int:
     system = load_system(pre_dir, args.system)
     # frames decoded once and kept while the pass runs (the pose fill reads the sequences directly)
     dataset = TripletDataset(root, train_seqs, system.cfg.height, system.cfg.width, augment=False, cache=True)
-    identity = ft.fill_identity(args.system, dataset, cfg, device, ft.folder_digest(pre_dir))
+    identity = fill_identity(args.system, dataset, cfg, device, folder_digest(pre_dir))
     out_dir = Path(args.out) / args.system
     section = {"fill": to_dict(cfg), "dataset": {"root": root, "train_sequences": train_seqs}}
     with stage_run("fill", params=section, tags={"system": args.system}, all_params=params, dataset=root) as run:
         seed_everything(0)                   # deterministic kernels; the fill itself draws nothing
-        pm = ft.PoseManager.for_dataset(dataset)
+        pm = PoseManager.for_dataset(dataset)
         t0 = time.perf_counter()
-        stats = ft.make_fill(pm, system, dataset, cfg, device)
+        stats = make_fill(pm, system, dataset, cfg, device)
         with atomic_dir(out_dir) as tmp:
-            ft.write_fill(tmp, pm, stats, identity)
+            write_fill(tmp, pm, stats, identity)
         run.tag_output(out_dir)
         run.log_metrics({"fill": {"seconds": time.perf_counter() - t0, "entries_written": stats["entries_written"],
                                   "filled_fraction": stats["filled_fraction"], "pose_manager_mb": pm.nbytes / 2**20}})
-        run.log_artifact(out_dir / ft.FILL_INFO, "fill")
+        run.log_artifact(out_dir / FILL_INFO, "fill")
     print(f"fill@{args.system}: {cfg.fill} fill of {stats['entries_written']} entries "
           f"({stats['filled_fraction']:.3f} of the Pose Manager) in {stats['seconds']:.1f} s, {out_dir}",
           file=sys.stderr)

@@ -128,7 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
     try:
-        from motionhint import finetune as ft
+        from motionhint.finetune.files import ground_truth_poses, write_predictions
+        from motionhint.finetune.fill import FillConfig, fill_identity, folder_digest
+        from motionhint.finetune.options import AblationConfig, FinetuneConfig
+        from motionhint.finetune.run import run_finetune
+        from motionhint.seeds import seed_folder, write_seed_index
         from motionhint.fileio import atomic_dir, write_json
         from motionhint.runtime import configure_threads, resolve_device
         from motionhint.ssmvo.trainer import TrainingInterrupted
@@ -138,9 +142,8 @@ def main(argv: list[str] | None = None) -> int:
         if not isinstance(ablations, dict) or args.ablation not in ablations:
             known = ", ".join(sorted(ablations)) if isinstance(ablations, dict) else "none"
             raise ParamsError(f"ablations: no row '{args.ablation}' (known: {known})", args.params)
-        row = from_dict(ft.AblationConfig, get_section(params, f"ablations.{args.ablation}"),
-                        f"ablations.{args.ablation}")
-        cfg = from_dict(ft.FinetuneConfig, params.get("finetune"), "finetune")
+        row = from_dict(AblationConfig, get_section(params, f"ablations.{args.ablation}"), f"ablations.{args.ablation}")
+        cfg = from_dict(FinetuneConfig, params.get("finetune"), "finetune")
         seeds = cfg.seed_list(_int(params, "seed", 0, args.params))
         configure_threads(_int(params, "num_threads", 0, args.params))
         device = resolve_device(str(params.get("device", "auto")))
@@ -166,9 +169,9 @@ def main(argv: list[str] | None = None) -> int:
             centralize = centralize_mode(ppnet_info.get("centralize_mode", ppnet_info.get("centralize", True)))
         # the ground-truth row needs every training sequence's poses; the others use those that exist for the
         # label diagnostics (labels and predictions against the ground truth)
-        gt = (ft.ground_truth_poses(root, train_seqs, required=row.label_source == "ground_truth")
+        gt = (ground_truth_poses(root, train_seqs, required=row.label_source == "ground_truth")
               if row.motion_loss else None)
-        pre_digest = ft.folder_digest(pre_dir)
+        pre_digest = folder_digest(pre_dir)
         fill_dir = Path(args.fill) / row.system
         tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
                 "label_source": row.label_source, "motion_loss": row.motion_loss}
@@ -188,26 +191,26 @@ def main(argv: list[str] | None = None) -> int:
             key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
                                "seed": seed, "pretrain": pre_digest, "device": device.type})
             resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
-            fill_expect = ft.fill_identity(row.system, dataset, ft.FillConfig(cfg.fill, cfg.predict_batch), device,
-                                           pre_digest)
+            fill_expect = fill_identity(row.system, dataset, FillConfig(cfg.fill, cfg.predict_batch), device,
+                                        pre_digest)
             return model, dataset, settings, resume, fill_expect
 
         if not rank.is_main:      # another rank of a torchrun launch: train its slices, write nothing
             for index, seed in enumerate(seeds):
                 model, dataset, settings, resume, fill_expect = prepare(index, seed)
-                ft.run_finetune(model, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize,
-                                gt_poses=gt, out_dir=None, resume_dir=resume, device=device, tracker=None,
-                                progress=False, fill_dir=fill_dir, fill_expect=fill_expect)
+                run_finetune(model, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize,
+                             gt_poses=gt, out_dir=None, resume_dir=resume, device=device, tracker=None,
+                             progress=False, fill_dir=fill_dir, fill_expect=fill_expect)
             return 0
         records: dict[int, dict] = {}
         resumes: list[Path] = []
         # every seed runs from the same pre-trained model; the first keeps the single-seed layout, the others
-        # write models/finetune/<ablation>/seed-<s>/ (motionhint.finetune.seed_folder), all in one atomic folder
+        # write models/finetune/<ablation>/seed-<s>/ (motionhint.seeds.seed_folder), all in one atomic folder
         with atomic_dir(out_dir) as tmp:
             for index, seed in enumerate(seeds):
                 system, dataset, settings, resume, fill_expect = prepare(index, seed)
                 resumes.append(resume)
-                sub = ft.seed_folder(tmp, index, seed)
+                sub = seed_folder(tmp, index, seed)
                 sub.mkdir(parents=True, exist_ok=True)
                 logged = {"finetune": settings, "ablation": to_dict(row)}
                 with stage_run("finetune", params=logged, tags={**tags, "seed": seed}, all_params=params,
@@ -215,13 +218,13 @@ def main(argv: list[str] | None = None) -> int:
                     run.log_params({"seed": seed, "seeds": seeds, "dataset.root": root,
                                     "dataset.train_sequences": train_seqs, "height": height, "width": width,
                                     "centralize": centralize})
-                    res = ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model,
-                                          centralize=centralize, gt_poses=gt, out_dir=sub, resume_dir=resume,
-                                          device=device, tracker=run, progress=not args.no_progress,
-                                          fill_dir=fill_dir, fill_expect=fill_expect)
+                    res = run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model,
+                                       centralize=centralize, gt_poses=gt, out_dir=sub, resume_dir=resume,
+                                       device=device, tracker=run, progress=not args.no_progress,
+                                       fill_dir=fill_dir, fill_expect=fill_expect)
                     with torch.no_grad():
-                        predicted = ft.write_predictions(system, root, test_seqs, sub, height, width,
-                                                         cfg.predict_batch, device, cfg.depth_stride)
+                        predicted = write_predictions(system, root, test_seqs, sub, height, width,
+                                                      cfg.predict_batch, device, cfg.depth_stride)
                     summary = {"ablation": args.ablation, "row": to_dict(row), "finetune": settings,
                                "seed": seed, "height": height, "width": width, "centralize": centralize,
                                "pretrain": str(pre_dir), "test_sequences": predicted, **res.summary}
@@ -239,10 +242,10 @@ def main(argv: list[str] | None = None) -> int:
                     run.log_artifact(sub / "history.json", "finetune")
                     run.log_artifact(sub / "summary.json", "finetune")
                     # one seed: the folder is complete here (its hash is dvc.lock's); several: this seed's part
-                    final = ft.seed_folder(out_dir, index, seed)
+                    final = seed_folder(out_dir, index, seed)
                     run.tag_output(sub, kind="output" if len(seeds) == 1 else "seed_output", as_path=final)
                 _print_summary(args.ablation, seed if len(seeds) > 1 else None, res.summary)
-            ft.write_seed_index(tmp, seeds)
+            write_seed_index(tmp, seeds)
         write_json(Path(args.metrics) / f"{args.ablation}.json", seeds_metrics(records))
         for resume in resumes:
             shutil.rmtree(resume, ignore_errors=True)

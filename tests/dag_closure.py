@@ -22,6 +22,7 @@ EXEMPT: dict[str, str] = {
     "src/motionhint/__init__.py": "package docstring and __version__ only (checked: no other statement)",
     "src/motionhint/ssmvo/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/ppnet/__init__.py": "package docstring only (checked: no other statement)",
+    "src/motionhint/finetune/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/synthetic/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/errors.py": "exception classes: a failing stage writes nothing, so only error messages change",
     "src/motionhint/tracking.py": "MLflow runs, params, metrics and artifacts (never fatal, never a stage output)",

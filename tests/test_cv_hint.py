@@ -10,9 +10,12 @@ import torch
 
 from motionhint.config import from_dict
 from motionhint.errors import ParamsError
-from motionhint.finetune import (
-    CV_CONFIDENCE, MIRROR, MLRA, AblationConfig, MotionHint, PoseManager, constant_velocity_labels,
-)
+from motionhint.finetune.mlra import MLRA
+from motionhint.finetune.objective import MotionHint
+from motionhint.finetune.options import AblationConfig
+from motionhint.finetune.pose_manager import PoseManager
+from motionhint.finetune.pseudo_labels import CV_CONFIDENCE, constant_velocity_labels
+from motionhint.finetune.vectors import MIRROR
 from motionhint.reporting import ADDITION_MARK, build_table, to_latex, to_markdown
 
 H, W = 64, 64

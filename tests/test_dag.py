@@ -59,7 +59,7 @@ def test_fine_tunes_depend_on_their_systems_fill():
     fill = dvc["stages"]["fill"]
     assert fill["foreach"] == ["monodepth2", "scdepth"]
     assert fill["do"]["outs"] == ["models/fill/${item}"]
-    assert {"stages/fill.py", "src/motionhint/finetune.py", "models/pretrain/${item}",
+    assert {"stages/fill.py", "src/motionhint/finetune/fill.py", "models/pretrain/${item}",
             "${dataset.root}"} <= set(fill["do"]["deps"])
     assert {"finetune.fill", "finetune.predict_batch", "dataset.train_sequences", "device"} <= \
         set(fill["do"]["params"])

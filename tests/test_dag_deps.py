@@ -47,10 +47,20 @@ def test_fill_and_finetune_read_only_the_model_labels_and_checkpoints_of_ppnet()
     base = "src/motionhint/ppnet/"
     ppnet_mods = {s: {m for m in closure(ROOT / "stages" / f"{s}.py", set(EXEMPT)) if m.startswith(base)}
                   for s in ("fill", "finetune", "ppnet")}
-    assert ppnet_mods["fill"] == {base + "__init__.py", base + "model.py", base + "labels.py"}
-    assert ppnet_mods["finetune"] == ppnet_mods["fill"] | {base + "checkpoints.py"}
+    assert ppnet_mods["fill"] == set()
+    assert ppnet_mods["finetune"] == {base + "__init__.py", base + "model.py", base + "labels.py",
+                                      base + "checkpoints.py"}
     assert ppnet_mods["ppnet"] == {str(f.relative_to(ROOT)) for f in (ROOT / base).glob("*.py")}
     assert "src/motionhint/plots.py" not in closure(ROOT / "stages" / "finetune.py", set(EXEMPT))
+
+
+def test_fill_reads_none_of_the_motion_loss():
+    """The Pose Manager fill runs the pre-trained system only: a change to the labels, the motion loss, MLRA, the
+    diagnostics or the trainer reruns the fine-tunes, not the fills."""
+    fill = closure(ROOT / "stages" / "fill.py", set(EXEMPT))
+    assert {m for m in fill if m.startswith("src/motionhint/finetune/")} == {
+        f"src/motionhint/finetune/{m}.py" for m in ("__init__", "fill", "pose_manager", "vectors")}
+    assert "src/motionhint/ssmvo/trainer.py" not in fill
 
 
 def test_exemptions_hold():

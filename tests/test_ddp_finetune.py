@@ -21,7 +21,10 @@ WORKER = textwrap.dedent('''
     from pathlib import Path
     import numpy as np
     import torch
-    from motionhint.finetune import MLRA, AblationConfig, MotionHint, PoseManager
+    from motionhint.finetune.mlra import MLRA
+    from motionhint.finetune.objective import MotionHint
+    from motionhint.finetune.options import AblationConfig
+    from motionhint.finetune.pose_manager import PoseManager
     from motionhint.runtime import seed_everything
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import SystemConfig, build_system

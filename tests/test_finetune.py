@@ -13,11 +13,15 @@ import torch
 from motionhint import geometry as geo
 from motionhint.config import from_dict, load_params
 from motionhint.errors import ParamsError
-from motionhint.finetune import (
-    MIRROR, MLRA, AblationConfig, FinetuneConfig, MotionHint, PoseManager, centred_last_pose, combine_sources,
-    confidence_from_uncertainty, equalise_weights, ground_truth_labels, gt_target_in_centre, label_gate,
-    lambda_update, mirror, pair_errors,
+from motionhint.finetune.mlra import MLRA, equalise_weights, lambda_update
+from motionhint.finetune.objective import MotionHint
+from motionhint.finetune.options import AblationConfig, FinetuneConfig
+from motionhint.finetune.pose_manager import PoseManager
+from motionhint.finetune.pseudo_labels import (
+    centred_last_pose, combine_sources, confidence_from_uncertainty, ground_truth_labels, gt_target_in_centre,
+    label_gate, pair_errors,
 )
+from motionhint.finetune.vectors import MIRROR, mirror
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -530,7 +534,8 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, capsys, o
 def test_run_finetune_ground_truth_labels_scdepth_is_deterministic(tmp_kitti, tmp_path, one_thread):
     """The "w/o PPnet" row on SC-Depth with the pose-only fill: labels from the ground truth, and two runs
     with the same seed give the same numbers bit for bit."""
-    from motionhint.finetune import ground_truth_poses, run_finetune
+    from motionhint.finetune.files import ground_truth_poses
+    from motionhint.finetune.run import run_finetune
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import load_system
 
@@ -539,7 +544,8 @@ def test_run_finetune_ground_truth_labels_scdepth_is_deterministic(tmp_kitti, tm
     row = AblationConfig(system="scdepth", ppnet="unpaired", label_source="ground_truth")
     cfg = FinetuneConfig(train={"epochs": 1, "max_steps_per_epoch": 2, "batch_size": 4, "lr": 1e-4}, fill="pose",
                          predict_batch=8, mlra_samples=4)
-    from motionhint.finetune import FillConfig, PoseManager, fill_identity, folder_digest, make_fill, write_fill
+    from motionhint.finetune.fill import FillConfig, fill_identity, folder_digest, make_fill, write_fill
+    from motionhint.finetune.pose_manager import PoseManager
 
     runs = []
     fill_dir = tmp_path / "fill"
@@ -566,7 +572,7 @@ def test_run_finetune_ground_truth_labels_scdepth_is_deterministic(tmp_kitti, tm
 def test_loss_hook_ground_truth_labels_on_scdepth(tmp_kitti, one_thread):
     """With the true motions in the Pose Manager, the "w/o PPnet" label is the true motion, so the motion loss
     is the share-weighted distance of SC-Depth's predictions to the ground truth (c = 1)."""
-    from motionhint.finetune import ground_truth_poses
+    from motionhint.finetune.files import ground_truth_poses
     from motionhint.ssmvo.systems import SystemConfig, build_system
 
     root = tmp_kitti({"00": 30}, size=(H, W))
@@ -613,7 +619,7 @@ def test_extra_state_survives_a_weights_only_checkpoint(tmp_path):
 
 def test_pose_manager_fill_file_round_trip(tmp_path):
     from motionhint.errors import FormatError
-    from motionhint.finetune import load_pose_manager, save_pose_manager
+    from motionhint.finetune.fill import load_pose_manager, save_pose_manager
 
     pm = PoseManager({(0, 2): 30, (7, 2): 22})
     pm.set_motions(7, random_motions(21, seed=9), np.linspace(0.3, 0.4, 21))
@@ -633,7 +639,7 @@ def test_pose_manager_fill_file_round_trip(tmp_path):
 
 
 def test_fill_config_reads_only_its_keys_and_names_the_removed_cache():
-    from motionhint.finetune import FillConfig
+    from motionhint.finetune.fill import FillConfig
 
     cfg = FillConfig.from_finetune({"fill": "pose", "predict_batch": 3, "lr": "not the fill's", "train": {}})
     assert (cfg.fill, cfg.predict_batch) == ("pose", 3)
@@ -653,7 +659,7 @@ def test_fill_is_seed_independent_and_round_trips(tmp_kitti, tmp_path, kind, one
     """The fill stage's library function: the same model and frames give the same Pose Manager whatever the
     seed (so the fill's identity leaves the seed out), and what write_fill wrote read_fill loads unchanged."""
     from motionhint.errors import FormatError
-    from motionhint.finetune import FillConfig, fill_identity, folder_digest, make_fill, read_fill, write_fill
+    from motionhint.finetune.fill import FillConfig, fill_identity, folder_digest, make_fill, read_fill, write_fill
     from motionhint.runtime import seed_everything
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import load_system

@@ -10,7 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from motionhint.finetune import MLRA, AblationConfig, MotionHint, PoseManager
+from motionhint.finetune.mlra import MLRA
+from motionhint.finetune.objective import MotionHint
+from motionhint.finetune.options import AblationConfig
+from motionhint.finetune.pose_manager import PoseManager
 
 ROOT = Path(__file__).resolve().parents[1]
 S = 64
@@ -168,7 +171,7 @@ def recorded_sequence():
 
 def test_mlra_replays_the_authors_rule():
     from motionhint.config import from_dict
-    from motionhint.finetune import FinetuneConfig
+    from motionhint.finetune.options import FinetuneConfig
 
     cfg = from_dict(FinetuneConfig, {"mlra_samples": 50, "mlra_mode": "periodic", "mlra_lambda": 1.0,
                                      "mlra_lambda_slope": -1.0, "mlra_lambda_end": -2.0, "mlra_normalise": False},
@@ -280,7 +283,7 @@ def test_pretrain_imports_published_weights_unchanged(tmp_kitti, tmp_path, name)
 def test_baseline_rows_train_the_baseline_length():
     from motionhint.config import from_dict
     from motionhint.errors import ParamsError
-    from motionhint.finetune import FinetuneConfig
+    from motionhint.finetune.options import FinetuneConfig
 
     cfg = from_dict(FinetuneConfig, {"train": {"epochs": 20, "lr": 1e-7, "lr_milestones": [14]},
                                      "baseline_train": {"epochs": 80, "lr_milestones": [14, 29, 44, 59, 74]}},
@@ -426,7 +429,7 @@ def resolved_paper_values(params: dict) -> dict:
     import inspect
 
     from motionhint.config import from_dict, get_section, to_dict
-    from motionhint.finetune import FinetuneConfig
+    from motionhint.finetune.options import FinetuneConfig
     from motionhint.ppnet.labels import centralize_mode, centre_index
     from motionhint.ppnet.params import parse_ppnet_params
     from motionhint.ssmvo.data import TripletDataset

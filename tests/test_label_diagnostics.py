@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from motionhint import geometry as geo
-from motionhint.finetune import (
+from motionhint.finetune.diagnostics import (
     DIAG_FIELDS, LabelDiagnostics, diagnostics_from_sums, ground_truth_steps, rotation_errors_deg,
 )
 
@@ -125,7 +125,11 @@ def test_fine_tune_records_the_diagnostics(tmp_kitti):
     constant-velocity hint on true motions) and the predictions are compared with the ground truth."""
     import torch
 
-    from motionhint.finetune import MLRA, AblationConfig, MotionHint, PoseManager, ground_truth_poses
+    from motionhint.finetune.files import ground_truth_poses
+    from motionhint.finetune.mlra import MLRA
+    from motionhint.finetune.objective import MotionHint
+    from motionhint.finetune.options import AblationConfig
+    from motionhint.finetune.pose_manager import PoseManager
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import SystemConfig, build_system
 

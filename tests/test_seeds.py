@@ -13,7 +13,8 @@ import yaml
 
 from motionhint.config import from_dict
 from motionhint.errors import FormatError, ParamsError
-from motionhint.finetune import FinetuneConfig, read_seed_folders, seed_folder, write_seed_index
+from motionhint.finetune.options import FinetuneConfig
+from motionhint.seeds import read_seed_folders, seed_folder, write_seed_index
 from motionhint.reporting import build_table, load_table_inputs, over_seeds, seed_statistics, to_latex, to_markdown
 
 ROOT = Path(__file__).resolve().parents[1]
