@@ -31,7 +31,7 @@ stages:
       deps:
         - stages/import_trajectories.py
         - src/motionhint/importer.py
-        - src/motionhint/importer_cli.py
+        - src/motionhint/importer_io.py
         - src/motionhint/trajectory.py
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py

@@ -29,7 +29,7 @@ import numpy as np
 
 from motionhint import geometry as g
 from motionhint import importer
-from motionhint.importer_cli import import_file, segment_errors
+from motionhint.importer_io import import_file, segment_errors
 from motionhint.kitti import read_times
 from motionhint.trajectory import Trajectory, read_trajectory, write_trajectory
 

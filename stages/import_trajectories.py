@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         from motionhint.importer import trajectories_params
-        from motionhint.importer_cli import import_source, source_metrics
+        from motionhint.importer_io import import_source, source_metrics
         from motionhint.tracking import stage_run
 
         params = load_params(args.params)
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.source}: kept {len(report['kept'])} of {len(src.sequences)} sequences "
               f"({', '.join(report['kept']) or 'none'}); wrote {Path(tp.out) / args.source}")
     except MotionHintError as e:
-        from motionhint.importer_cli import README_SECTION
+        from motionhint.importer_io import README_SECTION
 
         print(f"error: {e}", file=sys.stderr)
         print(f"(how to point a source at your own SLAM trajectories: {README_SECTION})", file=sys.stderr)

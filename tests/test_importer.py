@@ -21,7 +21,7 @@ from motionhint import importer
 from motionhint.cli import main as cli_main
 from motionhint.errors import FormatError, MotionHintError, ParamsError
 from motionhint.importer import ImportParams, SourceParams, TrajectoriesParams
-from motionhint.importer_cli import import_file, import_source, read_keyframes
+from motionhint.importer_io import import_file, import_source, read_keyframes
 from motionhint.kitti import read_times, write_times
 from motionhint.trajectory import Trajectory, read_trajectory, write_trajectory
 

@@ -1,7 +1,7 @@
 """SLAM trajectories -> per-frame, segmented, quality-gated trajectories (pure logic, no I/O).
 
 The ``import_trajectories`` stage and the ``motionhint import-trajectories`` command read files and write
-results (see :mod:`motionhint.importer_cli`); everything they compute lives here:
+results (see :mod:`motionhint.importer_io`); everything they compute lives here:
 
 * **params** of the ``trajectories:`` section as strict dataclasses (:func:`trajectories_params`);
 * **association** of timestamps with the frames of a sequence (nearest ``times.txt`` entry within a

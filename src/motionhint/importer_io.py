@@ -9,17 +9,17 @@ through :mod:`motionhint.evaluation`, and writes results atomically:
   ``<out>/<source>/{NN.txt, segments.json, report.json}`` written as one atomic folder;
 * :func:`run_slam` - ORB-SLAM2's ``mono_kitti`` contract (``exe vocabulary settings sequence_dir``, writes
   ``KeyFrameTrajectory.txt`` in its working folder), run in a temporary folder with a timeout;
-* :func:`add_arguments` / :func:`run` - the ``import-trajectories`` subcommand.
+* :func:`source_metrics` - a source's figures for its metrics file.
+
+The ``import-trajectories`` subcommand (argument parsing) is :mod:`motionhint.cli.import_trajectories`.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import os
 import shutil
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -34,7 +34,7 @@ from motionhint.importer import ImportParams, QualityParams, TrajectoriesParams
 from motionhint.trajectory import Trajectory, detect_format, read_trajectory, write_trajectory
 
 __all__ = ["FileImport", "Keyframes", "read_keyframes", "import_file", "segment_errors", "import_source", "run_slam",
-           "sequence_times", "add_arguments", "run", "source_metrics"]
+           "sequence_times", "source_metrics", "errors_text", "README_SECTION"]
 
 # how many line numbers of unmatched stamps a report lists
 _MAX_LISTED_LINES = 20
@@ -398,7 +398,7 @@ def import_source(tp: TrajectoriesParams, name: str, out_root: str | Path | None
                 segments[seq] = [[int(a), int(b)] for a, b in result.segments]
                 log(f"{name}/{seq}: kept: {entry['frames_covered']}/{entry['frames']} frames "
                     f"({entry['coverage']:.1%}) in {len(result.segments)} segment(s)"
-                    + _err_text(entry.get("errors")))
+                    + errors_text(entry.get("errors")))
             else:
                 log(f"{name}/{seq}: dropped: {decision.reason}")
         kept = [s for s, e in sequences.items() if e["kept"]]
@@ -424,7 +424,7 @@ def import_source(tp: TrajectoriesParams, name: str, out_root: str | Path | None
     return report
 
 
-def _err_text(errs: dict[str, Any] | None) -> str:
+def errors_text(errs: dict[str, Any] | None) -> str:
     if not errs or errs.get("t_err_pct") is None and errs.get("ate_m") is None:
         return ""
     label = "diagnostic " if errs.get("ground_truth") == "diagnostic" else ""
@@ -460,63 +460,3 @@ def source_metrics(report: dict[str, Any]) -> dict[str, Any]:
 # ----------------------------------------------------------------------------------------------------------
 
 README_SECTION = "README.md, section 'Use your own SLAM trajectories'"
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    d_imp, d_q = ImportParams(), QualityParams()
-    parser.epilog = (f"To train the pipeline's PPnets on your own SLAM runs (a folder of KeyFrameTrajectory.txt, a "
-                     f"KITTI file per sequence, or a SLAM executable), see {README_SECTION}.")
-    parser.add_argument("--input", required=True, help="the trajectory file (e.g. KeyFrameTrajectory.txt)")
-    parser.add_argument("--format", default="auto", choices=importer.FORMATS,
-                        help="input format (default: auto, from the first data line)")
-    parser.add_argument("--times", help="the sequence's times.txt: needed for tum / euroc-ns timestamps; for kitti "
-                                        "formats it fixes the number of frames")
-    parser.add_argument("--out", required=True, help="output file: frame index + 3x4 pose a line, every covered frame")
-    parser.add_argument("--report", help="write the figures (coverage, segments, breaks, errors) to this JSON file")
-    parser.add_argument("--gt", help="ground-truth poses (kitti format) of the sequence: adds per-segment 7-DoF "
-                                     "t_err / r_err / ATE to the report")
-    parser.add_argument("--stamp-tolerance", type=float, default=d_imp.stamp_tolerance_s, metavar="S",
-                        help=f"seconds between a timestamp and its frame (default {d_imp.stamp_tolerance_s})")
-    parser.add_argument("--max-gap-frames", type=int, default=d_imp.max_gap_frames, metavar="N",
-                        help=f"split where poses are more than N frames apart (default {d_imp.max_gap_frames})")
-    parser.add_argument("--min-segment-frames", type=int, default=d_q.min_segment_frames, metavar="N",
-                        help=f"drop segments shorter than N frames (default {d_q.min_segment_frames})")
-
-
-def run(args: argparse.Namespace) -> int:
-    from motionhint.config import from_dict
-    from motionhint.kitti import read_times
-
-    from motionhint.errors import ParamsError
-
-    try:
-        imp = from_dict(ImportParams, {"stamp_tolerance_s": args.stamp_tolerance,
-                                       "max_gap_frames": args.max_gap_frames}, "option")
-        quality = from_dict(QualityParams, {"min_segment_frames": args.min_segment_frames}, "option")
-    except ParamsError as e:
-        msg = e.reason
-        for key, opt in (("option.stamp_tolerance_s", "--stamp-tolerance"), ("option.max_gap_frames", "--max-gap-frames"),
-                         ("option.min_segment_frames", "--min-segment-frames")):
-            msg = msg.replace(key, opt)
-        raise MotionHintError(msg) from None
-    frame_times = read_times(args.times) if args.times else None
-    fi = import_file(args.input, args.format, frame_times, imp, quality.min_segment_frames, args.times)
-    if not fi.result.segments:
-        longest = max((d["frames"][1] - d["frames"][0] + 1 for d in fi.report["dropped_segments"]), default=0)
-        raise FormatError(f"no segment of at least {quality.min_segment_frames} frames (longest: {longest} frames; "
-                          f"{len(fi.report['dropped_segments'])} segment(s) dropped): nothing written", args.input)
-    report = fi.report
-    if args.gt:
-        gt = read_trajectory(args.gt, "kitti")
-        errs = segment_errors(fi.result, gt, quality)
-        errs["ground_truth"] = "ground_truth"
-        errs["ground_truth_file"] = str(args.gt)
-        report["errors"] = errs
-    write_trajectory(args.out, fi.trajectory(), "kitti-indexed")
-    if args.report:
-        write_json(args.report, report)
-    print(f"{args.input}: {report['frames_covered']}/{report['frames']} frames ({report['coverage']:.1%}) in "
-          f"{len(report['segments'])} segment(s), {report['keyframes']} poses matched, "
-          f"{report['unmatched_stamps']} unmatched; wrote {args.out}" + _err_text(report.get("errors")),
-          file=sys.stdout)
-    return 0
