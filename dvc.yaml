@@ -10,6 +10,7 @@ stages:
       - src/motionhint/synthetic/orbslam_sim.py
       - src/motionhint/synthetic/params.py
       - src/motionhint/synthetic/render.py
+      - src/motionhint/synthetic/raster.py
       - src/motionhint/synthetic/world.py
       - src/motionhint/kitti.py
       - src/motionhint/trajectory.py

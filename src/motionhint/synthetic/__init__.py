@@ -5,6 +5,7 @@
                                            camera poses
 - :mod:`~motionhint.synthetic.motion_stats` motion statistics of pose sequences (how KITTI-like a drive is)
 - :mod:`~motionhint.synthetic.render`      per-pixel analytic ray casting with filtered procedural textures
+- :mod:`~motionhint.synthetic.raster`      ``remap_flat``: cv2.remap at flat coordinate arrays
 - :mod:`~motionhint.synthetic.orbslam_sim` simulated monocular ORB-SLAM2 keyframe trajectories (error model)
 - :mod:`~motionhint.synthetic.benchmark`   writes the dataset (KITTI layout) and the preview figure
 - :mod:`~motionhint.synthetic.params`      the ``synthesize:`` params section

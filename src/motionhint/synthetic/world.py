@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from motionhint.synthetic.raster import remap_flat
+
 # ---------------------------------------------------------------------------------------------------------------
 # road styles
 # ---------------------------------------------------------------------------------------------------------------
@@ -490,7 +492,6 @@ class GroundField:
         """Bilinear field values ``[K, 4]`` and nearest road index ``[K]`` at points ``xy [K, 2]``."""
         import cv2
 
-        from motionhint.synthetic.render import remap_flat
 
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if len(xy) == 1:
