@@ -476,6 +476,333 @@ def _new_epoch_acc() -> dict[str, Any]:
     return {"steps": 0, "loss_sum": 0.0, "terms_sum": {}, "seconds": 0.0, "samples": 0, "skipped": 0}
 
 
+class _Trainer:
+    """One run of :func:`train`, in named steps: :meth:`set_up`, :meth:`resume`, :meth:`run_epoch` (each step
+    :meth:`process_batch`, then :meth:`record_step`), :meth:`end_epoch`, :meth:`checkpoint` and :meth:`finish`.
+    The attributes are the state they share (and the checkpoint holds)."""
+
+    def __init__(self, system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str | Path | None,
+                 resume_dir: str | Path | None, device: Any, tracker: Any, loss_hook: Any, step_callback: Any,
+                 progress: bool, extra_state: Any):
+        self.system, self.dataset, self.cfg = system, dataset, cfg
+        self.out_dir, self.resume_dir, self.device, self.tracker = out_dir, resume_dir, device, tracker
+        self.loss_hook, self.step_callback, self.progress, self.extra_state = (loss_hook, step_callback, progress,
+                                                                               extra_state)
+        self.log_keys: list[str] | None = None
+        # tensors of the latest collectives stay referenced until the process group is gone: a gloo thread that
+        # releases the last reference of a Python-owned tensor needs the GIL, which the group's destructor holds
+        self.keep: collections.deque = collections.deque(maxlen=16)
+
+    # -- set-up ------------------------------------------------------------------------------------------------
+    def set_up(self) -> None:
+        """Process group, seeds, the batch sampler, the optimizer, the run's fingerprint and an empty history."""
+        import torch.distributed as dist
+
+        from motionhint.runtime import seed_everything
+
+        cfg = self.cfg
+        self.info = info = dist_info()
+        self.device, self.created_group = _init_distributed(info, _resolve(self.device))
+        seed_everything(cfg.seed)
+
+        n = len(self.dataset)
+        self.sampler = EpochBatchSampler(n, cfg.batch_size, cfg.seed, info.world_size, info.rank,
+                                         cfg.max_steps_per_epoch)
+        if self.sampler.steps_per_epoch < 1 and cfg.epochs > 0:
+            raise DatasetError(f"the dataset has {n} samples, fewer than one batch of {cfg.batch_size} x "
+                               f"{info.world_size} process(es)", getattr(self.dataset, "root", None))
+
+        self.system.to(self.device)
+        self.system.train()
+        self.params = [p for p in self.system.parameters() if p.requires_grad]
+        if not self.params:
+            raise MotionHintError("the system has no trainable parameters")
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
+
+        fingerprint = _fingerprint(cfg, self.system, n, info.world_size)
+        if info.distributed:      # every rank follows rank 0's weights (DDP broadcasts them), so its fingerprint
+            shared = [fingerprint]
+            dist.broadcast_object_list(shared, src=0)
+            fingerprint = shared[0]
+        self.fingerprint = fingerprint
+        self.history: dict[str, Any] = {"loss": [], "logs": [], "epochs": [], "resumed_at": [],
+                                        "world_size": info.world_size, "samples": n,
+                                        "steps_per_epoch": self.sampler.steps_per_epoch, "skipped_batches": 0}
+        self.start_epoch, self.start_step, self.global_step = 0, 0, 0
+        self.acc = _new_epoch_acc()
+        self.ckpt_path = Path(self.resume_dir) / CHECKPOINT_NAME if self.resume_dir is not None else None
+        self.main = info.is_main
+
+    def make_loader(self) -> None:
+        """The model the steps run (DDP around the system under torchrun) and the data loader."""
+        cfg, device = self.cfg, self.device
+        self.model: torch.nn.Module = self.system
+        if self.info.distributed:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            self.model = DDP(self.system, device_ids=[device.index] if device.type == "cuda" else None,
+                             find_unused_parameters=True)
+
+        if cfg.num_workers > 0:
+            from motionhint.ssmvo.data import prepare_fork
+
+            prepare_fork()
+        self.loader = DataLoader(
+            self.dataset, batch_sampler=self.sampler, num_workers=cfg.num_workers,
+            pin_memory=device.type == "cuda", persistent_workers=cfg.num_workers > 0,
+            worker_init_fn=_worker_init if cfg.num_workers > 0 else None,
+            generator=torch.Generator().manual_seed(cfg.seed), prefetch_factor=2 if cfg.num_workers > 0 else None)
+
+    def close_loader(self) -> None:
+        """Stop persistent workers now rather than at garbage collection."""
+        it = getattr(self.loader, "_iterator", None)
+        if it is not None and hasattr(it, "_shutdown_workers"):
+            it._shutdown_workers()
+        del self.loader
+
+    # -- checkpoint and resume ---------------------------------------------------------------------------------
+    def checkpoint(self, epoch: int, step_in_epoch: int) -> None:
+        """``last.pt`` at position (``epoch``, ``step_in_epoch``): rank 0 only, nothing without a resume_dir."""
+        if self.ckpt_path is None or not self.main:
+            return
+        cfg = self.cfg
+        _save_checkpoint(self.ckpt_path, {
+            "version": CHECKPOINT_VERSION, "fingerprint": self.fingerprint,
+            "model": self.system.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "scheduler": {"epoch": epoch, "lr": lr_at(cfg, epoch), "milestones": list(cfg.lr_milestones),
+                          "gamma": cfg.lr_gamma},
+            "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": self.global_step,
+            "rng": _rng_state(), "history": self.history, "epoch_acc": self.acc,
+            "extra": self.extra_state.state_dict() if self.extra_state is not None else None,
+            "config": to_dict(cfg),
+        })
+
+    def resume(self) -> None:
+        """Continue from ``last.pt`` where it exists and was saved by this run (same fingerprint)."""
+        path = self.ckpt_path
+        if path is None or not path.exists():
+            return
+        ck = _load_checkpoint(path)
+        if ck.get("fingerprint") != self.fingerprint:
+            if self.main:
+                print(f"warning: {path}: saved by a run with other settings or starting weights; "
+                      "starting afresh", file=sys.stderr)
+            return
+        try:
+            self.system.load_state_dict(ck["model"])
+            self.optimizer.load_state_dict(ck["optimizer"])
+        except (RuntimeError, KeyError, ValueError) as e:
+            raise CheckpointError(f"does not fit this system: {str(e)[:300]}", path) from None
+        if self.extra_state is not None and ck.get("extra") is not None:
+            self.extra_state.load_state_dict(ck["extra"])
+        _set_rng_state(ck["rng"])
+        self.history = ck["history"]
+        self.start_epoch, self.start_step = int(ck["epoch"]), int(ck["step_in_epoch"])
+        self.global_step = int(ck["global_step"])
+        self.acc = ck["epoch_acc"]
+        self.history["resumed_at"].append(self.global_step)
+        if self.main:
+            print(f"resuming from {path} (epoch {self.start_epoch + 1}, step {self.start_step}, "
+                  f"global step {self.global_step})", file=sys.stderr)
+
+    # -- one epoch ---------------------------------------------------------------------------------------------
+    def run_epoch(self, epoch: int, stop: "_StopFlag") -> None:
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        lr = lr_at(cfg, epoch)
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+        first = self.start_step if epoch == self.start_epoch else 0
+        if epoch != self.start_epoch:
+            self.acc = _new_epoch_acc()
+        self.sampler.set_epoch(epoch, first)
+        if hasattr(self.dataset, "set_epoch"):
+            self.dataset.set_epoch(epoch)
+        bar = tqdm(total=self.sampler.steps_per_epoch, initial=first, desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                   disable=not (self.progress and self.main), dynamic_ncols=True, leave=False, file=sys.stderr)
+        self._t_prev = time.perf_counter()
+        for step_in_epoch, batch in enumerate(self.loader, start=first):
+            batch, output, total, hook_logs, skip = self.process_batch(batch, epoch, step_in_epoch)
+            reduced, stop_now = self.record_step(output, total, hook_logs, skip, epoch, lr, step_in_epoch > first,
+                                                 stop)
+            bar.update(1)
+            if self.main:
+                bar.set_postfix(loss=f"{reduced['loss']:.4f}", refresh=False)
+            if stop_now:
+                self.checkpoint(epoch, step_in_epoch + 1)
+                bar.close()
+                where = f"{self.ckpt_path}" if self.ckpt_path is not None else "nowhere (no resume_dir)"
+                raise TrainingInterrupted(
+                    f"training stopped by {stop.name} at epoch {epoch + 1}, step {step_in_epoch + 1} "
+                    f"(global step {self.global_step}); state saved to {where}; run again to resume",
+                    stop.signum if stop.signum is not None else int(signal.SIGTERM))
+            if (cfg.checkpoint_every and self.global_step % cfg.checkpoint_every == 0
+                    and step_in_epoch + 1 < self.sampler.steps_per_epoch):   # the epoch's end saves anyway
+                self.checkpoint(epoch, step_in_epoch + 1)
+        bar.close()
+        self.end_epoch(epoch, lr)
+
+    # -- one step ----------------------------------------------------------------------------------------------
+    def process_batch(self, batch: dict[str, Any], epoch: int, step_in_epoch: int) -> tuple[Any, ...]:
+        """Forward, the total loss (the hook's or the system's), backward and the optimizer step (unless the
+        batch is skipped), then the step callback. Returns ``(batch, output, total, hook_logs, skipped)``."""
+        import torch.distributed as dist
+
+        cfg, info = self.cfg, self.info
+        torch.manual_seed(step_seed(cfg.seed, epoch, step_in_epoch, info.rank))
+        batch = to_device(batch, self.device)
+        output = self.model(batch)
+        if self.loss_hook is not None:
+            total, hook_logs = self.loss_hook(batch, output, self.global_step)
+        else:
+            total, hook_logs = output.loss, {}
+        skip = total is None
+        if info.distributed:      # skipped only where every rank skips (DDP needs every backward)
+            flag = torch.tensor([0.0 if skip else 1.0], dtype=torch.float64)
+            self.keep.append(flag)
+            dist.all_reduce(flag)
+            if skip and float(flag[0]) > 0:
+                total, skip = output.loss * 0.0, False
+        if not skip and not torch.isfinite(total.detach()).all():
+            raise MotionHintError(f"the training loss became {float(total.detach())} at epoch "
+                                  f"{epoch + 1}, step {step_in_epoch} (global step {self.global_step})")
+        if not skip:
+            self.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+            self.optimizer.step()
+        elif info.distributed:    # every rank skips: release DDP's pending reduction, no step
+            self.optimizer.zero_grad(set_to_none=True)
+            (output.loss * 0.0).backward()
+        if self.step_callback is not None:
+            self.step_callback(batch, output, self.global_step)
+        return batch, output, total, hook_logs, skip
+
+    def record_step(self, output: Any, total: Any, hook_logs: Any, skip: bool, epoch: int, lr: float,
+                    timed: bool, stop: "_StopFlag") -> tuple[dict[str, float], bool]:
+        """One collective per step (the losses averaged over ranks, and the stop flag), the epoch's sums, the
+        history and the tracker's step metrics; advances the global step. Returns the averaged values and
+        whether any rank was asked to stop. ``timed``: the step counts towards the epoch's speed (not the
+        first of a segment, which waits for worker start-up)."""
+        import torch.distributed as dist
+
+        cfg, info, acc, history = self.cfg, self.info, self.acc, self.history
+        values = {"loss": 0.0 if skip else float(total.detach().float().cpu()),
+                  "skipped": 1.0 if skip else 0.0}
+        for k, v in dict(getattr(output, "terms", {}) or {}).items():
+            s = _scalar(v)
+            if s is not None:
+                values[f"{k}"] = s
+        for k, v in dict(hook_logs or {}).items():
+            s = _scalar(v)
+            if s is not None:
+                values[f"{k}"] = s
+        if self.log_keys is None:
+            self.log_keys = sorted(values)
+        log_keys = self.log_keys
+        vec = torch.tensor([values.get(k, 0.0) for k in log_keys] + [1.0 if stop.set else 0.0],
+                           dtype=torch.float64)
+        if info.distributed:
+            self.keep.append(vec)
+            dist.all_reduce(vec)          # gloo / nccl: sum
+            vec[:-1] /= info.world_size
+        reduced = {k: float(vec[i]) for i, k in enumerate(log_keys)}
+        stop_now = float(vec[-1]) > 0
+
+        now = time.perf_counter()
+        dt = now - self._t_prev
+        self._t_prev = now
+        acc["steps"] += 1
+        if skip:
+            acc["skipped"] = acc.get("skipped", 0) + 1
+            history["skipped_batches"] = history.get("skipped_batches", 0) + 1
+        else:
+            acc["loss_sum"] += reduced["loss"]
+        for k, v in reduced.items():
+            if k not in ("loss", "skipped"):
+                acc["terms_sum"][k] = acc["terms_sum"].get(k, 0.0) + v
+        if timed:
+            acc["seconds"] += dt
+            acc["samples"] += cfg.batch_size * info.world_size
+        history["loss"].append(float("nan") if skip else reduced["loss"])
+        self.global_step += 1
+        global_step, tracker = self.global_step, self.tracker
+        if global_step % cfg.log_every == 0:
+            entry = {"step": global_step, "epoch": epoch, "lr": lr, **reduced}
+            history["logs"].append(entry)
+            if tracker is not None and self.main:
+                tracker.log_metrics({f"train/{k}": v for k, v in reduced.items()} | {"train/lr": lr},
+                                    step=global_step)
+        if (cfg.disp_image_every and tracker is not None and self.main
+                and global_step % cfg.disp_image_every == 0 and getattr(output, "disp", None) is not None):
+            tracker.log_image(disparity_image(output.disp[0]), "disparity", step=global_step)
+        return reduced, stop_now
+
+    def end_epoch(self, epoch: int, lr: float) -> None:
+        """The epoch's summary (history, tracker, one line on the log), then the checkpoint at its end."""
+        cfg, acc = self.cfg, self.acc
+        steps = max(1, acc["steps"])
+        skipped = int(acc.get("skipped", 0))
+        summary = {"epoch": epoch, "lr": lr, "steps": acc["steps"], "skipped_batches": skipped,
+                   "loss": (acc["loss_sum"] / (acc["steps"] - skipped)) if acc["steps"] > skipped
+                   else None,
+                   **{k: v / steps for k, v in sorted(acc["terms_sum"].items())},
+                   "seconds": acc["seconds"],
+                   "samples_per_s": (acc["samples"] / acc["seconds"]) if acc["seconds"] > 0 else None}
+        self.history["epochs"].append(summary)
+        if self.tracker is not None and self.main:
+            self.tracker.log_metrics({f"epoch/{k}": v for k, v in summary.items()
+                                      if k != "epoch" and v is not None}, step=self.global_step)
+        if self.main and self.progress:
+            sps = summary["samples_per_s"]
+            loss_txt = "-" if summary["loss"] is None else f"{summary['loss']:.5f}"
+            print(f"epoch {epoch + 1}/{cfg.epochs}: loss {loss_txt}, lr {lr:.2e}"
+                  + (f", {skipped} batch(es) skipped" if skipped else "")
+                  + (f", {sps:.2f} samples/s" if sps else ""), file=sys.stderr)
+        self.acc = _new_epoch_acc()
+        self.checkpoint(epoch + 1, 0)
+        self.start_step = 0
+
+    # -- the end -----------------------------------------------------------------------------------------------
+    def finish(self) -> dict[str, Any]:
+        """Every rank ends with rank 0's model; rank 0 saves the system and the history. Returns the history."""
+        import torch.distributed as dist
+
+        history, system, info = self.history, self.system, self.info
+        history["global_step"] = self.global_step
+        history["final"] = dict(history["epochs"][-1]) if history["epochs"] else {}
+        system.eval()
+        if info.distributed:
+            # every rank ends with rank 0's model: the batch-norm statistics of the last step are per rank
+            with torch.no_grad():
+                for buf in system.buffers():
+                    dist.broadcast(buf, src=0)
+                sums = torch.stack([p.detach().double().sum() for p in system.parameters()])
+                lo, hi = sums.clone(), sums.clone()
+                self.keep.extend([lo, hi])
+                dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+                dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+            history["ranks_agree"] = bool(torch.equal(lo, hi))
+            if not history["ranks_agree"]:
+                raise MotionHintError("the processes' weights diverged during distributed training")
+            dist.barrier()
+            del self.model            # the DDP reducer goes first, while the group is still registered
+            gc.collect()
+        if self.out_dir is not None and self.main:
+            out = Path(self.out_dir)
+            out.mkdir(parents=True, exist_ok=True)
+            system.save(out, epoch=len(history["epochs"]))
+            write_json(out / HISTORY_NAME, _jsonable(history))
+        if info.distributed:
+            dist.barrier()
+            if self.created_group:
+                dist.destroy_process_group()
+            self.keep.clear()
+        return history
+
+
 def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str | Path | None = None,
           resume_dir: str | Path | None = None, device: Any = "auto", tracker: Any = None,
           loss_hook: Callable[[dict, Any, int], tuple[torch.Tensor, dict]] | None = None,
@@ -488,269 +815,18 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
     ``extra_state``: an object with ``state_dict()`` / ``load_state_dict(d)`` (tensors, numbers, strings,
     lists and dicts only) saved with and restored from the checkpoint.
     """
-    import torch.distributed as dist
-    from tqdm import tqdm
-
-    from motionhint.runtime import seed_everything
-
-    info = dist_info()
-    device = _resolve(device)
-    device, created_group = _init_distributed(info, device)
-    seed_everything(cfg.seed)
-
-    n = len(dataset)
-    sampler = EpochBatchSampler(n, cfg.batch_size, cfg.seed, info.world_size, info.rank, cfg.max_steps_per_epoch)
-    if sampler.steps_per_epoch < 1 and cfg.epochs > 0:
-        raise DatasetError(f"the dataset has {n} samples, fewer than one batch of {cfg.batch_size} x "
-                           f"{info.world_size} process(es)", getattr(dataset, "root", None))
-
-    system.to(device)
-    system.train()
-    params = [p for p in system.parameters() if p.requires_grad]
-    if not params:
-        raise MotionHintError("the system has no trainable parameters")
-    optimizer = torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
-
-    fingerprint = _fingerprint(cfg, system, n, info.world_size)
-    if info.distributed:      # every rank follows rank 0's weights (DDP broadcasts them), so its fingerprint
-        shared = [fingerprint]
-        dist.broadcast_object_list(shared, src=0)
-        fingerprint = shared[0]
-    history: dict[str, Any] = {"loss": [], "logs": [], "epochs": [], "resumed_at": [],
-                               "world_size": info.world_size, "samples": n,
-                               "steps_per_epoch": sampler.steps_per_epoch, "skipped_batches": 0}
-    start_epoch, start_step, global_step = 0, 0, 0
-    acc = _new_epoch_acc()
-    ckpt_path = Path(resume_dir) / CHECKPOINT_NAME if resume_dir is not None else None
-    main = info.is_main
-
-    if ckpt_path is not None and ckpt_path.exists():
-        ck = _load_checkpoint(ckpt_path)
-        if ck.get("fingerprint") != fingerprint:
-            if main:
-                print(f"warning: {ckpt_path}: saved by a run with other settings or starting weights; "
-                      "starting afresh", file=sys.stderr)
-        else:
-            try:
-                system.load_state_dict(ck["model"])
-                optimizer.load_state_dict(ck["optimizer"])
-            except (RuntimeError, KeyError, ValueError) as e:
-                raise CheckpointError(f"does not fit this system: {str(e)[:300]}", ckpt_path) from None
-            if extra_state is not None and ck.get("extra") is not None:
-                extra_state.load_state_dict(ck["extra"])
-            _set_rng_state(ck["rng"])
-            history = ck["history"]
-            start_epoch, start_step = int(ck["epoch"]), int(ck["step_in_epoch"])
-            global_step = int(ck["global_step"])
-            acc = ck["epoch_acc"]
-            history["resumed_at"].append(global_step)
-            if main:
-                print(f"resuming from {ckpt_path} (epoch {start_epoch + 1}, step {start_step}, "
-                      f"global step {global_step})", file=sys.stderr)
-
-    model: torch.nn.Module = system
-    if info.distributed:
-        from torch.nn.parallel import DistributedDataParallel as DDP
-
-        model = DDP(system, device_ids=[device.index] if device.type == "cuda" else None,
-                    find_unused_parameters=True)
-
-    if cfg.num_workers > 0:
-        from motionhint.ssmvo.data import prepare_fork
-
-        prepare_fork()
-    loader = DataLoader(
-        dataset, batch_sampler=sampler, num_workers=cfg.num_workers, pin_memory=device.type == "cuda",
-        persistent_workers=cfg.num_workers > 0, worker_init_fn=_worker_init if cfg.num_workers > 0 else None,
-        generator=torch.Generator().manual_seed(cfg.seed), prefetch_factor=2 if cfg.num_workers > 0 else None)
-
-    def checkpoint(epoch: int, step_in_epoch: int) -> None:
-        if ckpt_path is None or not main:
-            return
-        _save_checkpoint(ckpt_path, {
-            "version": CHECKPOINT_VERSION, "fingerprint": fingerprint,
-            "model": system.state_dict(), "optimizer": optimizer.state_dict(),
-            "scheduler": {"epoch": epoch, "lr": lr_at(cfg, epoch), "milestones": list(cfg.lr_milestones),
-                          "gamma": cfg.lr_gamma},
-            "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": global_step,
-            "rng": _rng_state(), "history": history, "epoch_acc": acc,
-            "extra": extra_state.state_dict() if extra_state is not None else None,
-            "config": to_dict(cfg),
-        })
-
-    log_keys: list[str] | None = None
-    # tensors of the latest collectives stay referenced until the process group is gone: a gloo thread that
-    # releases the last reference of a Python-owned tensor needs the GIL, which the group's destructor holds
-    keep: collections.deque = collections.deque(maxlen=16)
+    run = _Trainer(system, dataset, cfg, out_dir, resume_dir, device, tracker, loss_hook, step_callback, progress,
+                   extra_state)
+    run.set_up()
+    run.resume()
+    run.make_loader()
     with _StopFlag() as stop:
         try:
-            for epoch in range(start_epoch, cfg.epochs):
-                lr = lr_at(cfg, epoch)
-                for g in optimizer.param_groups:
-                    g["lr"] = lr
-                first = start_step if epoch == start_epoch else 0
-                if epoch != start_epoch:
-                    acc = _new_epoch_acc()
-                sampler.set_epoch(epoch, first)
-                if hasattr(dataset, "set_epoch"):
-                    dataset.set_epoch(epoch)
-                bar = tqdm(total=sampler.steps_per_epoch, initial=first, desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                           disable=not (progress and main), dynamic_ncols=True, leave=False, file=sys.stderr)
-                t_prev = time.perf_counter()
-                step_in_epoch = first
-                for step_in_epoch, batch in enumerate(loader, start=first):
-                    torch.manual_seed(step_seed(cfg.seed, epoch, step_in_epoch, info.rank))
-                    batch = to_device(batch, device)
-                    output = model(batch)
-                    if loss_hook is not None:
-                        total, hook_logs = loss_hook(batch, output, global_step)
-                    else:
-                        total, hook_logs = output.loss, {}
-                    skip = total is None
-                    if info.distributed:      # skipped only where every rank skips (DDP needs every backward)
-                        flag = torch.tensor([0.0 if skip else 1.0], dtype=torch.float64)
-                        keep.append(flag)
-                        dist.all_reduce(flag)
-                        if skip and float(flag[0]) > 0:
-                            total, skip = output.loss * 0.0, False
-                    if not skip and not torch.isfinite(total.detach()).all():
-                        raise MotionHintError(f"the training loss became {float(total.detach())} at epoch "
-                                              f"{epoch + 1}, step {step_in_epoch} (global step {global_step})")
-                    if not skip:
-                        optimizer.zero_grad(set_to_none=True)
-                        total.backward()
-                        if cfg.grad_clip > 0:
-                            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                        optimizer.step()
-                    elif info.distributed:    # every rank skips: release DDP's pending reduction, no step
-                        optimizer.zero_grad(set_to_none=True)
-                        (output.loss * 0.0).backward()
-                    if step_callback is not None:
-                        step_callback(batch, output, global_step)
-
-                    # one collective per step: the losses (averaged over ranks) and the stop flag
-                    values = {"loss": 0.0 if skip else float(total.detach().float().cpu()),
-                              "skipped": 1.0 if skip else 0.0}
-                    for k, v in dict(getattr(output, "terms", {}) or {}).items():
-                        s = _scalar(v)
-                        if s is not None:
-                            values[f"{k}"] = s
-                    for k, v in dict(hook_logs or {}).items():
-                        s = _scalar(v)
-                        if s is not None:
-                            values[f"{k}"] = s
-                    if log_keys is None:
-                        log_keys = sorted(values)
-                    vec = torch.tensor([values.get(k, 0.0) for k in log_keys] + [1.0 if stop.set else 0.0],
-                                       dtype=torch.float64)
-                    if info.distributed:
-                        keep.append(vec)
-                        dist.all_reduce(vec)          # gloo / nccl: sum
-                        vec[:-1] /= info.world_size
-                    reduced = {k: float(vec[i]) for i, k in enumerate(log_keys)}
-                    stop_now = float(vec[-1]) > 0
-
-                    now = time.perf_counter()
-                    dt = now - t_prev
-                    t_prev = now
-                    acc["steps"] += 1
-                    if skip:
-                        acc["skipped"] = acc.get("skipped", 0) + 1
-                        history["skipped_batches"] = history.get("skipped_batches", 0) + 1
-                    else:
-                        acc["loss_sum"] += reduced["loss"]
-                    for k, v in reduced.items():
-                        if k not in ("loss", "skipped"):
-                            acc["terms_sum"][k] = acc["terms_sum"].get(k, 0.0) + v
-                    if step_in_epoch > first:        # the first step of a segment waits for worker start-up
-                        acc["seconds"] += dt
-                        acc["samples"] += cfg.batch_size * info.world_size
-                    history["loss"].append(float("nan") if skip else reduced["loss"])
-                    global_step += 1
-                    bar.update(1)
-                    if main:
-                        bar.set_postfix(loss=f"{reduced['loss']:.4f}", refresh=False)
-                    if global_step % cfg.log_every == 0:
-                        entry = {"step": global_step, "epoch": epoch, "lr": lr, **reduced}
-                        history["logs"].append(entry)
-                        if tracker is not None and main:
-                            tracker.log_metrics({f"train/{k}": v for k, v in reduced.items()} | {"train/lr": lr},
-                                                step=global_step)
-                    if (cfg.disp_image_every and tracker is not None and main
-                            and global_step % cfg.disp_image_every == 0 and getattr(output, "disp", None) is not None):
-                        tracker.log_image(disparity_image(output.disp[0]), "disparity", step=global_step)
-
-                    if stop_now:
-                        checkpoint(epoch, step_in_epoch + 1)
-                        bar.close()
-                        where = f"{ckpt_path}" if ckpt_path is not None else "nowhere (no resume_dir)"
-                        raise TrainingInterrupted(
-                            f"training stopped by {stop.name} at epoch {epoch + 1}, step {step_in_epoch + 1} "
-                            f"(global step {global_step}); state saved to {where}; run again to resume",
-                            stop.signum if stop.signum is not None else int(signal.SIGTERM))
-                    if (cfg.checkpoint_every and global_step % cfg.checkpoint_every == 0
-                            and step_in_epoch + 1 < sampler.steps_per_epoch):   # the epoch's end saves anyway
-                        checkpoint(epoch, step_in_epoch + 1)
-                bar.close()
-
-                steps = max(1, acc["steps"])
-                skipped = int(acc.get("skipped", 0))
-                summary = {"epoch": epoch, "lr": lr, "steps": acc["steps"], "skipped_batches": skipped,
-                           "loss": (acc["loss_sum"] / (acc["steps"] - skipped)) if acc["steps"] > skipped
-                           else None,
-                           **{k: v / steps for k, v in sorted(acc["terms_sum"].items())},
-                           "seconds": acc["seconds"],
-                           "samples_per_s": (acc["samples"] / acc["seconds"]) if acc["seconds"] > 0 else None}
-                history["epochs"].append(summary)
-                if tracker is not None and main:
-                    tracker.log_metrics({f"epoch/{k}": v for k, v in summary.items()
-                                         if k != "epoch" and v is not None}, step=global_step)
-                if main and progress:
-                    sps = summary["samples_per_s"]
-                    loss_txt = "-" if summary["loss"] is None else f"{summary['loss']:.5f}"
-                    print(f"epoch {epoch + 1}/{cfg.epochs}: loss {loss_txt}, lr {lr:.2e}"
-                          + (f", {skipped} batch(es) skipped" if skipped else "")
-                          + (f", {sps:.2f} samples/s" if sps else ""), file=sys.stderr)
-                acc = _new_epoch_acc()
-                checkpoint(epoch + 1, 0)
-                start_step = 0
+            for epoch in range(run.start_epoch, cfg.epochs):
+                run.run_epoch(epoch, stop)
         finally:
-            # stop persistent workers now rather than at garbage collection
-            it = getattr(loader, "_iterator", None)
-            if it is not None and hasattr(it, "_shutdown_workers"):
-                it._shutdown_workers()
-            del loader
-
-    history["global_step"] = global_step
-    history["final"] = dict(history["epochs"][-1]) if history["epochs"] else {}
-    system.eval()
-    if info.distributed:
-        # every rank ends with rank 0's model: the batch-norm statistics of the last step are per rank
-        with torch.no_grad():
-            for buf in system.buffers():
-                dist.broadcast(buf, src=0)
-            sums = torch.stack([p.detach().double().sum() for p in system.parameters()])
-            lo, hi = sums.clone(), sums.clone()
-            keep.extend([lo, hi])
-            dist.all_reduce(lo, op=dist.ReduceOp.MIN)
-            dist.all_reduce(hi, op=dist.ReduceOp.MAX)
-        history["ranks_agree"] = bool(torch.equal(lo, hi))
-        if not history["ranks_agree"]:
-            raise MotionHintError("the processes' weights diverged during distributed training")
-        dist.barrier()
-        del model                 # the DDP reducer goes first, while the group is still registered
-        gc.collect()
-    if out_dir is not None and main:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        system.save(out, epoch=len(history["epochs"]))
-        write_json(out / HISTORY_NAME, _jsonable(history))
-    if info.distributed:
-        dist.barrier()
-        if created_group:
-            dist.destroy_process_group()
-        keep.clear()
-    return history
+            run.close_loader()
+    return run.finish()
 
 
 def _worker_init(worker_id: int) -> None:
