@@ -269,10 +269,10 @@ def test_windows_never_cross_segment_boundaries(tmp_path):
     assert np.abs(ws.inputs[..., :3]).max() < 5.0 and np.abs(ws.targets[:, :3]).max() < 5.0
 
 
-def test_missing_sequences_are_skipped_with_a_warning_and_none_left_is_an_error(tmp_path):
+def test_missing_sequences_are_skipped_with_a_warning_and_none_left_is_an_error(tmp_path, caplog):
     write_source(tmp_path / "traj", "slam", {"11": [(0, 59)]})
-    with pytest.warns(UserWarning, match="slam/14"):
-        segs, skipped = load_segments([SetupEntry("slam", ["11", "14"])], tmp_path, tmp_path / "traj")
+    segs, skipped = load_segments([SetupEntry("slam", ["11", "14"])], tmp_path, tmp_path / "traj")
+    assert [r.levelname for r in caplog.records if "slam/14" in r.getMessage()] == ["WARNING"]
     assert len(segs) == 1 and len(skipped) == 1
     params = tiny_params({"v": {"setup": [{"source": "slam", "sequences": ["14", "15"]}],
                                 "scale_augmentation": False}})
@@ -298,10 +298,10 @@ def test_bad_segments_are_reported_with_the_file(tmp_path):
         load_segments([SetupEntry("slam", ["11"])], tmp_path, tmp_path)
 
 
-def test_ground_truth_through_the_kitti_reader(tmp_kitti):
+def test_ground_truth_through_the_kitti_reader(tmp_kitti, caplog):
     root = tmp_kitti(sequences={"00": 30, "09": 25}, gt=("00", "09"))
-    with pytest.warns(UserWarning, match="ground_truth/01"):
-        segs, skipped = load_segments([SetupEntry("ground_truth", ["00", "09", "01"])], root)
+    segs, skipped = load_segments([SetupEntry("ground_truth", ["00", "09", "01"])], root)
+    assert [r.levelname for r in caplog.records if "ground_truth/01" in r.getMessage()] == ["WARNING"]
     assert [s.name for s in segs] == ["ground_truth/00", "ground_truth/09"] and len(skipped) == 1
     assert len(make_windows(segs, 20)) == 10 + 5
 

@@ -363,23 +363,26 @@ def test_resume_after_crash_from_step_checkpoint(root, tmp_path):
     _assert_same_state(ref_sys.state_dict(), third.state_dict())
 
 
-def test_mismatched_or_corrupt_checkpoint(root, tmp_path, capsys, monkeypatch):
+def test_mismatched_or_corrupt_checkpoint(root, tmp_path, caplog, monkeypatch):
     ds = _dataset(root)
     res = tmp_path / "resume"
     train(_system(), ds, _cfg(epochs=1, max_steps_per_epoch=1), resume_dir=res, device="cpu", progress=False)
     # another batch size: the old state does not apply; a fresh run starts (here: with nothing to do)
     hist = train(_system(), ds, _cfg(epochs=0, batch_size=1), resume_dir=res, device="cpu", progress=False)
-    assert hist["resumed_at"] == [] and "other settings or starting weights; starting afresh" in capsys.readouterr().err
+    assert hist["resumed_at"] == [] and "other settings or starting weights; starting afresh" in caplog.text
+    caplog.clear()
     # other starting weights (another seed, another init_from): not this run's state either
     hist = train(_system(seed=1), ds, _cfg(epochs=0), resume_dir=res, device="cpu", progress=False)
-    assert hist["resumed_at"] == [] and "starting afresh" in capsys.readouterr().err
+    assert hist["resumed_at"] == [] and "starting afresh" in caplog.text
+    caplog.clear()
     # the same run after a change to the library's source: the state is not resumed into other code
     import motionhint.runtime as rt
 
     train(_system(), ds, _cfg(epochs=1, max_steps_per_epoch=1), resume_dir=res, device="cpu", progress=False)
     monkeypatch.setattr(rt, "source_digest", lambda: "changed-code")
+    caplog.clear()
     hist = train(_system(), ds, _cfg(epochs=1, max_steps_per_epoch=1), resume_dir=res, device="cpu", progress=False)
-    assert hist["resumed_at"] == [] and "starting afresh" in capsys.readouterr().err
+    assert hist["resumed_at"] == [] and "starting afresh" in caplog.text
     monkeypatch.undo()
     (res / CHECKPOINT_NAME).write_bytes(b"truncated")
     with pytest.raises(CheckpointError, match="last.pt"):

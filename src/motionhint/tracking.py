@@ -35,6 +35,7 @@ import fcntl
 import getpass
 import hashlib
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -47,6 +48,8 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from motionhint.config import flatten, params_hash
+
+logger = logging.getLogger(__name__)
 
 TAG_PREFIX = "motionhint."
 METRIC_SEP = "/"
@@ -251,7 +254,8 @@ class StageRun:
             return getattr(self.client, method)(*args, **kwargs)
         except Exception as e:  # tracking must never lose training
             if not self._warned:
-                warn(f"MLflow {what} failed ({type(e).__name__}: {str(e)[:200]}); the stage goes on without it")
+                logger.warning(f"warning: MLflow {what} failed ({type(e).__name__}: {str(e)[:200]}); "
+                               "the stage goes on without it")
                 self._warned = True
             return None
 
@@ -341,7 +345,7 @@ class StageRun:
             ds = MetaDataset(source, name=name or str(root), digest=h["md5"])
             entity = ds._to_mlflow_entity()
         except Exception as e:
-            warn(f"MLflow dataset of {root} not recorded ({type(e).__name__}: {str(e)[:200]})")
+            logger.warning(f"warning: MLflow dataset of {root} not recorded ({type(e).__name__}: {str(e)[:200]})")
             return None
         self._call("log_inputs", self.run_id, datasets=[DatasetInput(entity, tags=[
             InputTag("mlflow.data.context", context)])])
@@ -360,7 +364,7 @@ class StageRun:
         try:
             h = dvc_hash(p)
         except OSError as e:
-            warn(f"output {p} not tagged ({e})")
+            logger.warning(f"warning: output {p} not tagged ({e})")
             return None
         named = Path(as_path) if as_path is not None else p
         shown = str(named)
@@ -369,10 +373,6 @@ class StageRun:
         self.set_tags({f"{TAG_PREFIX}{kind}.path": shown, f"{TAG_PREFIX}{kind}.dvc_md5": h["md5"],
                        f"{TAG_PREFIX}{kind}.nfiles": h.get("nfiles", 1), f"{TAG_PREFIX}{kind}.size": h["size"]})
         return h["md5"]
-
-
-def warn(message: str) -> None:
-    print(f"warning: {message}", file=sys.stderr)
 
 
 def _source_tags(root: Path, name: str, source_name: str) -> dict[str, str]:
@@ -478,8 +478,8 @@ def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None
         if section:
             handle.log_params(section if isinstance(section, dict) else {"value": section})
     except Exception as e:
-        warn(f"MLflow tracking unavailable ({type(e).__name__}: {str(e)[:200]}); "
-             f"stage '{stage}' runs without it")
+        logger.warning(f"warning: MLflow tracking unavailable ({type(e).__name__}: {str(e)[:200]}); "
+                       f"stage '{stage}' runs without it")
         handle = StageRun(stage=stage)
     if dataset is not None:
         handle.log_dataset(dataset, dataset_context)

@@ -39,6 +39,9 @@ def _build_parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction
 
 
 def main(argv: list[str] | None = None) -> int:
+    from motionhint import logs
+
+    logs.configure()        # the library's INFO and warnings on stderr, message only
     argv = list(sys.argv[1:] if argv is None else argv)
     parser, sub = _build_parser()
     chosen = next((a for a in argv if not a.startswith("-")), None)

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import subprocess
 import sys
 
 from motionhint import tracking
+
+logger = logging.getLogger(__name__)
 
 
 def add_arguments_tracking_init(p: argparse.ArgumentParser) -> None:
@@ -19,7 +22,8 @@ def run_tracking_init(args: argparse.Namespace) -> int:
     try:
         exp = tracking.init_store(uri, tracking.experiment_name(_params()))
     except Exception as e:
-        tracking.warn(f"could not initialise the MLflow store {uri}: {type(e).__name__}: {str(e)[:300]}")
+        logger.warning(f"warning: could not initialise the MLflow store {uri}: "
+                       f"{type(e).__name__}: {str(e)[:300]}")
         return 0
     print(f"MLflow store ready: {uri} (experiment id {exp})")
     return 0

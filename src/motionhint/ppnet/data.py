@@ -4,7 +4,7 @@
 
 from __future__ import annotations
 
-import warnings
+import logging
 from pathlib import Path
 from typing import Sequence
 
@@ -13,6 +13,8 @@ import numpy as np
 from motionhint.errors import DatasetError, FormatError
 from motionhint.ppnet.params import SetupEntry
 from motionhint.ppnet.windows import Segment
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["GROUND_TRUTH", "load_segments"]
 
@@ -39,7 +41,7 @@ def _ground_truth_segments(dataset_root: Path, sequences: Sequence[str], skipped
             traj = read_trajectory(path, "kitti") if path.is_file() else None
         if traj is None:
             msg = f"{GROUND_TRUTH}/{seq}: no ground-truth poses under {dataset_root}; sequence skipped"
-            warnings.warn(msg, stacklevel=3)
+            logger.warning("warning: %s", msg)
             skipped.append(msg)
             continue
         out.append(Segment(f"{GROUND_TRUTH}/{seq}", seq, np.asarray(traj.poses, dtype=np.float64), 0))
@@ -86,7 +88,7 @@ def _imported_segments(root: Path, source: str, sequences: Sequence[str], skippe
         if seq not in spans or not path.exists():
             why = "not in segments.json" if seq not in spans else f"{path.name} missing"
             msg = f"{source}/{seq}: {why} (dropped by the quality gate?); sequence skipped"
-            warnings.warn(msg, stacklevel=3)
+            logger.warning("warning: %s", msg)
             skipped.append(msg)
             continue
         traj = read_trajectory(path, fmt="kitti-indexed")

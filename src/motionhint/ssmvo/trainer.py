@@ -43,6 +43,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import gc
+import logging
 import math
 import os
 import random
@@ -66,6 +67,8 @@ __all__ = ["TrainConfig", "train", "TrainingInterrupted", "DistInfo", "dist_info
            "EpochBatchSampler", "lr_at", "step_seed", "CHECKPOINT_NAME", "HISTORY_NAME", "to_device",
            "disparity_image", "PretrainCommon", "PretrainSystemParams", "PretrainSettings",
            "load_pretrain_settings"]
+
+logger = logging.getLogger(__name__)
 
 CHECKPOINT_NAME = "last.pt"
 HISTORY_NAME = "train_history.json"
@@ -585,8 +588,8 @@ class _Trainer:
         ck = _load_checkpoint(path)
         if ck.get("fingerprint") != self.fingerprint:
             if self.main:
-                print(f"warning: {path}: saved by a run with other settings or starting weights; "
-                      "starting afresh", file=sys.stderr)
+                logger.warning("warning: %s: saved by a run with other settings or starting weights; "
+                               "starting afresh", path)
             return
         try:
             self.system.load_state_dict(ck["model"])
@@ -602,8 +605,9 @@ class _Trainer:
         self.acc = ck["epoch_acc"]
         self.history["resumed_at"].append(self.global_step)
         if self.main:
-            print(f"resuming from {path} (epoch {self.start_epoch + 1}, step {self.start_step}, "
-                  f"global step {self.global_step})", file=sys.stderr)
+            # a warning: a resumed run is the exception, and it must show in a stage's log even unconfigured
+            logger.warning("resuming from %s (epoch %d, step %d, global step %d)", path, self.start_epoch + 1,
+                           self.start_step, self.global_step)
 
     # -- one epoch ---------------------------------------------------------------------------------------------
     def run_epoch(self, epoch: int, stop: "_StopFlag") -> None:
@@ -758,9 +762,8 @@ class _Trainer:
         if self.main and self.progress:
             sps = summary["samples_per_s"]
             loss_txt = "-" if summary["loss"] is None else f"{summary['loss']:.5f}"
-            print(f"epoch {epoch + 1}/{cfg.epochs}: loss {loss_txt}, lr {lr:.2e}"
-                  + (f", {skipped} batch(es) skipped" if skipped else "")
-                  + (f", {sps:.2f} samples/s" if sps else ""), file=sys.stderr)
+            logger.info("epoch %d/%d: loss %s, lr %.2e%s%s", epoch + 1, cfg.epochs, loss_txt, lr,
+                        f", {skipped} batch(es) skipped" if skipped else "", f", {sps:.2f} samples/s" if sps else "")
         self.acc = _new_epoch_acc()
         self.checkpoint(epoch + 1, 0)
         self.start_step = 0
