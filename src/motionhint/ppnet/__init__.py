@@ -2,8 +2,8 @@
 
 PPnet predicts the next camera pose, and how uncertain that prediction is, from the 20 poses before it.
 
-Modules (one concept each, so that a DVC stage depends on what it uses; the Pose Manager's fill and the
-fine-tunes import only ``model``, ``labels`` and ``checkpoints``):
+Modules (one concept each, so that a DVC stage depends on what it uses; the fine-tunes import only ``model``,
+``labels`` and ``checkpoints``, the Pose Manager's fill none of them):
 
 * :mod:`~motionhint.ppnet.params`: the ``ppnet`` section of params.yaml (strict dataclasses).
 * :mod:`~motionhint.ppnet.model`: the network :class:`~motionhint.ppnet.model.PPNet`, its recipe switches,
