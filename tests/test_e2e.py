@@ -218,7 +218,7 @@ def _branch_of(proj: Path, source: str) -> set[str]:
     """What swapping ``source`` must rerun: its import, the PPnets whose setup names it, the rows that use those
     PPnets (fine-tune and evaluation), the tables listing those rows, and figures if it shows one of them."""
     from motionhint.config import from_dict
-    from motionhint.finetune import AblationConfig
+    from motionhint.finetune.options import AblationConfig
 
     params = yaml.safe_load((proj / "params.yaml").read_text())
     variants = {v for v, spec in params["ppnet"]["variants"].items() if any(e["source"] == source for e in spec["setup"])}

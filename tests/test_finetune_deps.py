@@ -17,7 +17,7 @@ import yaml
 
 from motionhint.config import from_dict
 from motionhint.errors import ParamsError
-from motionhint.finetune import NO_PPNET, AblationConfig
+from motionhint.finetune.options import NO_PPNET, AblationConfig
 from motionhint.ppnet.params import parse_ppnet_params
 from motionhint.profiles import apply_profile
 
