@@ -55,12 +55,12 @@ def test_sqlite_store_parent_and_stage_runs(project):
         assert s["status"] == "FINISHED"
 
 
-def test_real_server_receives_runs(project, tmp_path_factory):
-    work = tmp_path_factory.mktemp("server")
-    with mlflow_server(work) as url:
-        r = _run(project, {"MLFLOW_TRACKING_URI": url, "DVC_STAGE": "ppnet@unpaired"})
-        assert r.returncode == 0, r.stderr
-        runs = stage_runs(url)
+def test_real_server_receives_runs(project, server):
+    # the module's server (one start-up, ~45 s under load, instead of two); this run's own pipeline id picks
+    # its runs out of the others the module's tests send there
+    r = _run(project, {"MLFLOW_TRACKING_URI": server, "DVC_STAGE": "ppnet@unpaired", "DVC_EXP_NAME": "real-server"})
+    assert r.returncode == 0, r.stderr
+    runs = [x for x in stage_runs(server) if x["tags"].get("motionhint.pipeline_id") == "real-server"]
     names = {x["name"] for x in runs}
     assert "ppnet@unpaired" in names
     st = next(x for x in runs if x["name"] == "ppnet@unpaired")
@@ -79,8 +79,10 @@ def test_unreachable_store_warns_and_finishes(project):
 
 def test_locked_store_warns_and_finishes(project):
     db = project / "mlflow.db"
-    # create the store first, then hold an exclusive lock while the stage runs
-    assert _run(project, {"MLFLOW_TRACKING_URI": ""}).returncode == 0
+    # create the store first (in this process: the schema a stage run would create), then hold an exclusive
+    # lock while the stage runs
+    stage_runs(f"sqlite:///{db}")
+    assert db.is_file()
     con = sqlite3.connect(db, timeout=1, isolation_level=None)
     con.execute("BEGIN EXCLUSIVE")
     try:
