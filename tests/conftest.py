@@ -65,33 +65,40 @@ def tiny_image(frame: int, height: int, width: int, seed: int = 0) -> np.ndarray
     return rng.integers(0, 256, size=(height, width, 3), dtype=np.uint8)
 
 
-@pytest.fixture
-def tmp_kitti(tmp_path: Path) -> Callable[..., Path]:
-    """Builder: ``tmp_kitti(sequences={"00": 5, "11": 3}, size=(8, 24), gt=("00",), depth=False, ext=".png")``
-    writes a dataset root (images, calib.txt, times.txt, poses/NN.txt for ``gt``) and returns it."""
+def build_kitti(base: Path, sequences: dict[str, int] | None = None, size: tuple[int, int] = (8, 24),
+                gt: tuple[str, ...] | None = None, depth: bool = False, ext: str = ".png",
+                root: Path | None = None) -> Path:
+    """A tiny dataset in KITTI odometry layout under ``base / "kitti"`` (or ``root``); see ``tmp_kitti``."""
     from motionhint import kitti
     from motionhint.trajectory import Trajectory, write_trajectory
 
-    def build(sequences: dict[str, int] | None = None, size: tuple[int, int] = (8, 24),
-              gt: tuple[str, ...] | None = None, depth: bool = False, ext: str = ".png",
-              root: Path | None = None) -> Path:
-        sequences = {"00": 5} if sequences is None else sequences
-        gt = tuple(s for s in sequences if int(s) <= 10) if gt is None else gt
-        root = tmp_path / "kitti" if root is None else root
-        h, w = size
-        for k, (name, n) in enumerate(sorted(sequences.items())):
-            seq = root / "sequences" / name
-            for i in range(n):
-                kitti.write_image(seq / "image_2" / f"{i:06d}{ext}", tiny_image(i, h, w, seed=k))
-                if depth:
-                    d = 1.0 + 0.01 * np.arange(h * w, dtype=np.float64).reshape(h, w) + 0.1 * i
-                    d[0, 0] = 0.0
-                    kitti.write_depth(seq / "depth_2" / f"{i:06d}.png", d)
-            kitti.write_calib(seq / "calib.txt", tiny_calib(h, w))
-            kitti.write_times(seq / "times.txt", 0.1 * np.arange(n))
-            if name in gt:
-                write_trajectory(root / "poses" / f"{name}.txt", Trajectory(tiny_poses(n, seed=k)), "kitti")
-        (root / "sequences").mkdir(parents=True, exist_ok=True)
-        return root
+    sequences = {"00": 5} if sequences is None else sequences
+    gt = tuple(s for s in sequences if int(s) <= 10) if gt is None else gt
+    root = base / "kitti" if root is None else root
+    h, w = size
+    for k, (name, n) in enumerate(sorted(sequences.items())):
+        seq = root / "sequences" / name
+        for i in range(n):
+            kitti.write_image(seq / "image_2" / f"{i:06d}{ext}", tiny_image(i, h, w, seed=k))
+            if depth:
+                d = 1.0 + 0.01 * np.arange(h * w, dtype=np.float64).reshape(h, w) + 0.1 * i
+                d[0, 0] = 0.0
+                kitti.write_depth(seq / "depth_2" / f"{i:06d}.png", d)
+        kitti.write_calib(seq / "calib.txt", tiny_calib(h, w))
+        kitti.write_times(seq / "times.txt", 0.1 * np.arange(n))
+        if name in gt:
+            write_trajectory(root / "poses" / f"{name}.txt", Trajectory(tiny_poses(n, seed=k)), "kitti")
+    (root / "sequences").mkdir(parents=True, exist_ok=True)
+    return root
+
+
+@pytest.fixture
+def tmp_kitti(tmp_path: Path) -> Callable[..., Path]:
+    """Builder: ``tmp_kitti(sequences={"00": 5, "11": 3}, size=(8, 24), gt=("00",), depth=False, ext=".png")``
+    writes a dataset root (images, calib.txt, times.txt, poses/NN.txt for ``gt``) and returns it. A module- or
+    session-scoped fixture that only reads its dataset calls ``build_kitti(tmp_path_factory.mktemp(...), ...)``."""
+
+    def build(*args, **kwargs) -> Path:
+        return build_kitti(tmp_path, *args, **kwargs)
 
     return build
