@@ -50,10 +50,30 @@ def shifted_texture_frames(root, n, height, width, shift=3, seed=0):
     return root
 
 
-@pytest.fixture
-def root(tmp_kitti):
-    r = tmp_kitti(sequences={"00": 4, "01": 4}, size=(S, 2 * S))
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    """The module's dataset, written once: the tests only read it (their outputs go to their own tmp_path)."""
+    from conftest import build_kitti
+
+    r = build_kitti(tmp_path_factory.mktemp("trainer"), sequences={"00": 4, "01": 4}, size=(S, 2 * S))
     return shifted_texture_frames(r, 4, S, 2 * S)
+
+
+_REFERENCE: dict = {}
+
+
+def _reference(root):
+    """An uninterrupted monodepth2 run (2 epochs, batch 2, no loader workers, seed 0) on ``root``: its final
+    state and history, trained once for the tests that compare a stopped-and-resumed run with it. Callers get
+    copies, so that no test can change what the next one compares with."""
+    import copy
+
+    if root not in _REFERENCE:
+        system = _system()
+        hist = train(system, _dataset(root), _cfg(epochs=2, num_workers=0), device="cpu", progress=False)
+        _REFERENCE[root] = (_params(system), hist)
+    state, hist = _REFERENCE[root]
+    return {k: v.clone() for k, v in state.items()}, copy.deepcopy(hist)
 
 
 def _dataset(root, seed=0, augment=True):
@@ -194,9 +214,7 @@ def test_hooks(root):
 
 def test_resume_after_sigterm_is_bit_identical(root, tmp_path):
     """Uninterrupted vs. stopped by SIGTERM mid-epoch and resumed (other worker counts): the same weights."""
-    cfg = _cfg(epochs=2)
-    ref_sys = _system()
-    ref = train(ref_sys, _dataset(root), cfg, device="cpu", progress=False)
+    ref_state, ref = _reference(root)
 
     res = tmp_path / "resume"
     # OpenCV's thread pool busy in this (the parent) process before loader workers fork: they must not hang
@@ -222,7 +240,7 @@ def test_resume_after_sigterm_is_bit_identical(root, tmp_path):
                  resume_dir=res, device="cpu", progress=False)
     assert hist["resumed_at"] == [3]
     assert hist["loss"] == ref["loss"]
-    _assert_same_state(ref_sys.state_dict(), fresh.state_dict())
+    _assert_same_state(ref_state, fresh.state_dict())
     assert [e["loss"] for e in hist["epochs"]] == [e["loss"] for e in ref["epochs"]]
 
 
@@ -281,8 +299,7 @@ def test_sigint_to_a_training_process_saves_state_and_resumes_identically(root, 
     import sys
     import time
 
-    ref_sys = _system()
-    ref = train(ref_sys, _dataset(root), _cfg(epochs=2, num_workers=0), device="cpu", progress=False)
+    ref_state, ref = _reference(root)
     res, out, mark = tmp_path / "resume", tmp_path / "out", str(tmp_path / "mark")
     script = tmp_path / "train_script.py"
     script.write_text(TRAIN_SCRIPT)
@@ -313,7 +330,7 @@ def test_sigint_to_a_training_process_saves_state_and_resumes_identically(root, 
     again = subprocess.run(argv + ["-", "fork"], env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resuming from" in again.stderr
-    _assert_same_state(ref_sys.state_dict(), torch.load(out / "state.pt", weights_only=True))
+    _assert_same_state(ref_state, torch.load(out / "state.pt", weights_only=True))
     ck = torch.load(res / CHECKPOINT_NAME, weights_only=True)
     assert ck["history"]["loss"] == ref["loss"] and ck["history"]["resumed_at"] == [3]
 
