@@ -658,7 +658,9 @@ def test_fill_is_seed_independent_and_round_trips(tmp_kitti, tmp_path, kind, one
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import load_system
 
-    root = tmp_kitti({"00": 24, "02": 12}, size=(H, W))
+    # no PPnet window here, so short sequences do: 8 and 4 samples, i.e. two batches of 5 (the second partial)
+    # and one partial batch; each fill predicts 16 frames instead of the 36 of 24 + 12
+    root = tmp_kitti({"00": 10, "02": 6}, size=(H, W))
     pre, _ = _write_pretrained_and_ppnet(tmp_path, "monodepth2")
     cfg = FillConfig(kind, 5)
     ds = TripletDataset(root, ["00", "02"], H, W, augment=True, seed=1)
