@@ -10,7 +10,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -90,49 +89,8 @@ def changed_stages(cwd: Path) -> set[str]:
     return set(json.loads(out or "{}"))
 
 
-class BackgroundRepro:
-    """``dvc repro`` from scratch in a second fresh copy, started next to the first run (the smoke DAG's stages
-    mostly keep one core busy, so on 2 cores the two runs overlap instead of adding up) and waited for by the
-    test that compares the two."""
-
-    def __init__(self, proj: Path, log: Path):
-        self.proj, self.log = proj, log
-        self._out = open(log, "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "dvc", "repro"], cwd=proj, stdout=self._out,
-                                     stderr=subprocess.STDOUT, text=True, env=_env({"MOTIONHINT_TRACKING": "0"}),
-                                     start_new_session=True)        # its own group: stop() ends its stages too
-
-    def wait(self, timeout: float = 1800) -> Path:
-        try:
-            rc = self.proc.wait(timeout=timeout)
-        finally:
-            self.stop()
-        if rc != 0:
-            raise AssertionError(f"dvc repro in {self.proj} failed ({rc}):\n{self.log.read_text()[-6000:]}")
-        return self.proj
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait()
-        self._out.close()
-
-
 @pytest.fixture(scope="module")
-def second_run(request, tmp_path_factory):
-    """The second from-scratch run of test_smoke_pipeline_is_bit_reproducible, started in the background when
-    that test is selected (None otherwise)."""
-    if not any(item.name == "test_smoke_pipeline_is_bit_reproducible" for item in request.session.items):
-        yield None
-        return
-    again = make_copy(tmp_path_factory.mktemp("e2e-again") / "proj")
-    run = BackgroundRepro(again, again.parent / "repro.log")
-    yield run
-    run.stop()
-
-
-@pytest.fixture(scope="module")
-def smoke(tmp_path_factory, second_run):
+def smoke(tmp_path_factory):
     proj = make_copy(tmp_path_factory.mktemp("e2e") / "proj")
     work = tmp_path_factory.mktemp("mlflow")
     with mlflow_server(work) as url:
@@ -358,9 +316,10 @@ def test_experiments_carry_their_metrics(smoke):
     assert changed_stages(proj) == set()
 
 
-def test_smoke_pipeline_is_bit_reproducible(smoke, second_run):
+def test_smoke_pipeline_is_bit_reproducible(smoke, tmp_path_factory):
     _, _, _, proj = smoke
-    again = second_run.wait()             # started from scratch in its own fresh copy next to the first run
+    again = make_copy(tmp_path_factory.mktemp("e2e-again") / "proj")
+    sh([sys.executable, "-m", "dvc", "repro"], again, env=_env({"MOTIONHINT_TRACKING": "0"}))
     metrics = sorted(p.relative_to(again) for p in (again / "metrics").rglob("*.json"))
     assert metrics
     for rel in metrics:
