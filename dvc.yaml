@@ -5,6 +5,7 @@ stages:
     cmd: python stages/synthesize.py
     deps:
       - stages/synthesize.py
+      - src/motionhint/stage.py
       - src/motionhint/synthetic/benchmark.py
       - src/motionhint/synthetic/motion.py
       - src/motionhint/synthetic/orbslam_sim.py
@@ -30,6 +31,7 @@ stages:
       cmd: python stages/import_trajectories.py --source ${key}
       deps:
         - stages/import_trajectories.py
+        - src/motionhint/stage.py
         - src/motionhint/importer.py
         - src/motionhint/importer_cli.py
         - src/motionhint/trajectory.py
@@ -54,6 +56,7 @@ stages:
       cmd: python stages/pretrain.py --system ${item}
       deps:
         - stages/pretrain.py
+        - src/motionhint/stage.py
         - src/motionhint/ssmvo
         - src/motionhint/kitti.py
         - src/motionhint/evaluation.py
@@ -95,6 +98,7 @@ stages:
       cmd: python stages/ppnet.py --variant ${key}
       deps:
         - stages/ppnet.py
+        - src/motionhint/stage.py
         - src/motionhint/ppnet/params.py
         - src/motionhint/ppnet/model.py
         - src/motionhint/ppnet/labels.py
@@ -140,6 +144,7 @@ stages:
       cmd: python stages/fill.py --system ${item}
       deps:
         - stages/fill.py
+        - src/motionhint/stage.py
         - src/motionhint/finetune.py
         - src/motionhint/ppnet/model.py
         - src/motionhint/ppnet/labels.py
@@ -170,6 +175,7 @@ stages:
       cmd: python stages/finetune.py --ablation ${key}
       deps:
         - stages/finetune.py
+        - src/motionhint/stage.py
         - src/motionhint/finetune.py
         - src/motionhint/seeds.py
         - src/motionhint/ppnet/model.py
@@ -206,6 +212,7 @@ stages:
       cmd: python stages/evaluate.py --model-dir models/pretrain/${item} --name pretrain-${item}
       deps:
         - stages/evaluate.py
+        - src/motionhint/stage.py
         - src/motionhint/evaluation.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
@@ -233,6 +240,7 @@ stages:
       cmd: python stages/evaluate.py --model-dir models/finetune/${key} --name ${key}
       deps:
         - stages/evaluate.py
+        - src/motionhint/stage.py
         - src/motionhint/evaluation.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
@@ -271,6 +279,7 @@ stages:
       cmd: python stages/report.py --table ${key}
       deps:
         - stages/report.py
+        - src/motionhint/stage.py
         - src/motionhint/reporting.py
         - src/motionhint/seeds.py
         - src/motionhint/paper_numbers.yaml
@@ -300,6 +309,7 @@ stages:
     cmd: python stages/figures.py
     deps:
       - stages/figures.py
+      - src/motionhint/stage.py
       - src/motionhint/plots.py
       - src/motionhint/seeds.py
       - src/motionhint/reporting.py

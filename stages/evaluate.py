@@ -22,15 +22,12 @@ reports show as mean +- std; the plots folder has the first seed's plots and a `
 
 from __future__ import annotations
 
-try:                                     # the interpreter that DVC ran must be the project's environment
-    import motionhint  # noqa: F401
-except ModuleNotFoundError:
-    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
-                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
-                     "outputs DVC removed before running this stage") from None
+if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this python lacks the environment
+    import os
+    import runpy
+    runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
-import gc
 import io
 import shutil
 import sys
@@ -43,6 +40,7 @@ import numpy as np
 from motionhint.config import from_dict, load_params, require
 from motionhint.errors import DatasetError, FormatError, MotionHintError
 from motionhint.fileio import atomic_dir, write_json
+from motionhint.stage import stage_main, stage_process
 
 
 def _dataset_section(params: dict[str, Any]) -> tuple[str, list[str]]:
@@ -144,7 +142,7 @@ _SEQ_KEYS = ("t_err_pct", "r_err_deg_per_100m", "ate_m", "rpe_m", "rpe_deg", "n_
              "scale")
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model-dir", required=True, help="model folder holding trajectories/NN.txt (and depth/NN.npz)")
     ap.add_argument("--name", required=True, help="name of the outputs (metrics/eval/<name>.json, plots/eval/<name>/)")
@@ -153,107 +151,110 @@ def main(argv: list[str] | None = None) -> int:
     for flag in ("--metrics-out", "--plots-out", "--seed-tag"):
         ap.add_argument(flag, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--one-seed", action="store_true", help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    try:
-        from motionhint.evaluation import EvaluateParams, evaluate_odometry, mean_of_sequences, pooled_summary
-        from motionhint.kitti import KittiOdometry
-        from motionhint.plots import save_figure, trajectory_figure
-        from motionhint.tracking import stage_run
+    return ap.parse_args(argv)
 
-        params = load_params(args.params)
-        cfg = from_dict(EvaluateParams, params.get("evaluate"), "evaluate")
-        root, sequences = _dataset_section(params)
-        model_dir = Path(args.model_dir)
-        if not model_dir.is_dir():
-            raise DatasetError("model folder not found", model_dir)
-        name = args.name
-        require(bool(name) and "/" not in name and name not in (".", ".."), "--name",
-                f"must be a plain file name, got {name!r}")
-        system = ((params.get("ablations") or {}).get(name) or {}).get("system")
-        if system is None and name.startswith("pretrain-"):
-            system = name[len("pretrain-"):]
-        dataset = KittiOdometry(root)
-        seed_dirs, seed_records, scratch = _evaluate_other_seeds(args, model_dir)
-        if seed_records is None:
-            return 2
-        seed_tag = args.seed_tag if args.seed_tag is not None else (seed_dirs[0][0] if seed_dirs else None)
 
-        with stage_run("evaluate", params=cfg, tags={"ablation": name, "system": system, "seed": seed_tag},
-                       all_params=params, dataset=root, dataset_context="evaluation") as run:
-            results, summaries = {}, {}
-            for seq in sequences:
-                pred_path = model_dir / "trajectories" / f"{seq}.txt"
-                pred = _read_prediction(pred_path)
-                gt = dataset.ground_truth(seq)
-                if gt is None:
-                    raise DatasetError(f"no ground-truth poses for test sequence {seq}", dataset.pose_path(seq))
-                try:
-                    res = evaluate_odometry(gt, pred, cfg.align, cfg.segment_lengths, cfg.step_size)
-                except MotionHintError as e:
-                    raise MotionHintError(f"cannot evaluate against {dataset.pose_path(seq)}: {e}",
-                                          pred_path) from None
-                summary = res.summary()
-                if res.partial:       # evaluated on the common frames, as kitti-odom-eval; never silently
-                    print(f"warning: {name} {seq}: {pred_path}: {res.coverage_note()}", file=sys.stderr)
-                npz = model_dir / "depth" / f"{seq}.npz"
-                if npz.is_file():
-                    d = evaluate_depth(npz, dataset.sequence(seq), cfg.depth)
-                    if d is not None:
-                        summary["depth"] = d
-                results[seq], summaries[seq] = res, summary
+def run(args: argparse.Namespace) -> int:
+    from motionhint.evaluation import EvaluateParams, evaluate_odometry, mean_of_sequences, pooled_summary
+    from motionhint.kitti import KittiOdometry
+    from motionhint.plots import save_figure, trajectory_figure
+    from motionhint.tracking import stage_run
 
-            record: dict[str, Any] = {
-                "name": name,
-                "model_dir": str(args.model_dir),
-                "align": cfg.align,
-                "sequences": {s: {k: v[k] for k in _SEQ_KEYS} | ({"depth": v["depth"]} if "depth" in v else {})
-                              for s, v in summaries.items()},
-                "mean": mean_of_sequences(list(summaries.values())),
-            }
-            if all("depth" in v for v in summaries.values()):
-                record["mean"]["depth"] = {k: float(np.mean([v["depth"][k] for v in summaries.values()]))
-                                           for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")}
-            pooled = pooled_summary(list(results.values()))
-            record["pooled"] = {k: pooled[k] for k in ("t_err_pct", "r_err_deg_per_100m", "n_segments")}
-
-            if seed_dirs:
-                record = _with_seeds(record, seed_dirs[0][0], seed_records)
-            plots_dir = Path(args.plots_out) if args.plots_out else Path("plots") / "eval" / name
-            with atomic_dir(plots_dir) as tmp:
-                for seed in seed_records:
-                    shutil.copytree(Path(scratch.name) / f"plots-{seed}", tmp / f"seed-{seed}")
-                for seq, res in results.items():
-                    (tmp / f"trajectory_{seq}.csv").write_text(trajectory_csv(res), encoding="utf-8")
-                    s = summaries[seq]
-                    title = (f"{name}, sequence {seq} ({cfg.align}): t_err {_num(s['t_err_pct'])} %, "
-                             f"r_err {_num(s['r_err_deg_per_100m'])} deg/100 m, ATE {_num(s['ate_m'])} m")
-                    save_figure(trajectory_figure(res.gt, res.pred, title), tmp / f"trajectory_{seq}.png")
-                (tmp / "segment_errors.csv").write_text(segment_errors_csv(summaries), encoding="utf-8")
-            metrics_path = Path(args.metrics_out) if args.metrics_out else Path("metrics") / "eval" / f"{name}.json"
-            write_json(metrics_path, record)
-
-            flat: dict[str, Any] = {}
-            for seq, s in summaries.items():
-                flat[seq] = {k: s[k] for k in _SEQ_KEYS} | {"per_length": s["per_length"]}
-                if "depth" in s:
-                    flat[seq]["depth"] = s["depth"]
-            flat["mean"] = record["mean"]
-            flat["pooled"] = record["pooled"]
-            run.log_metrics(flat)
-            run.log_artifact(metrics_path, "metrics")
-            run.log_artifact(plots_dir, "plots")
-            for seq, s in summaries.items():
-                print(f"{name} {seq}: t_err {_num(s['t_err_pct'])} %  r_err {_num(s['r_err_deg_per_100m'])} deg/100m  "
-                      f"ATE {_num(s['ate_m'])} m  RPE {_num(s['rpe_m'])} m / {_num(s['rpe_deg'])} deg  "
-                      f"({s['n_segments']} segments, {s['n_frames']} of {s['n_frames_gt']} frames)"
-                      + (f"  depth abs_rel {s['depth']['abs_rel']:.4f}" if "depth" in s else ""))
-            print(f"wrote {metrics_path} and {plots_dir}/")
-        if scratch is not None:
-            scratch.cleanup()
-    except MotionHintError as e:
-        print(f"error: {e}", file=sys.stderr)
+    params = load_params(args.params)
+    cfg = from_dict(EvaluateParams, params.get("evaluate"), "evaluate")
+    root, sequences = _dataset_section(params)
+    model_dir = Path(args.model_dir)
+    if not model_dir.is_dir():
+        raise DatasetError("model folder not found", model_dir)
+    name = args.name
+    require(bool(name) and "/" not in name and name not in (".", ".."), "--name",
+            f"must be a plain file name, got {name!r}")
+    system = ((params.get("ablations") or {}).get(name) or {}).get("system")
+    if system is None and name.startswith("pretrain-"):
+        system = name[len("pretrain-"):]
+    dataset = KittiOdometry(root)
+    seed_dirs, seed_records, scratch = _evaluate_other_seeds(args, model_dir)
+    if seed_records is None:
         return 2
+    seed_tag = args.seed_tag if args.seed_tag is not None else (seed_dirs[0][0] if seed_dirs else None)
+
+    with stage_run("evaluate", params=cfg, tags={"ablation": name, "system": system, "seed": seed_tag},
+                   all_params=params, dataset=root, dataset_context="evaluation") as run:
+        results, summaries = {}, {}
+        for seq in sequences:
+            pred_path = model_dir / "trajectories" / f"{seq}.txt"
+            pred = _read_prediction(pred_path)
+            gt = dataset.ground_truth(seq)
+            if gt is None:
+                raise DatasetError(f"no ground-truth poses for test sequence {seq}", dataset.pose_path(seq))
+            try:
+                res = evaluate_odometry(gt, pred, cfg.align, cfg.segment_lengths, cfg.step_size)
+            except MotionHintError as e:
+                raise MotionHintError(f"cannot evaluate against {dataset.pose_path(seq)}: {e}",
+                                      pred_path) from None
+            summary = res.summary()
+            if res.partial:       # evaluated on the common frames, as kitti-odom-eval; never silently
+                print(f"warning: {name} {seq}: {pred_path}: {res.coverage_note()}", file=sys.stderr)
+            npz = model_dir / "depth" / f"{seq}.npz"
+            if npz.is_file():
+                d = evaluate_depth(npz, dataset.sequence(seq), cfg.depth)
+                if d is not None:
+                    summary["depth"] = d
+            results[seq], summaries[seq] = res, summary
+
+        record: dict[str, Any] = {
+            "name": name,
+            "model_dir": str(args.model_dir),
+            "align": cfg.align,
+            "sequences": {s: {k: v[k] for k in _SEQ_KEYS} | ({"depth": v["depth"]} if "depth" in v else {})
+                          for s, v in summaries.items()},
+            "mean": mean_of_sequences(list(summaries.values())),
+        }
+        if all("depth" in v for v in summaries.values()):
+            record["mean"]["depth"] = {k: float(np.mean([v["depth"][k] for v in summaries.values()]))
+                                       for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")}
+        pooled = pooled_summary(list(results.values()))
+        record["pooled"] = {k: pooled[k] for k in ("t_err_pct", "r_err_deg_per_100m", "n_segments")}
+
+        if seed_dirs:
+            record = _with_seeds(record, seed_dirs[0][0], seed_records)
+        plots_dir = Path(args.plots_out) if args.plots_out else Path("plots") / "eval" / name
+        with atomic_dir(plots_dir) as tmp:
+            for seed in seed_records:
+                shutil.copytree(Path(scratch.name) / f"plots-{seed}", tmp / f"seed-{seed}")
+            for seq, res in results.items():
+                (tmp / f"trajectory_{seq}.csv").write_text(trajectory_csv(res), encoding="utf-8")
+                s = summaries[seq]
+                title = (f"{name}, sequence {seq} ({cfg.align}): t_err {_num(s['t_err_pct'])} %, "
+                         f"r_err {_num(s['r_err_deg_per_100m'])} deg/100 m, ATE {_num(s['ate_m'])} m")
+                save_figure(trajectory_figure(res.gt, res.pred, title), tmp / f"trajectory_{seq}.png")
+            (tmp / "segment_errors.csv").write_text(segment_errors_csv(summaries), encoding="utf-8")
+        metrics_path = Path(args.metrics_out) if args.metrics_out else Path("metrics") / "eval" / f"{name}.json"
+        write_json(metrics_path, record)
+
+        flat: dict[str, Any] = {}
+        for seq, s in summaries.items():
+            flat[seq] = {k: s[k] for k in _SEQ_KEYS} | {"per_length": s["per_length"]}
+            if "depth" in s:
+                flat[seq]["depth"] = s["depth"]
+        flat["mean"] = record["mean"]
+        flat["pooled"] = record["pooled"]
+        run.log_metrics(flat)
+        run.log_artifact(metrics_path, "metrics")
+        run.log_artifact(plots_dir, "plots")
+        for seq, s in summaries.items():
+            print(f"{name} {seq}: t_err {_num(s['t_err_pct'])} %  r_err {_num(s['r_err_deg_per_100m'])} deg/100m  "
+                  f"ATE {_num(s['ate_m'])} m  RPE {_num(s['rpe_m'])} m / {_num(s['rpe_deg'])} deg  "
+                  f"({s['n_segments']} segments, {s['n_frames']} of {s['n_frames_gt']} frames)"
+                  + (f"  depth abs_rel {s['depth']['abs_rel']:.4f}" if "depth" in s else ""))
+        print(f"wrote {metrics_path} and {plots_dir}/")
+    if scratch is not None:
+        scratch.cleanup()
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return stage_main(run, parse_args(argv))
 
 
 def _evaluate_other_seeds(args: argparse.Namespace, model_dir: Path) -> tuple[list, dict | None, Any]:
@@ -294,7 +295,4 @@ def _num(v: Any) -> str:
 
 
 if __name__ == "__main__":
-    gc.disable()      # a short process: see stages/report.py
-    rc = main()
-    gc.freeze()
-    raise SystemExit(rc)
+    stage_process(main, short=True)

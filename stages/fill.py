@@ -20,17 +20,17 @@ with the pre-trained model, the dataset or ``finetune.*`` params that every row 
 
 from __future__ import annotations
 
-try:                                     # the interpreter that DVC ran must be the project's environment
-    import motionhint  # noqa: F401
-except ModuleNotFoundError:
-    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
-                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
-                     "outputs DVC removed before running this stage") from None
+if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this python lacks the environment
+    import os
+    import runpy
+    runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
 import sys
 import time
 from pathlib import Path
+
+from motionhint.stage import stage_main, stage_process
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -93,15 +93,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from motionhint.errors import MotionHintError
-
-    args = parse_args(argv)
-    try:
-        return run(args)
-    except MotionHintError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return stage_main(run, parse_args(argv))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    stage_process(main)

@@ -29,20 +29,18 @@ writes everything.
 
 from __future__ import annotations
 
-try:                                     # the interpreter that DVC ran must be the project's environment
-    import motionhint  # noqa: F401
-except ModuleNotFoundError:
-    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
-                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
-                     "outputs DVC removed before running this stage") from None
+if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this python lacks the environment
+    import os
+    import runpy
+    runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
 import shutil
-import sys
 from pathlib import Path
 
 from motionhint.config import from_dict, get_section, load_params, params_hash, to_dict
-from motionhint.errors import MotionHintError, ParamsError
+from motionhint.errors import ParamsError
+from motionhint.stage import stage_main, stage_process
 
 
 def _dataset(params: dict, path: str) -> tuple[str, list[str], list[str]]:
@@ -115,7 +113,7 @@ def _print_summary(ablation: str, seed: int | None, s: dict) -> None:
               f"{lab['pred_t_rmse_m']:.4g} m / {lab['pred_r_rmse_deg']:.4g} deg (RMSE against the ground truth)")
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ablation", required=True, help="row name under params ablations")
     ap.add_argument("--params", default="params.yaml", help="params file (default params.yaml)")
@@ -126,134 +124,133 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume-root", default="models/.resume", help="where interrupted runs keep their state")
     ap.add_argument("--fill", default="models/fill", help="folder of the Pose Manager fills (one per system)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bars")
-    args = ap.parse_args(argv)
-    try:
-        from motionhint import finetune as ft
-        from motionhint.fileio import atomic_dir, write_json
-        from motionhint.runtime import configure_threads, resolve_device
-        from motionhint.ssmvo.trainer import TrainingInterrupted
+    return ap.parse_args(argv)
 
-        params = load_params(args.params)
-        ablations = params.get("ablations")
-        if not isinstance(ablations, dict) or args.ablation not in ablations:
-            known = ", ".join(sorted(ablations)) if isinstance(ablations, dict) else "none"
-            raise ParamsError(f"ablations: no row '{args.ablation}' (known: {known})", args.params)
-        row = from_dict(ft.AblationConfig, get_section(params, f"ablations.{args.ablation}"),
-                        f"ablations.{args.ablation}")
-        cfg = from_dict(ft.FinetuneConfig, params.get("finetune"), "finetune")
-        seeds = cfg.seed_list(_int(params, "seed", 0, args.params))
-        configure_threads(_int(params, "num_threads", 0, args.params))
-        device = resolve_device(str(params.get("device", "auto")))
-        root, train_seqs, test_seqs = _dataset(params, args.params)
 
-        import torch
+def run(args: argparse.Namespace) -> int:
+    from motionhint import finetune as ft
+    from motionhint.fileio import atomic_dir, write_json
+    from motionhint.runtime import configure_threads, resolve_device
 
-        from motionhint.ssmvo.data import TripletDataset
-        from motionhint.ssmvo.systems import load_system
-        from motionhint.tracking import stage_run
+    params = load_params(args.params)
+    ablations = params.get("ablations")
+    if not isinstance(ablations, dict) or args.ablation not in ablations:
+        known = ", ".join(sorted(ablations)) if isinstance(ablations, dict) else "none"
+        raise ParamsError(f"ablations: no row '{args.ablation}' (known: {known})", args.params)
+    row = from_dict(ft.AblationConfig, get_section(params, f"ablations.{args.ablation}"),
+                    f"ablations.{args.ablation}")
+    cfg = from_dict(ft.FinetuneConfig, params.get("finetune"), "finetune")
+    seeds = cfg.seed_list(_int(params, "seed", 0, args.params))
+    configure_threads(_int(params, "num_threads", 0, args.params))
+    device = resolve_device(str(params.get("device", "auto")))
+    root, train_seqs, test_seqs = _dataset(params, args.params)
 
-        pre_dir = Path(args.pretrain) / row.system
-        system = load_system(pre_dir, row.system)
-        height, width = system.cfg.height, system.cfg.width
-        ppnet_model, centralize = None, "middle"
-        if row.motion_loss and row.label_source == "ppnet":
-            from motionhint.ppnet.checkpoints import load_ppnet, read_ppnet_info
-            from motionhint.ppnet.labels import centralize_mode
+    import torch
 
-            ppnet_dir = Path(args.ppnet) / row.ppnet
-            ppnet_model = load_ppnet(ppnet_dir)
-            ppnet_info = read_ppnet_info(ppnet_dir)
-            centralize = centralize_mode(ppnet_info.get("centralize_mode", ppnet_info.get("centralize", True)))
-        # the ground-truth row needs every training sequence's poses; the others use those that exist for the
-        # label diagnostics (labels and predictions against the ground truth)
-        gt = (ft.ground_truth_poses(root, train_seqs, required=row.label_source == "ground_truth")
-              if row.motion_loss else None)
-        pre_digest = ft.folder_digest(pre_dir)
-        fill_dir = Path(args.fill) / row.system
-        tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
-                "label_source": row.label_source, "motion_loss": row.motion_loss}
-        out_dir = Path(args.out) / args.ablation
-        from motionhint.ssmvo.trainer import dist_info
+    from motionhint.ssmvo.data import TripletDataset
+    from motionhint.ssmvo.systems import load_system
+    from motionhint.tracking import stage_run
 
-        rank = dist_info()
-        if rank.distributed and device.type == "cuda":
-            device = torch.device("cuda", rank.local_rank % max(1, torch.cuda.device_count()))
+    pre_dir = Path(args.pretrain) / row.system
+    system = load_system(pre_dir, row.system)
+    height, width = system.cfg.height, system.cfg.width
+    ppnet_model, centralize = None, "middle"
+    if row.motion_loss and row.label_source == "ppnet":
+        from motionhint.ppnet.checkpoints import load_ppnet, read_ppnet_info
+        from motionhint.ppnet.labels import centralize_mode
 
-        def prepare(index: int, seed: int):
-            """One seed's system, data, resolved settings, resume folder and expected fill identity."""
-            model = system if index == 0 else load_system(pre_dir, row.system)
-            dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache,
-                                     seed=seed)
-            settings = cfg.resolved(seed, baseline=not row.motion_loss)   # train resolved over the defaults
-            key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
-                               "seed": seed, "pretrain": pre_digest, "device": device.type})
-            resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
-            fill_expect = ft.fill_identity(row.system, dataset, ft.FillConfig(cfg.fill, cfg.predict_batch), device,
-                                           pre_digest)
-            return model, dataset, settings, resume, fill_expect
+        ppnet_dir = Path(args.ppnet) / row.ppnet
+        ppnet_model = load_ppnet(ppnet_dir)
+        ppnet_info = read_ppnet_info(ppnet_dir)
+        centralize = centralize_mode(ppnet_info.get("centralize_mode", ppnet_info.get("centralize", True)))
+    # the ground-truth row needs every training sequence's poses; the others use those that exist for the
+    # label diagnostics (labels and predictions against the ground truth)
+    gt = (ft.ground_truth_poses(root, train_seqs, required=row.label_source == "ground_truth")
+          if row.motion_loss else None)
+    pre_digest = ft.folder_digest(pre_dir)
+    fill_dir = Path(args.fill) / row.system
+    tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
+            "label_source": row.label_source, "motion_loss": row.motion_loss}
+    out_dir = Path(args.out) / args.ablation
+    from motionhint.ssmvo.trainer import dist_info
 
-        if not rank.is_main:      # another rank of a torchrun launch: train its slices, write nothing
-            for index, seed in enumerate(seeds):
-                model, dataset, settings, resume, fill_expect = prepare(index, seed)
-                ft.run_finetune(model, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize,
-                                gt_poses=gt, out_dir=None, resume_dir=resume, device=device, tracker=None,
-                                progress=False, fill_dir=fill_dir, fill_expect=fill_expect)
-            return 0
-        records: dict[int, dict] = {}
-        resumes: list[Path] = []
-        # every seed runs from the same pre-trained model; the first keeps the single-seed layout, the others
-        # write models/finetune/<ablation>/seed-<s>/ (motionhint.finetune.seed_folder), all in one atomic folder
-        with atomic_dir(out_dir) as tmp:
-            for index, seed in enumerate(seeds):
-                system, dataset, settings, resume, fill_expect = prepare(index, seed)
-                resumes.append(resume)
-                sub = ft.seed_folder(tmp, index, seed)
-                sub.mkdir(parents=True, exist_ok=True)
-                logged = {"finetune": settings, "ablation": to_dict(row)}
-                with stage_run("finetune", params=logged, tags={**tags, "seed": seed}, all_params=params,
-                               dataset=root) as run:
-                    run.log_params({"seed": seed, "seeds": seeds, "dataset.root": root,
-                                    "dataset.train_sequences": train_seqs, "height": height, "width": width,
-                                    "centralize": centralize})
-                    res = ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model,
-                                          centralize=centralize, gt_poses=gt, out_dir=sub, resume_dir=resume,
-                                          device=device, tracker=run, progress=not args.no_progress,
-                                          fill_dir=fill_dir, fill_expect=fill_expect)
-                    with torch.no_grad():
-                        predicted = ft.write_predictions(system, root, test_seqs, sub, height, width,
-                                                         cfg.predict_batch, device, cfg.depth_stride)
-                    summary = {"ablation": args.ablation, "row": to_dict(row), "finetune": settings,
-                               "seed": seed, "height": height, "width": width, "centralize": centralize,
-                               "pretrain": str(pre_dir), "test_sequences": predicted, **res.summary}
-                    write_json(sub / "history.json", res.history)
-                    write_json(sub / "summary.json", summary)
-                    scalars = {k: v for k, v in res.summary.items()
-                               if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None}
-                    run.log_metrics({f"finetune.{k}": v for k, v in scalars.items()})
-                    records[seed] = finetune_metrics(args.ablation, seed, res.summary)
-                    if records[seed]["label_diagnostics"]:
-                        run.log_metrics({"finetune.diag": {k: v for k, v in records[seed]["label_diagnostics"].items()
-                                                           if isinstance(v, dict)}})
-                    for i, w in enumerate(res.summary["mlra_weights"]):
-                        run.log_metrics({f"finetune.mlra_w{i + 1}": w})
-                    run.log_artifact(sub / "history.json", "finetune")
-                    run.log_artifact(sub / "summary.json", "finetune")
-                    # one seed: the folder is complete here (its hash is dvc.lock's); several: this seed's part
-                    final = ft.seed_folder(out_dir, index, seed)
-                    run.tag_output(sub, kind="output" if len(seeds) == 1 else "seed_output", as_path=final)
-                _print_summary(args.ablation, seed if len(seeds) > 1 else None, res.summary)
-            ft.write_seed_index(tmp, seeds)
-        write_json(Path(args.metrics) / f"{args.ablation}.json", seeds_metrics(records))
-        for resume in resumes:
-            shutil.rmtree(resume, ignore_errors=True)
-    except TrainingInterrupted as e:
-        print(f"error: {e}", file=sys.stderr)
-        return e.exit_code
-    except MotionHintError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    rank = dist_info()
+    if rank.distributed and device.type == "cuda":
+        device = torch.device("cuda", rank.local_rank % max(1, torch.cuda.device_count()))
+
+    def prepare(index: int, seed: int):
+        """One seed's system, data, resolved settings, resume folder and expected fill identity."""
+        model = system if index == 0 else load_system(pre_dir, row.system)
+        dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache,
+                                 seed=seed)
+        settings = cfg.resolved(seed, baseline=not row.motion_loss)   # train resolved over the defaults
+        key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
+                           "seed": seed, "pretrain": pre_digest, "device": device.type})
+        resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
+        fill_expect = ft.fill_identity(row.system, dataset, ft.FillConfig(cfg.fill, cfg.predict_batch), device,
+                                       pre_digest)
+        return model, dataset, settings, resume, fill_expect
+
+    if not rank.is_main:      # another rank of a torchrun launch: train its slices, write nothing
+        for index, seed in enumerate(seeds):
+            model, dataset, settings, resume, fill_expect = prepare(index, seed)
+            ft.run_finetune(model, dataset, row, cfg, seed, ppnet=ppnet_model, centralize=centralize,
+                            gt_poses=gt, out_dir=None, resume_dir=resume, device=device, tracker=None,
+                            progress=False, fill_dir=fill_dir, fill_expect=fill_expect)
+        return 0
+    records: dict[int, dict] = {}
+    resumes: list[Path] = []
+    # every seed runs from the same pre-trained model; the first keeps the single-seed layout, the others
+    # write models/finetune/<ablation>/seed-<s>/ (motionhint.finetune.seed_folder), all in one atomic folder
+    with atomic_dir(out_dir) as tmp:
+        for index, seed in enumerate(seeds):
+            system, dataset, settings, resume, fill_expect = prepare(index, seed)
+            resumes.append(resume)
+            sub = ft.seed_folder(tmp, index, seed)
+            sub.mkdir(parents=True, exist_ok=True)
+            logged = {"finetune": settings, "ablation": to_dict(row)}
+            with stage_run("finetune", params=logged, tags={**tags, "seed": seed}, all_params=params,
+                           dataset=root) as run:
+                run.log_params({"seed": seed, "seeds": seeds, "dataset.root": root,
+                                "dataset.train_sequences": train_seqs, "height": height, "width": width,
+                                "centralize": centralize})
+                res = ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model,
+                                      centralize=centralize, gt_poses=gt, out_dir=sub, resume_dir=resume,
+                                      device=device, tracker=run, progress=not args.no_progress,
+                                      fill_dir=fill_dir, fill_expect=fill_expect)
+                with torch.no_grad():
+                    predicted = ft.write_predictions(system, root, test_seqs, sub, height, width,
+                                                     cfg.predict_batch, device, cfg.depth_stride)
+                summary = {"ablation": args.ablation, "row": to_dict(row), "finetune": settings,
+                           "seed": seed, "height": height, "width": width, "centralize": centralize,
+                           "pretrain": str(pre_dir), "test_sequences": predicted, **res.summary}
+                write_json(sub / "history.json", res.history)
+                write_json(sub / "summary.json", summary)
+                scalars = {k: v for k, v in res.summary.items()
+                           if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None}
+                run.log_metrics({f"finetune.{k}": v for k, v in scalars.items()})
+                records[seed] = finetune_metrics(args.ablation, seed, res.summary)
+                if records[seed]["label_diagnostics"]:
+                    run.log_metrics({"finetune.diag": {k: v for k, v in records[seed]["label_diagnostics"].items()
+                                                       if isinstance(v, dict)}})
+                for i, w in enumerate(res.summary["mlra_weights"]):
+                    run.log_metrics({f"finetune.mlra_w{i + 1}": w})
+                run.log_artifact(sub / "history.json", "finetune")
+                run.log_artifact(sub / "summary.json", "finetune")
+                # one seed: the folder is complete here (its hash is dvc.lock's); several: this seed's part
+                final = ft.seed_folder(out_dir, index, seed)
+                run.tag_output(sub, kind="output" if len(seeds) == 1 else "seed_output", as_path=final)
+            _print_summary(args.ablation, seed if len(seeds) > 1 else None, res.summary)
+        ft.write_seed_index(tmp, seeds)
+    write_json(Path(args.metrics) / f"{args.ablation}.json", seeds_metrics(records))
+    for resume in resumes:
+        shutil.rmtree(resume, ignore_errors=True)
     return 0
 
 
+def main(argv: list[str] | None = None) -> int:
+    return stage_main(run, parse_args(argv))      # a trainer stopped by a signal: its exit code (130 / 143)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    stage_process(main)

@@ -10,67 +10,67 @@ Your own SLAM trajectories: README.md, section 'Use your own SLAM trajectories'.
 
 from __future__ import annotations
 
-try:                                     # the interpreter that DVC ran must be the project's environment
-    import motionhint  # noqa: F401
-except ModuleNotFoundError:
-    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
-                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
-                     "outputs DVC removed before running this stage") from None
+if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this python lacks the environment
+    import os
+    import runpy
+    runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
-import gc
-import sys
 from pathlib import Path
 
-from motionhint.config import load_params
-from motionhint.errors import MotionHintError
+from motionhint.stage import stage_main, stage_process
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--source", required=True, help="source name under params trajectories.sources")
     ap.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
-    args = ap.parse_args(argv)
-    try:
-        from motionhint.importer import trajectories_params
-        from motionhint.importer_cli import import_source, source_metrics
-        from motionhint.tracking import stage_run
+    return ap.parse_args(argv)
 
-        params = load_params(args.params)
-        if "trajectories" not in params:
-            raise MotionHintError("missing section 'trajectories'", args.params)
-        section = params["trajectories"]
-        sources = section.get("sources") if isinstance(section, dict) else None
-        if isinstance(sources, dict) and args.source in sources:
-            # only this source's settings: another source's keys are no input of this stage (dvc.yaml declares
-            # trajectories.sources.<this source>), so they are neither validated nor read here
-            section = {**section, "sources": {args.source: sources[args.source]}}
-        tp = trajectories_params(section)
-        src = tp.source(args.source)
-        section = {"out": tp.out, "source": tp.as_dict()["sources"][args.source],
-                   "import": tp.as_dict()["import"], "quality": tp.as_dict()["quality"]}
-        with stage_run("import_trajectories", params=section, tags={"source": args.source},
-                       all_params=params) as run:
-            report = import_source(tp, args.source)
-            run.log_metrics(source_metrics(report))
-            if report["dropped"]:
-                run.log_params({"dropped": report["dropped"]})
-                run.set_tags({"motionhint.dropped": ", ".join(sorted(report["dropped"]))})
-            run.log_artifact(Path(tp.out) / args.source / "report.json", "import_trajectories")
-            run.log_artifact(Path(tp.out) / args.source / "segments.json", "import_trajectories")
-        print(f"{args.source}: kept {len(report['kept'])} of {len(src.sequences)} sequences "
-              f"({', '.join(report['kept']) or 'none'}); wrote {Path(tp.out) / args.source}")
-    except MotionHintError as e:
-        from motionhint.importer_cli import README_SECTION
 
-        print(f"error: {e}", file=sys.stderr)
-        print(f"(how to point a source at your own SLAM trajectories: {README_SECTION})", file=sys.stderr)
-        return 2
+def run(args: argparse.Namespace) -> int:
+    from motionhint.config import load_params
+    from motionhint.errors import MotionHintError
+    from motionhint.importer import trajectories_params
+    from motionhint.importer_cli import import_source, source_metrics
+    from motionhint.tracking import stage_run
+
+    params = load_params(args.params)
+    if "trajectories" not in params:
+        raise MotionHintError("missing section 'trajectories'", args.params)
+    section = params["trajectories"]
+    sources = section.get("sources") if isinstance(section, dict) else None
+    if isinstance(sources, dict) and args.source in sources:
+        # only this source's settings: another source's keys are no input of this stage (dvc.yaml declares
+        # trajectories.sources.<this source>), so they are neither validated nor read here
+        section = {**section, "sources": {args.source: sources[args.source]}}
+    tp = trajectories_params(section)
+    src = tp.source(args.source)
+    section = {"out": tp.out, "source": tp.as_dict()["sources"][args.source],
+               "import": tp.as_dict()["import"], "quality": tp.as_dict()["quality"]}
+    with stage_run("import_trajectories", params=section, tags={"source": args.source},
+                   all_params=params) as run:
+        report = import_source(tp, args.source)
+        run.log_metrics(source_metrics(report))
+        if report["dropped"]:
+            run.log_params({"dropped": report["dropped"]})
+            run.set_tags({"motionhint.dropped": ", ".join(sorted(report["dropped"]))})
+        run.log_artifact(Path(tp.out) / args.source / "report.json", "import_trajectories")
+        run.log_artifact(Path(tp.out) / args.source / "segments.json", "import_trajectories")
+    print(f"{args.source}: kept {len(report['kept'])} of {len(src.sequences)} sequences "
+          f"({', '.join(report['kept']) or 'none'}); wrote {Path(tp.out) / args.source}")
     return 0
 
 
+def _hint() -> str:
+    from motionhint.importer_cli import README_SECTION
+
+    return f"(how to point a source at your own SLAM trajectories: {README_SECTION})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    return stage_main(run, parse_args(argv), hint=_hint)
+
+
 if __name__ == "__main__":
-    gc.disable()      # a short process: see stages/report.py
-    rc = main()
-    gc.freeze()
-    raise SystemExit(rc)
+    stage_process(main, short=True)

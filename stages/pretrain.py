@@ -21,12 +21,10 @@ before a run) and is removed after success; a run stopped by SIGTERM resumes fro
 
 from __future__ import annotations
 
-try:                                     # the interpreter that DVC ran must be the project's environment
-    import motionhint  # noqa: F401
-except ModuleNotFoundError:
-    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
-                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
-                     "outputs DVC removed before running this stage") from None
+if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this python lacks the environment
+    import os
+    import runpy
+    runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
 import shutil
@@ -35,6 +33,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from motionhint.stage import stage_main, stage_process
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -156,19 +156,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from motionhint.errors import MotionHintError
-    from motionhint.ssmvo.trainer import TrainingInterrupted
-
-    args = parse_args(argv)
-    try:
-        return run(args)
-    except TrainingInterrupted as e:
-        print(f"error: {e}", file=sys.stderr)
-        return e.exit_code
-    except MotionHintError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return stage_main(run, parse_args(argv))      # a trainer stopped by a signal: its exit code (130 / 143)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    stage_process(main)

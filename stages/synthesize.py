@@ -8,61 +8,62 @@ Logs the frame counts, path lengths and rendering speed to MLflow.
 
 from __future__ import annotations
 
-try:                                     # the interpreter that DVC ran must be the project's environment
-    import motionhint  # noqa: F401
-except ModuleNotFoundError:
-    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
-                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
-                     "outputs DVC removed before running this stage") from None
+if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this python lacks the environment
+    import os
+    import runpy
+    runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
-import sys
 from pathlib import Path
 
-from motionhint.config import load_params
-from motionhint.errors import MotionHintError, ParamsError
+from motionhint.stage import stage_main, stage_process
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
-    args = ap.parse_args(argv)
-    try:
-        from motionhint.synthetic.benchmark import render_benchmark, write_preview
-        from motionhint.synthetic.params import synthesize_params
-        from motionhint.tracking import stage_run
+    return ap.parse_args(argv)
 
-        params = load_params(args.params)
-        p = synthesize_params(params.get("synthesize"))
-        seed = params.get("seed", 0)
-        if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-            raise ParamsError(f"seed: expected a non-negative integer, got {seed!r}", args.params)
-        with stage_run("synthesize", params={"seed": seed, "synthesize": p}, all_params=params) as run:
-            manifest, timings = render_benchmark(p, seed, progress=lambda line: print(line, flush=True))
-            write_preview(p.out, p.preview)
-            seqs = manifest["sequences"]
-            run.log_metrics({
-                "frames_total": manifest["frames_total"],
-                "sequences": len(seqs),
-                "path_length_total_m": sum(s["path_length_m"] for s in seqs.values()),
-                "render_fps": timings["render_fps"],
-                "fps_with_writing": timings["fps"],
-                "seconds": timings["total_s"],
-                "orbslam2_maps": sum(s["orbslam2"]["maps"] for s in seqs.values()),
-                "orbslam2_keyframes": sum(s["orbslam2"]["keyframes"] for s in seqs.values()),
-            })
-            run.log_metrics({f"path_length_m.{k}": v["path_length_m"] for k, v in seqs.items()})
-            run.log_metrics({f"frames.{k}": v["frames"] for k, v in seqs.items()})
-            run.log_artifact(Path(p.out) / "manifest.json", "synthesize")
-            run.log_artifact(p.preview, "synthesize")
-        print(f"wrote {p.out}: {len(seqs)} sequences, {manifest['frames_total']} frames at {p.height}x{p.width} "
-              f"in {timings['total_s']:.1f} s (rendering {timings['render_fps']:.1f} frames/s; "
-              f"{timings['fps']:.1f} frames/s with everything else); preview {p.preview}")
-    except MotionHintError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+
+def run(args: argparse.Namespace) -> int:
+    from motionhint.config import load_params
+    from motionhint.errors import ParamsError
+    from motionhint.synthetic.benchmark import render_benchmark, write_preview
+    from motionhint.synthetic.params import synthesize_params
+    from motionhint.tracking import stage_run
+
+    params = load_params(args.params)
+    p = synthesize_params(params.get("synthesize"))
+    seed = params.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ParamsError(f"seed: expected a non-negative integer, got {seed!r}", args.params)
+    with stage_run("synthesize", params={"seed": seed, "synthesize": p}, all_params=params) as run:
+        manifest, timings = render_benchmark(p, seed, progress=lambda line: print(line, flush=True))
+        write_preview(p.out, p.preview)
+        seqs = manifest["sequences"]
+        run.log_metrics({
+            "frames_total": manifest["frames_total"],
+            "sequences": len(seqs),
+            "path_length_total_m": sum(s["path_length_m"] for s in seqs.values()),
+            "render_fps": timings["render_fps"],
+            "fps_with_writing": timings["fps"],
+            "seconds": timings["total_s"],
+            "orbslam2_maps": sum(s["orbslam2"]["maps"] for s in seqs.values()),
+            "orbslam2_keyframes": sum(s["orbslam2"]["keyframes"] for s in seqs.values()),
+        })
+        run.log_metrics({f"path_length_m.{k}": v["path_length_m"] for k, v in seqs.items()})
+        run.log_metrics({f"frames.{k}": v["frames"] for k, v in seqs.items()})
+        run.log_artifact(Path(p.out) / "manifest.json", "synthesize")
+        run.log_artifact(p.preview, "synthesize")
+    print(f"wrote {p.out}: {len(seqs)} sequences, {manifest['frames_total']} frames at {p.height}x{p.width} "
+          f"in {timings['total_s']:.1f} s (rendering {timings['render_fps']:.1f} frames/s; "
+          f"{timings['fps']:.1f} frames/s with everything else); preview {p.preview}")
     return 0
 
 
+def main(argv: list[str] | None = None) -> int:
+    return stage_main(run, parse_args(argv))
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    stage_process(main)

@@ -334,7 +334,8 @@ def test_failed_stage_leaves_dvc_state_untouched(tmp_path):
     run = lambda *c, check=True: subprocess.run(list(c), cwd=tmp_path, env=env, capture_output=True, text=True,
                                                 check=check)
     (tmp_path / "stages").mkdir()
-    (tmp_path / "stages" / "synthesize.py").write_text((ROOT / "stages" / "synthesize.py").read_text())
+    for name in ("synthesize.py", "_env.py"):
+        (tmp_path / "stages" / name).write_text((ROOT / "stages" / name).read_text())
     params = json.loads(json.dumps(BASE_PARAMS))
     params["synthesize"]["height"] = -32
     (tmp_path / "params.yaml").write_text(json.dumps(params, indent=1))

@@ -68,7 +68,7 @@ def test_fine_tunes_depend_on_their_systems_fill():
 
 
 def test_every_stage_script_has_help():
-    for script in sorted((ROOT / "stages").glob("*.py")):
+    for script in sorted((ROOT / "stages").glob("[!_]*.py")):          # not stages/__init__.py, stages/_env.py
         out = subprocess.run([sys.executable, str(script), "--help"], cwd=ROOT, capture_output=True, text=True,
                              env=_env(), timeout=120)
         assert out.returncode == 0, f"{script.name}: {out.stderr[-2000:]}"
@@ -151,7 +151,7 @@ def test_ppnet_variants_depend_on_the_imports_their_setup_names():
 
 def test_stage_scripts_say_when_the_environment_is_missing():
     """A stage run by an interpreter without the project's environment stops at once with what to do."""
-    for script in sorted((ROOT / "stages").glob("*.py")):
+    for script in sorted((ROOT / "stages").glob("[!_]*.py")):
         # -I -S: no site-packages and no PYTHONPATH, i.e. a python that has not got the environment
         out = subprocess.run([sys.executable, "-I", "-S", str(script), "--help"], cwd=ROOT, capture_output=True,
                              text=True, timeout=60)

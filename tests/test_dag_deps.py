@@ -72,7 +72,7 @@ def test_exemptions_hold():
 
 def test_every_stage_names_one_script():
     scripts = {stage_script(b) for b in stage_bodies(DVC).values()}
-    assert scripts == {f"stages/{p.name}" for p in (ROOT / "stages").glob("*.py")}
+    assert scripts == {f"stages/{p.name}" for p in (ROOT / "stages").glob("[!_]*.py")}
 
 
 def test_bytecode_caches_do_not_change_code_deps(tmp_path):

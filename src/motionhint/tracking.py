@@ -425,6 +425,14 @@ def _sigterm_unwinds() -> Iterator[None]:
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
+_OPENED: list[StageRun] = []      # the stage runs this process opened (motionhint.stage attaches its log to them)
+
+
+def opened_runs() -> list[StageRun]:
+    """The MLflow stage runs opened in this process so far, oldest first (only those tracking really opened)."""
+    return list(_OPENED)
+
+
 @contextlib.contextmanager
 def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None,
               run_name: str | None = None, all_params: dict[str, Any] | None = None,
@@ -474,6 +482,7 @@ def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None
                 all_tags[k if "." in k else f"{TAG_PREFIX}{k}"] = str(v)
         run = client.create_run(exp_id, run_name=name, tags=all_tags)
         handle = StageRun(client, run.info.run_id, stage, uri, root)
+        _OPENED.append(handle)
         handle._call("update_run", parent, status="RUNNING")
         if section:
             handle.log_params(section if isinstance(section, dict) else {"value": section})

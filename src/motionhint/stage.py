@@ -1,0 +1,171 @@
+"""The frame of every DVC stage script: exit codes, the ``motionhint`` logger, the stage's log in MLflow.
+
+A stage script is ``parse_args(argv)`` plus ``run(args) -> int`` (the work, inside
+:func:`motionhint.tracking.stage_run`), and
+
+    def main(argv=None) -> int:
+        return stage_main(run, parse_args(argv))
+
+    if __name__ == "__main__":
+        stage_process(main, short=True)
+
+:func:`stage_main` runs ``run`` and turns what it raises into the exit code DVC sees:
+
+- a :class:`~motionhint.errors.MotionHintError` -> ``error: <message>`` on stderr and exit 2 (or the error's own
+  ``exit_code``: a trainer stopped by SIGTERM / SIGINT after saving its resume state exits 143 / 130);
+- Ctrl-C outside training (KeyboardInterrupt) -> ``error: interrupted (SIGINT)`` and exit 130;
+- SIGTERM outside training: :class:`motionhint.tracking.StageKilled` (a SystemExit, exit 143) passes through.
+
+In every case the stage's MLflow run has already ended FINISHED / FAILED / KILLED (``stage_run`` does that, and
+the parent run follows), and the atomic outputs the block was writing are gone, since the exception unwound
+through them before it got here.
+
+While ``run`` runs, the ``motionhint`` logger (every library module logs under it, ``logging.getLogger(__name__)``)
+writes INFO and above to stderr, warnings as ``warning: ...`` and errors as ``error: ...`` (the same lines the
+stages printed before), and, when tracking is on, to a log file that is attached to every MLflow run the stage
+opened (artifact ``logs/<stage>.log``, the error that ended the stage included) once the stage is over.
+
+This module imports the standard library only: a stage's start-up stays where bench/stage_startup.py measured it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import gc
+import logging
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Callable, Iterator, NoReturn
+
+from motionhint.errors import MotionHintError
+
+LOGGER = "motionhint"
+LOG_ARTIFACT_DIR = "logs"
+_FILE_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+_active = 0          # stage_main calls running in this process (evaluate runs its further seeds through main)
+
+
+class _StderrFormatter(logging.Formatter):
+    """``warning: ...`` / ``error: ...`` / the message as it is (INFO): what the stages have always printed."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = super().format(record)
+        if record.levelno >= logging.ERROR:
+            return f"error: {text}"
+        if record.levelno >= logging.WARNING:
+            return f"warning: {text}"
+        return text
+
+
+def _tracking_on() -> bool:
+    return os.environ.get("MOTIONHINT_TRACKING", "1") not in ("0", "off", "false")
+
+
+def _stage_name() -> str:
+    """``DVC_STAGE`` (``evaluate@monodepth2-baseline``), else the script's name (``evaluate``)."""
+    name = os.environ.get("DVC_STAGE") or Path(sys.argv[0] if sys.argv and sys.argv[0] else "stage").stem
+    return "".join(c if c.isalnum() or c in "@-_." else "_" for c in name) or "stage"
+
+
+@contextlib.contextmanager
+def stage_logging() -> Iterator[Path | None]:
+    """Configure the ``motionhint`` logger for one stage; yields the log file (None when tracking is off).
+
+    Handlers, level and the temporary log folder are removed again at the end, so that a stage called in-process
+    (tests) leaves the interpreter's logging as it found it. A nested call (a stage run from a stage) adds nothing.
+    """
+    global _active
+    if _active:
+        _active += 1
+        try:
+            yield None
+        finally:
+            _active -= 1
+        return
+    logger = logging.getLogger(LOGGER)
+    level = logger.level
+    stderr = logging.StreamHandler(sys.stderr)          # the current stderr (a test's capture included)
+    stderr.setFormatter(_StderrFormatter("%(message)s"))
+    handlers: list[logging.Handler] = [stderr]
+    folder = log_file = None
+    if _tracking_on():
+        folder = Path(tempfile.mkdtemp(prefix="motionhint-stage-log-"))
+        log_file = folder / f"{_stage_name()}.log"
+        fh = logging.FileHandler(log_file, encoding="utf-8", delay=True)
+        fh.setFormatter(logging.Formatter(_FILE_FORMAT))
+        handlers.append(fh)
+    logger.setLevel(logging.INFO)
+    for h in handlers:
+        logger.addHandler(h)
+    _active = 1
+    try:
+        yield log_file
+    finally:
+        _active = 0
+        for h in handlers:
+            logger.removeHandler(h)
+            h.close()
+        logger.setLevel(level)
+        if folder is not None:
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _runs_opened() -> int:
+    """How many MLflow stage runs this process has opened (0 while motionhint.tracking is not even imported)."""
+    tracking = sys.modules.get("motionhint.tracking")
+    return len(tracking.opened_runs()) if tracking is not None else 0
+
+
+def _attach_log(log_file: Path | None, since: int) -> None:
+    """The stage's log file as an artifact of every MLflow run opened since the ``since``-th (none: nothing to do,
+    nothing imported)."""
+    if log_file is None or not log_file.is_file() or _runs_opened() <= since:
+        return
+    from motionhint.tracking import opened_runs
+
+    for run in opened_runs()[since:]:
+        run.log_artifact(log_file, LOG_ARTIFACT_DIR)
+
+
+def stage_main(run: Callable[[argparse.Namespace], int | None], args: argparse.Namespace,
+               hint: Callable[[], str] | None = None) -> int:
+    """Run one stage, ``run(args)``, and return its exit code (see the module notes).
+
+    ``hint``: a line printed after an error's message (e.g. where the README explains the input), built only when
+    an error happens."""
+    log = logging.getLogger(LOGGER)
+    since = _runs_opened()
+    with stage_logging() as log_file:
+        try:
+            try:
+                return int(run(args) or 0)
+            except MotionHintError as e:
+                log.error("%s", e)
+                if hint is not None:
+                    log.info("%s", hint())
+                return int(getattr(e, "exit_code", 2))
+            except KeyboardInterrupt:
+                log.error("interrupted (SIGINT)")
+                return 130
+        finally:
+            _attach_log(log_file, since)
+
+
+def stage_process(main: Callable[[], int], short: bool = False) -> NoReturn:
+    """``if __name__ == "__main__":`` of a stage script: run ``main()`` and exit with its code.
+
+    ``short``: a stage that trains nothing runs without cyclic garbage collection and freezes the heap before the
+    interpreter exits (MLflow's and SQLAlchemy's imports build ~10^6 objects that every full collection walks;
+    bench/stage_startup.py: CPU of the MLflow part -45 %, interpreter exit 2 s -> 0.1 s on the loaded 2-core
+    machine)."""
+    if short:
+        gc.disable()
+    rc = main()
+    if short:
+        gc.freeze()
+    raise SystemExit(rc)
