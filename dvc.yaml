@@ -6,6 +6,7 @@ stages:
     deps:
       - stages/synthesize.py
       - src/motionhint/stage.py
+      - src/motionhint/shared_params.py
       - src/motionhint/synthetic/benchmark.py
       - src/motionhint/synthetic/motion.py
       - src/motionhint/synthetic/orbslam_sim.py
@@ -57,6 +58,7 @@ stages:
       deps:
         - stages/pretrain.py
         - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/ssmvo
         - src/motionhint/kitti.py
         - src/motionhint/evaluation.py
@@ -99,6 +101,7 @@ stages:
       deps:
         - stages/ppnet.py
         - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/ppnet/params.py
         - src/motionhint/ppnet/model.py
         - src/motionhint/ppnet/labels.py
@@ -145,6 +148,7 @@ stages:
       deps:
         - stages/fill.py
         - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/finetune.py
         - src/motionhint/ppnet/model.py
         - src/motionhint/ppnet/labels.py
@@ -176,6 +180,7 @@ stages:
       deps:
         - stages/finetune.py
         - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/finetune.py
         - src/motionhint/seeds.py
         - src/motionhint/ppnet/model.py
@@ -213,6 +218,7 @@ stages:
       deps:
         - stages/evaluate.py
         - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/evaluation.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
@@ -241,6 +247,7 @@ stages:
       deps:
         - stages/evaluate.py
         - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/evaluation.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
@@ -280,6 +287,7 @@ stages:
       deps:
         - stages/report.py
         - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/reporting.py
         - src/motionhint/seeds.py
         - src/motionhint/paper_numbers.yaml
@@ -310,6 +318,7 @@ stages:
     deps:
       - stages/figures.py
       - src/motionhint/stage.py
+      - src/motionhint/shared_params.py
       - src/motionhint/plots.py
       - src/motionhint/seeds.py
       - src/motionhint/reporting.py

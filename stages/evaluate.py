@@ -40,18 +40,8 @@ import numpy as np
 from motionhint.config import from_dict, load_params, require
 from motionhint.errors import DatasetError, FormatError, MotionHintError
 from motionhint.fileio import atomic_dir, write_json
+from motionhint.shared_params import shared_params
 from motionhint.stage import stage_main, stage_process
-
-
-def _dataset_section(params: dict[str, Any]) -> tuple[str, list[str]]:
-    ds = params.get("dataset")
-    require(isinstance(ds, dict), "dataset", "missing section (root, test_sequences)")
-    root, seqs = ds.get("root"), ds.get("test_sequences")
-    require(isinstance(root, str) and bool(root), "dataset.root", f"expected a folder path, got {root!r}")
-    require(isinstance(seqs, list) and len(seqs) > 0 and all(isinstance(s, str) for s in seqs),
-            "dataset.test_sequences", f"expected a non-empty list of sequence names, got {seqs!r}")
-    require(len(set(seqs)) == len(seqs), "dataset.test_sequences", "sequences must be distinct")
-    return root, list(seqs)
 
 
 def _read_prediction(path: Path):
@@ -162,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
 
     params = load_params(args.params)
     cfg = from_dict(EvaluateParams, params.get("evaluate"), "evaluate")
-    root, sequences = _dataset_section(params)
+    shared = shared_params(params, "dataset.root", "dataset.test_sequences")
+    root, sequences = shared.dataset.root, list(shared.dataset.test_sequences)
     model_dir = Path(args.model_dir)
     if not model_dir.is_dir():
         raise DatasetError("model folder not found", model_dir)

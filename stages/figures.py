@@ -13,6 +13,7 @@ from pathlib import Path
 
 from motionhint.config import load_params
 from motionhint.errors import MotionHintError
+from motionhint.shared_params import shared_params
 from motionhint.stage import stage_main, stage_process
 
 SYSTEM_LABELS = {"monodepth2": "MonoDepth2", "scdepth": "SC-Depth"}
@@ -37,13 +38,14 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.trajectory import read_trajectory
 
     params = load_params(args.params)
-    report = params.get("report") or {}
-    out = Path(report.get("out", "reports"))
-    root = params["dataset"]["root"]
-    seqs = list(params["dataset"]["test_sequences"])
+    shared = shared_params(params, "report.out", "report.tables", "report.profile", "dataset.root",
+                           "dataset.test_sequences")
+    report = shared.report
+    out = Path(report.out)
+    root, seqs = shared.dataset.root, list(shared.dataset.test_sequences)
     align = (params.get("evaluate") or {}).get("align", "7dof")
     ds = KittiOdometry(root)
-    with stage_run("figures", params=report, all_params=params) as run:
+    with stage_run("figures", params=params.get("report"), all_params=params) as run:
         rows = []
         for system, label in SYSTEM_LABELS.items():
             for seq in seqs[:1]:
@@ -81,8 +83,8 @@ def run(args: argparse.Namespace) -> int:
         }
         for v in sorted((params.get("ppnet") or {}).get("variants", {})):
             figures[f"figures/ppnet_{v}.png"] = f"Fig. 4: PPnet ({v}) predictions coloured by uncertainty"
-        text = reports_index(report.get("tables", {}), figures, f"{kind} (`{root}`)",
-                             report.get("profile", "default"), f"pipeline run {pipeline_id()}")
+        text = reports_index(report.tables, figures, f"{kind} (`{root}`)", report.profile,
+                             f"pipeline run {pipeline_id()}")
         with atomic_open(out / "README.md", "w", encoding="utf-8") as fh:
             fh.write(text)
         for p in (fig1, fig2, out / "README.md"):

@@ -45,28 +45,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> int:
     from motionhint import finetune as ft
-    from motionhint.config import get_section, load_params, to_dict
-    from motionhint.errors import ParamsError
+    from motionhint.config import load_params, to_dict
     from motionhint.fileio import atomic_dir
     from motionhint.runtime import configure_threads, resolve_device, seed_everything
+    from motionhint.shared_params import shared_params
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import load_system
     from motionhint.tracking import stage_run
 
     params = load_params(args.params)
     cfg = ft.FillConfig.from_finetune(params.get("finetune"), "finetune")
-    num_threads = params.get("num_threads", 0)
-    if isinstance(num_threads, bool) or not isinstance(num_threads, int):
-        raise ParamsError(f"num_threads: expected an integer, got {num_threads!r}", args.params)
-    root = get_section(params, "dataset.root")
-    train_seqs = get_section(params, "dataset.train_sequences")
-    if not isinstance(root, str) or not root:
-        raise ParamsError(f"dataset.root: expected a path, got {root!r}", args.params)
-    if not isinstance(train_seqs, list) or not train_seqs or not all(isinstance(s, str) for s in train_seqs):
-        raise ParamsError(f"dataset.train_sequences: expected a list of sequence names, got {train_seqs!r}",
-                          args.params)
-    configure_threads(num_threads)
-    device = resolve_device(str(params.get("device", "auto")))
+    shared = shared_params(params, "device", "num_threads", "dataset.root", "dataset.train_sequences")
+    root, train_seqs = shared.dataset.root, list(shared.dataset.train_sequences)
+    configure_threads(shared.num_threads)
+    device = resolve_device(shared.device)
 
     pre_dir = Path(args.pretrain) / args.system
     system = load_system(pre_dir, args.system)

@@ -40,28 +40,8 @@ from pathlib import Path
 
 from motionhint.config import from_dict, get_section, load_params, params_hash, to_dict
 from motionhint.errors import ParamsError
+from motionhint.shared_params import shared_params
 from motionhint.stage import stage_main, stage_process
-
-
-def _dataset(params: dict, path: str) -> tuple[str, list[str], list[str]]:
-    ds = params.get("dataset")
-    if not isinstance(ds, dict):
-        raise ParamsError("dataset: missing section", path)
-    root = ds.get("root")
-    train, test = ds.get("train_sequences"), ds.get("test_sequences")
-    if not isinstance(root, str) or not root:
-        raise ParamsError(f"dataset.root: expected a path, got {root!r}", path)
-    for key, v in (("train_sequences", train), ("test_sequences", test)):
-        if not isinstance(v, list) or not v or not all(isinstance(s, str) for s in v):
-            raise ParamsError(f"dataset.{key}: expected a list of sequence names, got {v!r}", path)
-    return root, list(train), list(test)
-
-
-def _int(params: dict, key: str, default: int, path: str) -> int:
-    v = params.get(key, default)
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ParamsError(f"{key}: expected an integer, got {v!r}", path)
-    return v
 
 
 # the summary's figures that metrics/finetune/<ablation>.json carries (DVC metrics; the rest is in summary.json)
@@ -140,10 +120,12 @@ def run(args: argparse.Namespace) -> int:
     row = from_dict(ft.AblationConfig, get_section(params, f"ablations.{args.ablation}"),
                     f"ablations.{args.ablation}")
     cfg = from_dict(ft.FinetuneConfig, params.get("finetune"), "finetune")
-    seeds = cfg.seed_list(_int(params, "seed", 0, args.params))
-    configure_threads(_int(params, "num_threads", 0, args.params))
-    device = resolve_device(str(params.get("device", "auto")))
-    root, train_seqs, test_seqs = _dataset(params, args.params)
+    shared = shared_params(params, "seed", "device", "num_threads", "dataset")
+    seeds = cfg.seed_list(shared.seed)
+    configure_threads(shared.num_threads)
+    device = resolve_device(shared.device)
+    root = shared.dataset.root
+    train_seqs, test_seqs = list(shared.dataset.train_sequences), list(shared.dataset.test_sequences)
 
     import torch
 

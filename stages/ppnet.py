@@ -19,19 +19,8 @@ from pathlib import Path
 
 from motionhint.config import flatten, get_section, load_params, to_dict
 from motionhint.errors import ParamsError
+from motionhint.shared_params import shared_params
 from motionhint.stage import stage_main, stage_process
-
-
-def _dataset(params: dict) -> tuple[str, list[str]]:
-    ds = params.get("dataset")
-    if not isinstance(ds, dict):
-        raise ParamsError("dataset: missing section", "params.yaml")
-    root, tests = ds.get("root"), ds.get("test_sequences", ["09", "10"])
-    if not isinstance(root, str) or not root:
-        raise ParamsError(f"dataset.root: expected a path, got {root!r}", "params.yaml")
-    if not isinstance(tests, list) or not tests or not all(isinstance(s, str) for s in tests):
-        raise ParamsError(f"dataset.test_sequences: expected a list of sequence names, got {tests!r}", "params.yaml")
-    return root, tests
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -63,10 +52,8 @@ def run(args: argparse.Namespace) -> int:
     if args.variant not in section.variants:
         raise ParamsError(f"ppnet.variants: no variant '{args.variant}' "
                           f"(known: {', '.join(sorted(section.variants))})", args.params)
-    seed = params.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int):
-        raise ParamsError(f"seed: expected an integer, got {seed!r}", args.params)
-    root, tests = _dataset(params)
+    shared = shared_params(params, "seed", "dataset.root", "dataset.test_sequences")
+    seed, root, tests = shared.seed, shared.dataset.root, list(shared.dataset.test_sequences)
     seed_everything(seed)
     logged = {"model": to_dict(section.model), "train": to_dict(section.train),
               "variant": to_dict(section.variants[args.variant])}

@@ -48,10 +48,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> int:
     from motionhint.config import get_section, load_params
-    from motionhint.errors import ParamsError
     from motionhint.fileio import atomic_dir, atomic_open, write_json
     from motionhint.kitti import KittiOdometry
     from motionhint.runtime import configure_threads, resolve_device, seed_everything
+    from motionhint.shared_params import shared_params
     from motionhint.ssmvo import inference
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import SYSTEMS, build_system
@@ -61,14 +61,12 @@ def run(args: argparse.Namespace) -> int:
 
     params = load_params(args.params)
     name = args.system
+    shared = shared_params(params, "seed", "device", "num_threads", "dataset")
     st = load_pretrain_settings(params, name)
-    root = get_section(params, "dataset.root")
-    train_seqs = [str(s) for s in get_section(params, "dataset.train_sequences")]
-    test_seqs = [str(s) for s in get_section(params, "dataset.test_sequences")]
-    if not isinstance(root, str) or not train_seqs:
-        raise ParamsError("dataset.root must be a path and dataset.train_sequences not empty", args.params)
-    configure_threads(params.get("num_threads", 0))
-    device = resolve_device(str(params.get("device", "auto")))
+    root = shared.dataset.root
+    train_seqs, test_seqs = list(shared.dataset.train_sequences), list(shared.dataset.test_sequences)
+    configure_threads(shared.num_threads)
+    device = resolve_device(shared.device)
     info = dist_info()
 
     out_dir = Path("models") / "pretrain" / name

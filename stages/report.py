@@ -11,22 +11,10 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from motionhint.config import from_dict, load_params, require
+from motionhint.config import load_params
 from motionhint.errors import MotionHintError
+from motionhint.shared_params import shared_params
 from motionhint.stage import stage_main, stage_process
-
-
-@dataclasses.dataclass
-class ReportConfig:
-    out: str = "reports"
-    metrics_dir: str = "metrics/eval"
-    profile: str = "default"
-    tables: dict[str, list[str]] = dataclasses.field(default_factory=dict)
-
-    def validate(self, where: str) -> None:
-        require(bool(self.tables), f"{where}.tables", "at least one table is needed")
-        for name, rows in self.tables.items():
-            require(len(rows) >= 1, f"{where}.tables.{name}", "a table needs at least one row")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -42,13 +30,13 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.tracking import stage_run
 
     params = load_params(args.params)
-    cfg = from_dict(ReportConfig, params.get("report"), "report")
+    shared = shared_params(params, "report", "dataset.root", "dataset.test_sequences")
+    cfg = shared.report
     if args.table not in cfg.tables:
         raise MotionHintError(f"unknown table '{args.table}' (params report.tables has "
                               f"{', '.join(sorted(cfg.tables))})", args.params)
     rows = cfg.tables[args.table]
-    seqs = list((params.get("dataset") or {}).get("test_sequences") or ["09", "10"])
-    root = (params.get("dataset") or {}).get("root", "")
+    seqs, root = list(shared.dataset.test_sequences), shared.dataset.root
     kind = "the embedded synthetic benchmark" if "synthetic" in str(root) else "KITTI odometry"
     note = (f"Data: {kind} ({root}), test sequences {', '.join(seqs)}; profile '{cfg.profile}'; "
             f"alignment {(params.get('evaluate') or {}).get('align', '7dof')}.")

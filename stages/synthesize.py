@@ -27,16 +27,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> int:
     from motionhint.config import load_params
-    from motionhint.errors import ParamsError
+    from motionhint.shared_params import shared_params
     from motionhint.synthetic.benchmark import render_benchmark, write_preview
     from motionhint.synthetic.params import synthesize_params
     from motionhint.tracking import stage_run
 
     params = load_params(args.params)
     p = synthesize_params(params.get("synthesize"))
-    seed = params.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ParamsError(f"seed: expected a non-negative integer, got {seed!r}", args.params)
+    seed = shared_params(params, "seed").seed
     with stage_run("synthesize", params={"seed": seed, "synthesize": p}, all_params=params) as run:
         manifest, timings = render_benchmark(p, seed, progress=lambda line: print(line, flush=True))
         write_preview(p.out, p.preview)

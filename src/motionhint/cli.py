@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tracking-init": ("motionhint.tracking_cli", "create or upgrade the MLflow tracking store once"),
     "ui": ("motionhint.tracking_cli", "open the MLflow UI on the project's store (127.0.0.1)"),
     "profile": ("motionhint.profiles", "write params.yaml for a profile (default, smoke, paper)"),
+    "check-params": ("motionhint.check_params", "validate every params section of a profile, as the stages parse them"),
 }
 
 
