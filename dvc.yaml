@@ -220,6 +220,8 @@ stages:
         - src/motionhint/stage.py
         - src/motionhint/shared_params.py
         - src/motionhint/evaluation.py
+        - src/motionhint/evaluation_records.py
+        - src/motionhint/evaluation_files.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
@@ -249,6 +251,8 @@ stages:
         - src/motionhint/stage.py
         - src/motionhint/shared_params.py
         - src/motionhint/evaluation.py
+        - src/motionhint/evaluation_records.py
+        - src/motionhint/evaluation_files.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py

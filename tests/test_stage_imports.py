@@ -60,8 +60,7 @@ def test_help_imports_no_library_beyond_params(script, tmp_path):
     rc, mods, err = probe([script, "--help"], tmp_path)
     assert rc == 0, err
     assert not mods & {*TRAINING, *TRACKING, *PLOTTING}, sorted(mods & {*TRAINING, *TRACKING, *PLOTTING})
-    if script != "evaluate.py":           # evaluate's depth helpers use numpy at module level
-        assert "numpy" not in mods
+    assert "numpy" not in mods
 
 
 def _metrics(tmp_path: Path, rows: list[str]) -> None:
