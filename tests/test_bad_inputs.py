@@ -3,7 +3,7 @@ partial output, and (for a DVC stage) no change to the DVC state."""
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import json
 import os
 import subprocess
@@ -23,11 +23,7 @@ BASE_PARAMS = yaml.safe_load((ROOT / "params.yaml").read_text())
 
 
 def stage_main(name: str):
-    spec = importlib.util.spec_from_file_location(f"stage_{name}", ROOT / "stages" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod          # dataclasses in the script look their module up
-    spec.loader.exec_module(mod)
-    return mod.main
+    return importlib.import_module(f"stages.{name}").main
 
 
 def write_params(tmp_path: Path, edit) -> Path:

@@ -4,7 +4,6 @@ stderr from ``motionhint evaluate`` and from the evaluate stage."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -89,9 +88,8 @@ def test_cli_says_how_many_frames(tmp_path, capsys):
 def test_stage_says_how_many_frames(tmp_path, tmp_kitti, monkeypatch, capsys):
     from conftest import tiny_poses
 
-    spec = importlib.util.spec_from_file_location("evaluate_stage_partial", REPO / "stages" / "evaluate.py")
-    stage = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(stage)
+    import stages.evaluate as stage
+
     monkeypatch.setenv("MOTIONHINT_TRACKING", "0")
     monkeypatch.chdir(tmp_path)
     root = tmp_kitti(sequences={"09": 40, "10": 32}, size=(8, 24), gt=("09", "10"))

@@ -44,7 +44,9 @@ def bench():
 
 @pytest.fixture(scope="module")
 def stage():
-    return _load(REPO / "stages" / "evaluate.py", "evaluate_stage")
+    import stages.evaluate
+
+    return stages.evaluate
 
 
 @pytest.fixture(scope="module")

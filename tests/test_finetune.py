@@ -459,11 +459,9 @@ def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, capsys, o
 
     from motionhint.trajectory import read_trajectory
 
-    sys_path = str(ROOT / "stages")
-    monkeypatch.syspath_prepend(sys_path)
     monkeypatch.setenv("MOTIONHINT_TRACKING", "0")
-    import fill as fill_stage
-    import finetune as stage
+    import stages.fill as fill_stage
+    import stages.finetune as stage
 
     root = tmp_kitti({"00": 30, "09": 6}, size=(H, W))
     pre, ppn = _write_pretrained_and_ppnet(tmp_path, "monodepth2")

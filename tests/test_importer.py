@@ -582,11 +582,7 @@ def test_stage_script_runs_and_is_deterministic(tmp_path: Path, monkeypatch: pyt
                                                 capsys: pytest.CaptureFixture[str]) -> None:
     import yaml
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "stages"))
-    try:
-        import import_trajectories as stage
-    finally:
-        sys.path.pop(0)
+    import stages.import_trajectories as stage
     n = 120
     truth = drive(n, seed=6)
     write_tum(tmp_path / "orb" / "00" / "KeyFrameTrajectory.txt", DT * np.arange(8, n, 3), truth[8::3])

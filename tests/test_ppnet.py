@@ -495,11 +495,8 @@ def test_stage_writes_model_metrics_and_figure(tmp_path):
 
 
 def test_stage_reports_bad_input_with_status_2(tmp_path, capsys):
-    import importlib.util
+    import stages.ppnet as stage
 
-    spec = importlib.util.spec_from_file_location("stage_ppnet", REPO / "stages" / "ppnet.py")
-    stage = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(stage)
     params = tmp_path / "params.yaml"
     params.write_text("seed: 0\ndataset: {root: nowhere, test_sequences: ['09']}\n"
                       "ppnet:\n  variants:\n    a: {setup: [{source: ground_truth, sequences: ['00']}]}\n")

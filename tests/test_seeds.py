@@ -74,10 +74,9 @@ def test_table_shows_mean_and_std_and_marks_changes_beyond_the_spread():
 
 
 def _stage(name: str, monkeypatch):
-    monkeypatch.syspath_prepend(str(ROOT / "stages"))
     import importlib
 
-    return importlib.import_module(name)
+    return importlib.import_module(f"stages.{name}")
 
 
 def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
