@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     seed_tag = args.seed_tag if args.seed_tag is not None else (seed_dirs[0][0] if seed_dirs else None)
 
     with stage_run("evaluate", params=cfg, tags={"ablation": name, "system": system, "seed": seed_tag},
-                   all_params=params, dataset=root, dataset_context="evaluation") as run:
+                   all_params=params, dataset=root, dataset_context="evaluation") as tracker:
         results, summaries = {}, {}
         for seq in sequences:
             results[seq], summaries[seq] = evaluate_sequence(dataset, model_dir, seq, cfg, name)
@@ -93,9 +93,9 @@ def run(args: argparse.Namespace) -> int:
             write_plots(tmp, name, cfg.align, results, summaries)
         metrics_path = Path(args.metrics_out) if args.metrics_out else Path("metrics") / "eval" / f"{name}.json"
         write_json(metrics_path, record)
-        run.log_metrics(records.logged_metrics(summaries, record))
-        run.log_artifact(metrics_path, "metrics")
-        run.log_artifact(plots_dir, "plots")
+        tracker.log_metrics(records.logged_metrics(summaries, record))
+        tracker.log_artifact(metrics_path, "metrics")
+        tracker.log_artifact(plots_dir, "plots")
         for seq, s in summaries.items():
             print(records.sequence_line(name, seq, s))
         print(f"wrote {metrics_path} and {plots_dir}/")

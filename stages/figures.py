@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     root, seqs = shared.dataset.root, list(shared.dataset.test_sequences)
     align = (params.get("evaluate") or {}).get("align", "7dof")
     ds = KittiOdometry(root)
-    with stage_run("figures", params=params.get("report"), all_params=params) as run:
+    with stage_run("figures", params=params.get("report"), all_params=params) as tracker:
         rows = []
         for system, label in SYSTEM_LABELS.items():
             for seq in seqs[:1]:
@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         with atomic_open(out / "README.md", "w", encoding="utf-8") as fh:
             fh.write(text)
         for p in (fig1, fig2, out / "README.md"):
-            run.log_artifact(p, "reports")
+            tracker.log_artifact(p, "reports")
     return 0
 
 

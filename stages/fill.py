@@ -67,17 +67,17 @@ def run(args: argparse.Namespace) -> int:
     identity = ft.fill_identity(args.system, dataset, cfg, device, ft.folder_digest(pre_dir))
     out_dir = Path(args.out) / args.system
     section = {"fill": to_dict(cfg), "dataset": {"root": root, "train_sequences": train_seqs}}
-    with stage_run("fill", params=section, tags={"system": args.system}, all_params=params, dataset=root) as run:
+    with stage_run("fill", params=section, tags={"system": args.system}, all_params=params, dataset=root) as tracker:
         seed_everything(0)                   # deterministic kernels; the fill itself draws nothing
         pm = ft.PoseManager.for_dataset(dataset)
         t0 = time.perf_counter()
         stats = ft.make_fill(pm, system, dataset, cfg, device)
         with atomic_dir(out_dir) as tmp:
             ft.write_fill(tmp, pm, stats, identity)
-        run.tag_output(out_dir)
-        run.log_metrics({"fill": {"seconds": time.perf_counter() - t0, "entries_written": stats["entries_written"],
+        tracker.tag_output(out_dir)
+        tracker.log_metrics({"fill": {"seconds": time.perf_counter() - t0, "entries_written": stats["entries_written"],
                                   "filled_fraction": stats["filled_fraction"], "pose_manager_mb": pm.nbytes / 2**20}})
-        run.log_artifact(out_dir / ft.FILL_INFO, "fill")
+        tracker.log_artifact(out_dir / ft.FILL_INFO, "fill")
     print(f"fill@{args.system}: {cfg.fill} fill of {stats['entries_written']} entries "
           f"({stats['filled_fraction']:.3f} of the Pose Manager) in {stats['seconds']:.1f} s, {out_dir}",
           file=sys.stderr)

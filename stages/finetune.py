@@ -192,13 +192,13 @@ def run(args: argparse.Namespace) -> int:
             sub.mkdir(parents=True, exist_ok=True)
             logged = {"finetune": settings, "ablation": to_dict(row)}
             with stage_run("finetune", params=logged, tags={**tags, "seed": seed}, all_params=params,
-                           dataset=root) as run:
-                run.log_params({"seed": seed, "seeds": seeds, "dataset.root": root,
+                           dataset=root) as tracker:
+                tracker.log_params({"seed": seed, "seeds": seeds, "dataset.root": root,
                                 "dataset.train_sequences": train_seqs, "height": height, "width": width,
                                 "centralize": centralize})
                 res = ft.run_finetune(system, dataset, row, cfg, seed, ppnet=ppnet_model,
                                       centralize=centralize, gt_poses=gt, out_dir=sub, resume_dir=resume,
-                                      device=device, tracker=run, progress=not args.no_progress,
+                                      device=device, tracker=tracker, progress=not args.no_progress,
                                       fill_dir=fill_dir, fill_expect=fill_expect)
                 with torch.no_grad():
                     predicted = ft.write_predictions(system, root, test_seqs, sub, height, width,
@@ -210,18 +210,18 @@ def run(args: argparse.Namespace) -> int:
                 write_json(sub / "summary.json", summary)
                 scalars = {k: v for k, v in res.summary.items()
                            if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None}
-                run.log_metrics({f"finetune.{k}": v for k, v in scalars.items()})
+                tracker.log_metrics({f"finetune.{k}": v for k, v in scalars.items()})
                 records[seed] = finetune_metrics(args.ablation, seed, res.summary)
                 if records[seed]["label_diagnostics"]:
-                    run.log_metrics({"finetune.diag": {k: v for k, v in records[seed]["label_diagnostics"].items()
+                    tracker.log_metrics({"finetune.diag": {k: v for k, v in records[seed]["label_diagnostics"].items()
                                                        if isinstance(v, dict)}})
                 for i, w in enumerate(res.summary["mlra_weights"]):
-                    run.log_metrics({f"finetune.mlra_w{i + 1}": w})
-                run.log_artifact(sub / "history.json", "finetune")
-                run.log_artifact(sub / "summary.json", "finetune")
+                    tracker.log_metrics({f"finetune.mlra_w{i + 1}": w})
+                tracker.log_artifact(sub / "history.json", "finetune")
+                tracker.log_artifact(sub / "summary.json", "finetune")
                 # one seed: the folder is complete here (its hash is dvc.lock's); several: this seed's part
                 final = ft.seed_folder(out_dir, index, seed)
-                run.tag_output(sub, kind="output" if len(seeds) == 1 else "seed_output", as_path=final)
+                tracker.tag_output(sub, kind="output" if len(seeds) == 1 else "seed_output", as_path=final)
             _print_summary(args.ablation, seed if len(seeds) > 1 else None, res.summary)
         ft.write_seed_index(tmp, seeds)
     write_json(Path(args.metrics) / f"{args.ablation}.json", seeds_metrics(records))

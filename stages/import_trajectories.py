@@ -49,14 +49,14 @@ def run(args: argparse.Namespace) -> int:
     section = {"out": tp.out, "source": tp.as_dict()["sources"][args.source],
                "import": tp.as_dict()["import"], "quality": tp.as_dict()["quality"]}
     with stage_run("import_trajectories", params=section, tags={"source": args.source},
-                   all_params=params) as run:
+                   all_params=params) as tracker:
         report = import_source(tp, args.source)
-        run.log_metrics(source_metrics(report))
+        tracker.log_metrics(source_metrics(report))
         if report["dropped"]:
-            run.log_params({"dropped": report["dropped"]})
-            run.set_tags({"motionhint.dropped": ", ".join(sorted(report["dropped"]))})
-        run.log_artifact(Path(tp.out) / args.source / "report.json", "import_trajectories")
-        run.log_artifact(Path(tp.out) / args.source / "segments.json", "import_trajectories")
+            tracker.log_params({"dropped": report["dropped"]})
+            tracker.set_tags({"motionhint.dropped": ", ".join(sorted(report["dropped"]))})
+        tracker.log_artifact(Path(tp.out) / args.source / "report.json", "import_trajectories")
+        tracker.log_artifact(Path(tp.out) / args.source / "segments.json", "import_trajectories")
     print(f"{args.source}: kept {len(report['kept'])} of {len(src.sequences)} sequences "
           f"({', '.join(report['kept']) or 'none'}); wrote {Path(tp.out) / args.source}")
     return 0

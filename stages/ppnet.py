@@ -58,27 +58,27 @@ def run(args: argparse.Namespace) -> int:
     logged = {"model": to_dict(section.model), "train": to_dict(section.train),
               "variant": to_dict(section.variants[args.variant])}
     with stage_run("ppnet", params=logged, tags={"variant": args.variant}, all_params=params,
-                   dataset=root) as run:
-        run.log_params({"seed": seed, "dataset.root": root, "dataset.test_sequences": tests})
+                   dataset=root) as tracker:
+        tracker.log_params({"seed": seed, "dataset.root": root, "dataset.test_sequences": tests})
         res = run_variant(args.variant, section, seed, root, tests, args.trajectories,
                           args.pretrain_metrics,
-                          on_epoch=lambda epoch, m: run.log_metrics(m, step=epoch))
+                          on_epoch=lambda epoch, m: tracker.log_metrics(m, step=epoch))
         model_dir = Path(args.models) / args.variant
         with atomic_dir(model_dir) as tmp:
             save_ppnet(tmp, res.model, res.info)
-        run.tag_output(model_dir)
+        tracker.tag_output(model_dir)
         metrics_path = Path(args.metrics) / f"{args.variant}.json"
         write_json(metrics_path, res.metrics)
         fig_path = Path(args.figures) / f"ppnet_{args.variant}.png"
         with atomic_path(fig_path) as tmp:
             res.figure.savefig(tmp, format="png")
-        run.log_params({"scale_range_used": res.info["scale_range_used"]})
+        tracker.log_params({"scale_range_used": res.info["scale_range_used"]})
         numeric = {k: v for k, v in flatten(res.metrics).items()
                    if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        run.log_metrics({f"test.{k}": v for k, v in numeric.items()})
-        run.log_artifact(model_dir, "model")
-        run.log_artifact(metrics_path, "metrics")
-        run.log_figure(res.figure, fig_path.name)
+        tracker.log_metrics({f"test.{k}": v for k, v in numeric.items()})
+        tracker.log_artifact(model_dir, "model")
+        tracker.log_artifact(metrics_path, "metrics")
+        tracker.log_figure(res.figure, fig_path.name)
     m = res.metrics
     print(f"ppnet@{args.variant}: {m['train_windows']} training windows, best epoch {m['best_epoch']}, "
           f"scale range {m['scale_range_used']}")

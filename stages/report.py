@@ -41,18 +41,18 @@ def run(args: argparse.Namespace) -> int:
     note = (f"Data: {kind} ({root}), test sequences {', '.join(seqs)}; profile '{cfg.profile}'; "
             f"alignment {(params.get('evaluate') or {}).get('align', '7dof')}.")
     with stage_run("report", params=dataclasses.asdict(cfg), tags={"table": args.table},
-                   all_params=params) as run:
+                   all_params=params) as tracker:
         measured = load_table_inputs(Path(cfg.metrics_dir), rows)
         table = build_table(args.table, rows, measured, seqs)
         out = Path(cfg.out)
         for suffix, text in ((".md", to_markdown(table, note)), (".tex", to_latex(table, note))):
             with atomic_open(out / f"{args.table}{suffix}", "w", encoding="utf-8") as fh:
                 fh.write(text)
-            run.log_artifact(out / f"{args.table}{suffix}", "reports")
+            tracker.log_artifact(out / f"{args.table}{suffix}", "reports")
         # one batch: a log_metrics call per value was one sqlite transaction each (48 for table3, ~2 s of
         # the stage's 10 s on the loaded 2-core machine); with several seeds the std sits beside the mean
         names = ("t_err_pct", "r_err_deg_per_100m", "ate_m")
-        run.log_metrics({**{f"{r.key}.{s}.{m}": v for r in table.rows for s in seqs
+        tracker.log_metrics({**{f"{r.key}.{s}.{m}": v for r in table.rows for s in seqs
                             for m, v in zip(names, r.values.get(s) or []) if v is not None},
                          **{f"{r.key}.{s}.{m}_std": v for r in table.rows for s in seqs
                             for m, v in zip(names, r.std.get(s) or []) if v is not None}})

@@ -35,11 +35,11 @@ def run(args: argparse.Namespace) -> int:
     params = load_params(args.params)
     p = synthesize_params(params.get("synthesize"))
     seed = shared_params(params, "seed").seed
-    with stage_run("synthesize", params={"seed": seed, "synthesize": p}, all_params=params) as run:
+    with stage_run("synthesize", params={"seed": seed, "synthesize": p}, all_params=params) as tracker:
         manifest, timings = render_benchmark(p, seed, progress=lambda line: print(line, flush=True))
         write_preview(p.out, p.preview)
         seqs = manifest["sequences"]
-        run.log_metrics({
+        tracker.log_metrics({
             "frames_total": manifest["frames_total"],
             "sequences": len(seqs),
             "path_length_total_m": sum(s["path_length_m"] for s in seqs.values()),
@@ -49,10 +49,10 @@ def run(args: argparse.Namespace) -> int:
             "orbslam2_maps": sum(s["orbslam2"]["maps"] for s in seqs.values()),
             "orbslam2_keyframes": sum(s["orbslam2"]["keyframes"] for s in seqs.values()),
         })
-        run.log_metrics({f"path_length_m.{k}": v["path_length_m"] for k, v in seqs.items()})
-        run.log_metrics({f"frames.{k}": v["frames"] for k, v in seqs.items()})
-        run.log_artifact(Path(p.out) / "manifest.json", "synthesize")
-        run.log_artifact(p.preview, "synthesize")
+        tracker.log_metrics({f"path_length_m.{k}": v["path_length_m"] for k, v in seqs.items()})
+        tracker.log_metrics({f"frames.{k}": v["frames"] for k, v in seqs.items()})
+        tracker.log_artifact(Path(p.out) / "manifest.json", "synthesize")
+        tracker.log_artifact(p.preview, "synthesize")
     print(f"wrote {p.out}: {len(seqs)} sequences, {manifest['frames_total']} frames at {p.height}x{p.width} "
           f"in {timings['total_s']:.1f} s (rendering {timings['render_fps']:.1f} frames/s; "
           f"{timings['fps']:.1f} frames/s with everything else); preview {p.preview}")
