@@ -26,11 +26,13 @@ if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this 
     runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
-import sys
+import logging
 import time
 from pathlib import Path
 
 from motionhint.stage import stage_main, stage_process
+
+log = logging.getLogger("motionhint.stages.fill")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -78,9 +80,8 @@ def run(args: argparse.Namespace) -> int:
         tracker.log_metrics({"fill": {"seconds": time.perf_counter() - t0, "entries_written": stats["entries_written"],
                                   "filled_fraction": stats["filled_fraction"], "pose_manager_mb": pm.nbytes / 2**20}})
         tracker.log_artifact(out_dir / ft.FILL_INFO, "fill")
-    print(f"fill@{args.system}: {cfg.fill} fill of {stats['entries_written']} entries "
-          f"({stats['filled_fraction']:.3f} of the Pose Manager) in {stats['seconds']:.1f} s, {out_dir}",
-          file=sys.stderr)
+    log.info("fill@%s: %s fill of %d entries (%.3f of the Pose Manager) in %.1f s, %s", args.system, cfg.fill,
+             stats["entries_written"], stats["filled_fraction"], stats["seconds"], out_dir)
     return 0
 
 

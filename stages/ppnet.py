@@ -14,13 +14,15 @@ if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this 
     runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
-import sys
+import logging
 from pathlib import Path
 
 from motionhint.config import flatten, get_section, load_params, to_dict
 from motionhint.errors import ParamsError
 from motionhint.shared_params import shared_params
 from motionhint.stage import stage_main, stage_process
+
+log = logging.getLogger("motionhint.stages.ppnet")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
           f"{m['rot_err_deg']:.4f} deg | constant velocity {m['cv_trans_err_m']:.4f} m "
           f"{m['cv_rot_err_deg']:.4f} deg | pass rate {m['pass_rate']:.3f}")
     for w in res.skipped:
-        print(f"  skipped: {w}", file=sys.stderr)
+        log.info("  skipped: %s", w)
     return 0
 
 

@@ -27,14 +27,16 @@ if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this 
     runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
+import logging
 import shutil
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from motionhint.stage import stage_main, stage_process
+
+log = logging.getLogger("motionhint.stages.pretrain")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -148,8 +150,8 @@ def run(args: argparse.Namespace) -> int:
         tracker.log_artifact(metrics_path)
         tracker.log_artifact(out_dir / "train_history.json")
         shutil.rmtree(resume_dir, ignore_errors=True)
-        print(f"pretrain@{name}: loss {metrics['final_loss']}, median step {metrics['median_step_m']:.4f} "
-              f"(ground truth {metrics['gt_median_step_m']}), {out_dir}", file=sys.stderr)
+        log.info("pretrain@%s: loss %s, median step %.4f (ground truth %s), %s", name, metrics["final_loss"],
+                 metrics["median_step_m"], metrics["gt_median_step_m"], out_dir)
     return 0
 
 

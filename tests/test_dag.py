@@ -123,6 +123,11 @@ def test_fill_stage_runs_under_dvc_and_its_run_names_the_locked_output(tmp_path,
     runs = stage_runs(f"sqlite:///{proj / 'mlflow.db'}")
     (run,) = [x for x in runs if x["tags"].get("motionhint.kind") == "stage"]
     assert run["name"] == "fill@monodepth2" and run["status"] == "FINISHED"
+    from mlflow.tracking import MlflowClient          # the stage's log rides with its run (motionhint.stage)
+
+    log = MlflowClient(f"sqlite:///{proj / 'mlflow.db'}").download_artifacts(run["run_id"], "logs/fill@monodepth2.log",
+                                                                             str(tmp_path))
+    assert "INFO motionhint.stages.fill: fill@monodepth2: " in Path(log).read_text()
     assert run["tags"]["mlflow.source.name"] == "stages/fill.py"
     assert run["tags"]["motionhint.output.dvc_md5"] == lock["outs"][0]["md5"]
     dep = next(d for d in lock["deps"] if d["path"] == "data/tiny")
