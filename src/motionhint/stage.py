@@ -35,9 +35,7 @@ import contextlib
 import gc
 import logging
 import os
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 from typing import Callable, Iterator, NoReturn
 
@@ -94,6 +92,8 @@ def stage_logging() -> Iterator[Path | None]:
     handlers: list[logging.Handler] = [stderr]
     folder = log_file = None
     if _tracking_on():
+        import tempfile
+
         folder = Path(tempfile.mkdtemp(prefix="motionhint-stage-log-"))
         log_file = folder / f"{_stage_name()}.log"
         fh = logging.FileHandler(log_file, encoding="utf-8", delay=True)
@@ -112,6 +112,8 @@ def stage_logging() -> Iterator[Path | None]:
             h.close()
         logger.setLevel(level)
         if folder is not None:
+            import shutil
+
             shutil.rmtree(folder, ignore_errors=True)
 
 
