@@ -5,6 +5,8 @@ stages:
     cmd: python stages/synthesize.py
     deps:
       - stages/synthesize.py
+      - src/motionhint/stage.py
+      - src/motionhint/shared_params.py
       - src/motionhint/synthetic/benchmark.py
       - src/motionhint/synthetic/motion.py
       - src/motionhint/synthetic/orbslam_sim.py
@@ -31,6 +33,7 @@ stages:
       cmd: python stages/import_trajectories.py --source ${key}
       deps:
         - stages/import_trajectories.py
+        - src/motionhint/stage.py
         - src/motionhint/importer.py
         - src/motionhint/importer_io.py
         - src/motionhint/trajectory.py
@@ -55,6 +58,8 @@ stages:
       cmd: python stages/pretrain.py --system ${item}
       deps:
         - stages/pretrain.py
+        - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/ssmvo
         - src/motionhint/kitti.py
         - src/motionhint/evaluation.py
@@ -96,6 +101,8 @@ stages:
       cmd: python stages/ppnet.py --variant ${key}
       deps:
         - stages/ppnet.py
+        - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/ppnet/params.py
         - src/motionhint/ppnet/model.py
         - src/motionhint/ppnet/labels.py
@@ -141,6 +148,8 @@ stages:
       cmd: python stages/fill.py --system ${item}
       deps:
         - stages/fill.py
+        - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/finetune/fill.py
         - src/motionhint/finetune/pose_manager.py
         - src/motionhint/finetune/vectors.py
@@ -179,6 +188,8 @@ stages:
       cmd: python stages/finetune.py --ablation ${key}
       deps:
         - stages/finetune.py
+        - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/finetune/options.py
         - src/motionhint/finetune/vectors.py
         - src/motionhint/finetune/pose_manager.py
@@ -224,7 +235,11 @@ stages:
       cmd: python stages/evaluate.py --model-dir models/pretrain/${item} --name pretrain-${item}
       deps:
         - stages/evaluate.py
+        - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/evaluation.py
+        - src/motionhint/evaluation_records.py
+        - src/motionhint/evaluation_files.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
@@ -251,7 +266,11 @@ stages:
       cmd: python stages/evaluate.py --model-dir models/finetune/${key} --name ${key}
       deps:
         - stages/evaluate.py
+        - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/evaluation.py
+        - src/motionhint/evaluation_records.py
+        - src/motionhint/evaluation_files.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
@@ -289,6 +308,8 @@ stages:
       cmd: python stages/report.py --table ${key}
       deps:
         - stages/report.py
+        - src/motionhint/stage.py
+        - src/motionhint/shared_params.py
         - src/motionhint/reporting.py
         - src/motionhint/seeds.py
         - src/motionhint/paper_numbers.yaml
@@ -318,6 +339,8 @@ stages:
     cmd: python stages/figures.py
     deps:
       - stages/figures.py
+      - src/motionhint/stage.py
+      - src/motionhint/shared_params.py
       - src/motionhint/plots.py
       - src/motionhint/seeds.py
       - src/motionhint/reporting.py

@@ -20,17 +20,19 @@ with the pre-trained model, the dataset or ``finetune.*`` params that every row 
 
 from __future__ import annotations
 
-try:                                     # the interpreter that DVC ran must be the project's environment
-    import motionhint  # noqa: F401
-except ModuleNotFoundError:
-    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
-                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
-                     "outputs DVC removed before running this stage") from None
+if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this python lacks the environment
+    import os
+    import runpy
+    runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
-import sys
+import logging
 import time
 from pathlib import Path
+
+from motionhint.stage import stage_main, stage_process
+
+log = logging.getLogger("motionhint.stages.fill")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -46,28 +48,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def run(args: argparse.Namespace) -> int:
     from motionhint.finetune.fill import FILL_INFO, FillConfig, fill_identity, folder_digest, make_fill, write_fill
     from motionhint.finetune.pose_manager import PoseManager
-    from motionhint.config import get_section, load_params, to_dict
-    from motionhint.errors import ParamsError
+    from motionhint.config import load_params, to_dict
     from motionhint.fileio import atomic_dir
     from motionhint.runtime import configure_threads, resolve_device, seed_everything
+    from motionhint.shared_params import shared_params
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import load_system
     from motionhint.tracking import stage_run
 
     params = load_params(args.params)
     cfg = FillConfig.from_finetune(params.get("finetune"), "finetune")
-    num_threads = params.get("num_threads", 0)
-    if isinstance(num_threads, bool) or not isinstance(num_threads, int):
-        raise ParamsError(f"num_threads: expected an integer, got {num_threads!r}", args.params)
-    root = get_section(params, "dataset.root")
-    train_seqs = get_section(params, "dataset.train_sequences")
-    if not isinstance(root, str) or not root:
-        raise ParamsError(f"dataset.root: expected a path, got {root!r}", args.params)
-    if not isinstance(train_seqs, list) or not train_seqs or not all(isinstance(s, str) for s in train_seqs):
-        raise ParamsError(f"dataset.train_sequences: expected a list of sequence names, got {train_seqs!r}",
-                          args.params)
-    configure_threads(num_threads)
-    device = resolve_device(str(params.get("device", "auto")))
+    shared = shared_params(params, "device", "num_threads", "dataset.root", "dataset.train_sequences")
+    root, train_seqs = shared.dataset.root, list(shared.dataset.train_sequences)
+    configure_threads(shared.num_threads)
+    device = resolve_device(shared.device)
 
     pre_dir = Path(args.pretrain) / args.system
     system = load_system(pre_dir, args.system)
@@ -76,33 +70,25 @@ def run(args: argparse.Namespace) -> int:
     identity = fill_identity(args.system, dataset, cfg, device, folder_digest(pre_dir))
     out_dir = Path(args.out) / args.system
     section = {"fill": to_dict(cfg), "dataset": {"root": root, "train_sequences": train_seqs}}
-    with stage_run("fill", params=section, tags={"system": args.system}, all_params=params, dataset=root) as run:
+    with stage_run("fill", params=section, tags={"system": args.system}, all_params=params, dataset=root) as tracker:
         seed_everything(0)                   # deterministic kernels; the fill itself draws nothing
         pm = PoseManager.for_dataset(dataset)
         t0 = time.perf_counter()
         stats = make_fill(pm, system, dataset, cfg, device)
         with atomic_dir(out_dir) as tmp:
             write_fill(tmp, pm, stats, identity)
-        run.tag_output(out_dir)
-        run.log_metrics({"fill": {"seconds": time.perf_counter() - t0, "entries_written": stats["entries_written"],
+        tracker.tag_output(out_dir)
+        tracker.log_metrics({"fill": {"seconds": time.perf_counter() - t0, "entries_written": stats["entries_written"],
                                   "filled_fraction": stats["filled_fraction"], "pose_manager_mb": pm.nbytes / 2**20}})
-        run.log_artifact(out_dir / FILL_INFO, "fill")
-    print(f"fill@{args.system}: {cfg.fill} fill of {stats['entries_written']} entries "
-          f"({stats['filled_fraction']:.3f} of the Pose Manager) in {stats['seconds']:.1f} s, {out_dir}",
-          file=sys.stderr)
+        tracker.log_artifact(out_dir / FILL_INFO, "fill")
+    log.info("fill@%s: %s fill of %d entries (%.3f of the Pose Manager) in %.1f s, %s", args.system, cfg.fill,
+             stats["entries_written"], stats["filled_fraction"], stats["seconds"], out_dir)
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    from motionhint.errors import MotionHintError
-
-    args = parse_args(argv)
-    try:
-        return run(args)
-    except MotionHintError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return stage_main(run, parse_args(argv))
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    stage_process(main)

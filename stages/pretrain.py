@@ -21,20 +21,22 @@ before a run) and is removed after success; a run stopped by SIGTERM resumes fro
 
 from __future__ import annotations
 
-try:                                     # the interpreter that DVC ran must be the project's environment
-    import motionhint  # noqa: F401
-except ModuleNotFoundError:
-    raise SystemExit(f"error: {__import__('sys').executable} cannot import motionhint: activate the project's "
-                     "environment first (`. .venv/bin/activate`, see README.md), then `dvc checkout` restores the "
-                     "outputs DVC removed before running this stage") from None
+if __name__ == "__main__":    # `python stages/<x>.py`: stop at once where this python lacks the environment
+    import os
+    import runpy
+    runpy.run_path(os.path.join(os.path.dirname(__file__), "_env.py"))
 
 import argparse
+import logging
 import shutil
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from motionhint.stage import stage_main, stage_process
+
+log = logging.getLogger("motionhint.stages.pretrain")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -48,10 +50,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> int:
     from motionhint.config import get_section, load_params
-    from motionhint.errors import ParamsError
     from motionhint.fileio import atomic_dir, atomic_open, write_json
     from motionhint.kitti import KittiOdometry
     from motionhint.runtime import configure_threads, resolve_device, seed_everything
+    from motionhint.shared_params import shared_params
     from motionhint.ssmvo import inference
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import SYSTEMS, build_system
@@ -61,14 +63,12 @@ def run(args: argparse.Namespace) -> int:
 
     params = load_params(args.params)
     name = args.system
+    shared = shared_params(params, "seed", "device", "num_threads", "dataset")
     st = load_pretrain_settings(params, name)
-    root = get_section(params, "dataset.root")
-    train_seqs = [str(s) for s in get_section(params, "dataset.train_sequences")]
-    test_seqs = [str(s) for s in get_section(params, "dataset.test_sequences")]
-    if not isinstance(root, str) or not train_seqs:
-        raise ParamsError("dataset.root must be a path and dataset.train_sequences not empty", args.params)
-    configure_threads(params.get("num_threads", 0))
-    device = resolve_device(str(params.get("device", "auto")))
+    root = shared.dataset.root
+    train_seqs, test_seqs = list(shared.dataset.train_sequences), list(shared.dataset.test_sequences)
+    configure_threads(shared.num_threads)
+    device = resolve_device(shared.device)
     info = dist_info()
 
     out_dir = Path("models") / "pretrain" / name
@@ -150,25 +150,14 @@ def run(args: argparse.Namespace) -> int:
         tracker.log_artifact(metrics_path)
         tracker.log_artifact(out_dir / "train_history.json")
         shutil.rmtree(resume_dir, ignore_errors=True)
-        print(f"pretrain@{name}: loss {metrics['final_loss']}, median step {metrics['median_step_m']:.4f} "
-              f"(ground truth {metrics['gt_median_step_m']}), {out_dir}", file=sys.stderr)
+        log.info("pretrain@%s: loss %s, median step %.4f (ground truth %s), %s", name, metrics["final_loss"],
+                 metrics["median_step_m"], metrics["gt_median_step_m"], out_dir)
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    from motionhint.errors import MotionHintError
-    from motionhint.ssmvo.trainer import TrainingInterrupted
-
-    args = parse_args(argv)
-    try:
-        return run(args)
-    except TrainingInterrupted as e:
-        print(f"error: {e}", file=sys.stderr)
-        return e.exit_code
-    except MotionHintError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    return stage_main(run, parse_args(argv))      # a trainer stopped by a signal: its exit code (130 / 143)
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    stage_process(main)

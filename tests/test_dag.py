@@ -68,7 +68,7 @@ def test_fine_tunes_depend_on_their_systems_fill():
 
 
 def test_every_stage_script_has_help():
-    for script in sorted((ROOT / "stages").glob("*.py")):
+    for script in sorted((ROOT / "stages").glob("[!_]*.py")):          # not stages/__init__.py, stages/_env.py
         out = subprocess.run([sys.executable, str(script), "--help"], cwd=ROOT, capture_output=True, text=True,
                              env=_env(), timeout=120)
         assert out.returncode == 0, f"{script.name}: {out.stderr[-2000:]}"
@@ -123,6 +123,11 @@ def test_fill_stage_runs_under_dvc_and_its_run_names_the_locked_output(tmp_path,
     runs = stage_runs(f"sqlite:///{proj / 'mlflow.db'}")
     (run,) = [x for x in runs if x["tags"].get("motionhint.kind") == "stage"]
     assert run["name"] == "fill@monodepth2" and run["status"] == "FINISHED"
+    from mlflow.tracking import MlflowClient          # the stage's log rides with its run (motionhint.stage)
+
+    log = MlflowClient(f"sqlite:///{proj / 'mlflow.db'}").download_artifacts(run["run_id"], "logs/fill@monodepth2.log",
+                                                                             str(tmp_path))
+    assert "INFO motionhint.stages.fill: fill@monodepth2: " in Path(log).read_text()
     assert run["tags"]["mlflow.source.name"] == "stages/fill.py"
     assert run["tags"]["motionhint.output.dvc_md5"] == lock["outs"][0]["md5"]
     dep = next(d for d in lock["deps"] if d["path"] == "data/tiny")
@@ -151,7 +156,7 @@ def test_ppnet_variants_depend_on_the_imports_their_setup_names():
 
 def test_stage_scripts_say_when_the_environment_is_missing():
     """A stage run by an interpreter without the project's environment stops at once with what to do."""
-    for script in sorted((ROOT / "stages").glob("*.py")):
+    for script in sorted((ROOT / "stages").glob("[!_]*.py")):
         # -I -S: no site-packages and no PYTHONPATH, i.e. a python that has not got the environment
         out = subprocess.run([sys.executable, "-I", "-S", str(script), "--help"], cwd=ROOT, capture_output=True,
                              text=True, timeout=60)
