@@ -102,15 +102,17 @@ def stage_logging() -> Iterator[Path | None]:
         fh.setFormatter(logging.Formatter(_FILE_FORMAT))
         handlers.append(fh)
     logger.setLevel(logging.INFO)
-    for h in handlers:
-        logger.addHandler(h)
+    # the stage's handlers replace any installed before (motionhint.logs.configure, by the motionhint command
+    # called in the same process), so that every message is written once, in the stage's format
+    previous = list(logger.handlers)
+    logger.handlers[:] = handlers
     _active = 1
     try:
         yield log_file
     finally:
         _active = 0
+        logger.handlers[:] = previous
         for h in handlers:
-            logger.removeHandler(h)
             h.close()
         logger.setLevel(level)
         if folder is not None:
