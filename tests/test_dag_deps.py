@@ -30,7 +30,7 @@ def test_the_check_finds_a_missing_and_a_needless_dep():
             in problems)
     body = copy.deepcopy(stage_bodies(DVC)["synthesize"])
     body["deps"].append("src/motionhint/synthetic")
-    assert any("synthetic/ holds modules the stage never imports: src/motionhint/synthetic/cli.py" in p
+    assert any("synthetic/ holds modules the stage never imports: src/motionhint/synthetic/motion_stats.py" in p
                for p in check_code_deps("synthesize", body))
 
 

@@ -7,7 +7,6 @@ found before a stage starts, with the dotted path of the key. Unknown top-level 
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 from pathlib import Path
 from typing import Any, Callable
@@ -131,25 +130,3 @@ def check_params(params: dict[str, Any]) -> list[str]:
     for parse in PARSERS.values():
         parse(params)
     return sorted(params)
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--params", default="params.yaml", help="params file (default params.yaml)")
-    p.add_argument("--profile", default=None,
-                   help="merge this profile over it first (smoke, paper, study, default, or a folder under profiles/)")
-
-
-def run(args: argparse.Namespace) -> int:
-    path = Path(args.params)
-    params, files = resolved_params(path, args.profile)
-    shown = f"{path}" + (f" with profile '{args.profile}'" if args.profile else "")
-    try:
-        sections = check_params(params)
-    except ParamsError as e:
-        if not files:
-            raise
-        merged = ", ".join(str(f.relative_to(path.resolve().parent)) for f in files)
-        raise ParamsError(f"{e.reason} (profile '{args.profile}': {merged} merged over it)", e.path, e.line) \
-            from None
-    print(f"{shown}: valid ({len(sections)} sections: {', '.join(sections)})")
-    return 0

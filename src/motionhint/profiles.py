@@ -6,12 +6,11 @@
 - ``study``: the default with three fine-tuning seeds per row (``finetune.seeds``): tables of mean +- std.
 - ``default``: params.yaml as committed (``git checkout params.yaml`` restores it).
 
-``motionhint profile smoke`` rewrites params.yaml in place (comments kept); ``--out FILE`` writes elsewhere.
+``motionhint profile smoke`` (motionhint.cli.profile) rewrites params.yaml in place; ``--out FILE`` writes elsewhere.
 """
 
 from __future__ import annotations
 
-import argparse
 import io
 from pathlib import Path
 from typing import Any
@@ -64,20 +63,3 @@ def apply_profile(root: Path, name: str, params_path: Path, out: Path) -> list[P
     with atomic_open(out, "w", encoding="utf-8") as fh:
         fh.write(buf.getvalue())
     return files
-
-
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("name", help="profile name: smoke, paper, default, or a folder under profiles/")
-    p.add_argument("--params", default="params.yaml", help="params file to start from (default params.yaml)")
-    p.add_argument("--out", default=None, help="where to write (default: overwrite --params)")
-
-
-def run(args: argparse.Namespace) -> int:
-    params = Path(args.params)
-    root = params.resolve().parent
-    if not params.exists():
-        raise ParamsError("params file not found", params)
-    files = apply_profile(root, args.name, params, Path(args.out or params))
-    print(f"wrote {args.out or params} with profile '{args.name}'"
-          + (f" ({', '.join(str(f.relative_to(root)) for f in files)})" if files else ""))
-    return 0

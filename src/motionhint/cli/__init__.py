@@ -1,7 +1,8 @@
 """The ``motionhint`` command (also ``python -m motionhint``).
 
 Subcommands are registered in :data:`COMMANDS` as ``name -> (module, help)``; the modules of this package
-(``import_trajectories``, ``evaluate``, ``tracking``) hold argument parsing only and call the library. A module
+(``synthesize``, ``import_trajectories``, ``evaluate``, ``tracking``, ``profile``,
+``check_params``) hold argument parsing only and call the library. A module
 provides ``add_arguments(parser)`` and ``run(args) -> int``; it is imported only when its subcommand runs, so
 ``--help`` stays fast.
 """
@@ -16,14 +17,14 @@ from motionhint import __version__
 from motionhint.errors import MotionHintError
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "synthesize": ("motionhint.synthetic.cli", "render the embedded synthetic KITTI-format benchmark"),
+    "synthesize": ("motionhint.cli.synthesize", "render the embedded synthetic KITTI-format benchmark"),
     "import-trajectories": ("motionhint.cli.import_trajectories",
                             "convert a SLAM trajectory file to a per-frame KITTI file"),
     "evaluate": ("motionhint.cli.evaluate", "KITTI odometry metrics (t_err, r_err, ATE, RPE) of a trajectory"),
     "tracking-init": ("motionhint.cli.tracking", "create or upgrade the MLflow tracking store once"),
     "ui": ("motionhint.cli.tracking", "open the MLflow UI on the project's store (127.0.0.1)"),
-    "profile": ("motionhint.profiles", "write params.yaml for a profile (default, smoke, paper)"),
-    "check-params": ("motionhint.check_params", "validate every params section of a profile, as the stages parse them"),
+    "profile": ("motionhint.cli.profile", "write params.yaml for a profile (default, smoke, paper)"),
+    "check-params": ("motionhint.cli.check_params", "validate every params section of a profile, as the stages parse them"),
 }
 
 

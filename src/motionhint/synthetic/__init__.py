@@ -9,5 +9,5 @@
 - :mod:`~motionhint.synthetic.orbslam_sim` simulated monocular ORB-SLAM2 keyframe trajectories (error model)
 - :mod:`~motionhint.synthetic.benchmark`   writes the dataset (KITTI layout) and the preview figure
 - :mod:`~motionhint.synthetic.params`      the ``synthesize:`` params section
-- :mod:`~motionhint.synthetic.cli`         ``motionhint synthesize``
+- ``motionhint synthesize``: :mod:`motionhint.cli.synthesize`
 """
