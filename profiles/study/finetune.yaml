@@ -1,10 +1,7 @@
 # Study profile: the default profile with every row fine-tuned (and evaluated) with three seeds, so that the
 # tables show mean +- std and mark the changes larger than the seed-to-seed spread.
-# Estimated from docs/performance.md (2 cores, idle; the default profile's 14 rows): synthesize + import +
-# pretrain + ppnet 22 min once; fine-tunes 9.5 min for 14 rows -> ~10.9 min for the 16 rows per seed, of which
-# ~1.3 min is process start-up paid once (the seeds loop inside each stage), and the Pose Manager fill is
-# repeated per seed (+~45 s per seed); evaluations ~2.6 min + ~2.7 min for the two further seeds; reports
-# 0.5 min. About 22 + 10.9 + 2 x 9.6 + 2.6 + 2.7 + 0.5 = ~58 min, not measured (a longer benchmark grows the
-# fine-tune and evaluation parts: with the default profile at 60 min the study stays under ~90 min).
+# Measured (docs/performance.md, "The seed study"): 120.8 min for the 50 stages on the 2-core machine while it
+# was shared with other jobs (load 3-16; the fine-tunes 2.5-4 min a row for the three seeds); on an idle machine
+# about an hour. Result: no row's change exceeds the seed-to-seed spread.
 finetune:
   seeds: [0, 1, 2]
