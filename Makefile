@@ -4,6 +4,11 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
+# pytest-xdist worker processes for `make test` / `make test-fast` (0: one process, as plain `pytest`; `auto`: one per
+# core). --dist loadfile runs each test file whole on one worker, so that a module's fixture (the smoke DAG, an
+# MLflow server, a trained reference run) is built once, not once per worker.
+TEST_JOBS ?= 2
+TEST_XDIST = -n $(TEST_JOBS) --dist loadfile
 
 .PHONY: setup run repro test test-fast ui smoke bench clean-venv
 
@@ -27,10 +32,10 @@ repro: $(STAMP)
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/dvc repro $(ARGS)
 
 test: $(STAMP)
-	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m pytest $(PYTEST_ARGS)
+	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m pytest $(TEST_XDIST) $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
-	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m pytest -m "not slow" $(TEST_XDIST) $(PYTEST_ARGS)
 
 ui: $(STAMP)
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m motionhint ui
