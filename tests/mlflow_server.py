@@ -3,7 +3,8 @@
 The port is free when it is picked, but another process can bind it before the server does: another pytest-xdist
 worker starting its own server, or another test run on the same machine. So the server's store carries a random
 token (a tag on its Default experiment) that whatever answers on the port must show before the tests use it, and a
-server that exits before answering (its port was taken) is started again on another port.
+server that exits before answering (its port was taken) is started again on another port. ``timeout`` bounds each
+start: one took about 20 s on the idle 2-core machine and 150 s at load 5 (the store's migration included).
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 @contextlib.contextmanager
-def mlflow_server(workdir: Path, timeout: float = 120.0, attempts: int = 3) -> Iterator[str]:
+def mlflow_server(workdir: Path, timeout: float = 300.0, attempts: int = 3) -> Iterator[str]:
     db = workdir / "server.db"
     token = uuid.uuid4().hex
     # migrate the fresh database once before the server's worker starts, and mark it as this server's
