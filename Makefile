@@ -6,9 +6,10 @@ STAMP  := $(VENV)/.installed
 PYTEST_ARGS ?=
 # pytest-xdist worker processes for `make test` / `make test-fast` (0: one process, as plain `pytest`; `auto`: one per
 # core). --dist loadfile runs each test file whole on one worker, so that a module's fixture (the smoke DAG, an
-# MLflow server, a trained reference run) is built once, not once per worker.
+# MLflow server, a trained reference run) is built once, not once per worker; --no-loadscope-reorder hands the files
+# out in the order tests/conftest.py collects them (the longest first).
 TEST_JOBS ?= 2
-TEST_XDIST = -n $(TEST_JOBS) --dist loadfile
+TEST_XDIST = -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder
 
 .PHONY: setup run repro test test-fast ui smoke bench clean-venv
 

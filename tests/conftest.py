@@ -2,6 +2,9 @@
 
 ``shared_data``  the real reference data in ``../shared/data`` (skips, with the reason, where absent).
 ``tmp_kitti``    a builder of tiny datasets in KITTI odometry layout under ``tmp_path``.
+
+Under pytest-xdist (``make test``: ``-n 2 --dist loadfile --no-loadscope-reorder``) each worker collects the suite
+and gets whole files, in collection order; the files that take longest are collected first (``LONG_FILES``).
 """
 
 from __future__ import annotations
@@ -14,12 +17,24 @@ import pytest
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
+# The files that take longest, longest first (under -n 2 on the 2-core machine: test_e2e.py's smoke DAG 20+ minutes,
+# then 50 to 150 s each, slow tests included, then 10 to 35 s). Under pytest-xdist they go to the workers first, so
+# that none of them starts while the other worker has nothing left to do. Only the order of the files changes: a
+# file missing here, or a stale ranking, changes no result.
+LONG_FILES = ("test_e2e.py", "test_tracking.py", "test_trainer.py", "test_ddp_finetune.py", "test_inference.py",
+              "test_evaluation.py", "test_finetune.py", "test_finetune_paper.py", "test_seeds.py", "test_dag.py",
+              "test_bad_inputs.py", "test_ddp.py")
+
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Every test that asks for ``shared_data`` gets the ``shared_data`` marker."""
+    """Every test that asks for ``shared_data`` gets the ``shared_data`` marker; on a pytest-xdist worker, the
+    files in ``LONG_FILES`` come first (each file's tests stay together and in their order)."""
     for item in items:
         if "shared_data" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.shared_data)
+    if hasattr(config, "workerinput"):
+        rank = {name: i for i, name in enumerate(LONG_FILES)}
+        items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))     # stable
 
 
 @pytest.fixture(scope="session")
