@@ -1,6 +1,6 @@
 """Run the pipeline from scratch, stage by stage, and record wall time and peak memory per stage.
 
-    python bench/pipeline_profile.py [--profile default|smoke] [--keep] [--resume DIR]
+    python bench/pipeline_profile.py [--profile default|smoke] [--jobs N] [--keep] [--resume DIR]
 
 Works in a fresh copy of the project (a temporary git + DVC repository), so the workspace is untouched; writes
 reports/pipeline_profile.json here and prints the figures as one JSON object on its last line.
@@ -8,6 +8,8 @@ Peak memory is the maximum resident set size of the stage's process tree (os.wai
 ``--resume DIR`` continues a copy kept by ``--keep`` after a failed stage: the workspace's files are copied in
 again, the stages that succeeded before (read from ``--out``) are kept as recorded and the rest run;
 ``--rerun-from STAGE`` also runs that stage and every later one again (after a change to their code).
+``--jobs N`` runs up to N independent stages at once, as ``motionhint repro --jobs N`` does (motionhint.repro);
+each stage's wall time is then its own process's, and the total is the pipeline's elapsed time.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ def main() -> int:
     ap.add_argument("--keep", action="store_true", help="keep the temporary project copy")
     ap.add_argument("--out", default=str(ROOT / "reports" / "pipeline_profile.json"))
     ap.add_argument("--resume", metavar="DIR", help="continue the project copy DIR (kept by an earlier --keep run)")
+    ap.add_argument("--jobs", type=int, default=1, help="stages at once (motionhint repro --jobs; default 1)")
     ap.add_argument("--rerun-from", metavar="STAGE",
                     help="with --resume: run again from the first stage named STAGE (or STAGE@...) onwards")
     args = ap.parse_args()
@@ -79,7 +82,26 @@ def main() -> int:
     stages = [s for s in done if s["stage"] in names]
     finished = {s["stage"] for s in stages}
     t_all = time.perf_counter() - elapsed_before
-    for name in names:
+    if args.jobs > 1:
+        from motionhint.repro import run_stages
+
+        def record(kind, name, outcome):
+            if kind != "end":
+                return
+            rec = outcome.to_dict()
+            rec.pop("skipped", None)
+            if outcome.rc == 0 and outcome.skipped and name in recorded:
+                rec = {**recorded[name], "reused": True}
+            stages.append(rec)
+            print(json.dumps(rec), file=sys.stderr, flush=True)
+            if outcome.rc != 0:
+                print(Path(outcome.log).read_text(errors="replace")[-4000:], file=sys.stderr)
+
+        run_stages(proj, jobs=args.jobs, env=env, on_event=record)
+        names_left = []
+    else:
+        names_left = names
+    for name in names_left:
         if name in finished:
             continue
         t0 = time.perf_counter()
@@ -104,7 +126,7 @@ def main() -> int:
             print(out[-4000:], file=sys.stderr)
             break
     total = time.perf_counter() - t_all
-    result = {"profile": args.profile, "total_wall_s": round(total, 1),
+    result = {"profile": args.profile, "jobs": args.jobs, "total_wall_s": round(total, 1),
               "total_wall_min": round(total / 60, 2),
               "peak_rss_mb": max((s["peak_rss_mb"] for s in stages), default=0.0),
               "ok": all(s["rc"] == 0 for s in stages) and len(stages) == len(names),

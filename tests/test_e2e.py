@@ -330,8 +330,15 @@ def test_experiments_carry_their_metrics(smoke):
 
 def test_smoke_pipeline_is_bit_reproducible(smoke, tmp_path_factory):
     _, _, _, proj = smoke
+    # the second run goes through `motionhint repro --jobs 2` (two stages at once, each its own
+    # `dvc repro --single-item`): the same numbers as the plain `dvc repro` of the fixture, and a complete dvc.lock
     again = make_copy(tmp_path_factory.mktemp("e2e-again") / "proj")
-    sh([sys.executable, "-m", "dvc", "repro"], again, env=_env({"MOTIONHINT_TRACKING": "0"}))
+    r = sh([sys.executable, "-m", "motionhint", "repro", "--jobs", "2", "--json", str(again.parent / "repro.json")],
+           again, env=_env({"MOTIONHINT_TRACKING": "0"}))
+    record = json.loads((again.parent / "repro.json").read_text())
+    assert len(record["stages"]) == len(stage_names(again)), r.stdout[-3000:]
+    assert all(s["rc"] == 0 and not s.get("skipped") for s in record["stages"]), record
+    assert changed_stages(again) == set(), "motionhint repro left stages out of date"
     metrics = sorted(p.relative_to(again) for p in (again / "metrics").rglob("*.json"))
     assert metrics
     for rel in metrics:

@@ -35,9 +35,29 @@ def seed_everything(seed: int, deterministic: bool = True) -> None:
     torch.manual_seed(seed)
     if deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        torch.use_deterministic_algorithms(True, warn_only=True)
+        use_deterministic_algorithms(True, warn_only=True)
         torch.backends.cudnn.benchmark = False
         torch.backends.cudnn.deterministic = True
+
+
+def use_deterministic_algorithms(mode: bool, warn_only: bool = False) -> None:
+    """``torch.use_deterministic_algorithms`` without importing TorchInductor.
+
+    torch's own function imports ``torch._inductor.config`` (and with it TorchDynamo, SymPy and FX: 1.3-2 CPU-s,
+    the largest single import of a training stage) only to copy the flag into Inductor's config. No stage here
+    compiles, so the flag goes to ATen directly, and Inductor gets it through ``TORCHINDUCTOR_DETERMINISTIC``,
+    which its config reads when it is imported; where Inductor is loaded already, its config is set as torch
+    would set it.
+    """
+    import sys
+
+    import torch
+
+    os.environ["TORCHINDUCTOR_DETERMINISTIC"] = "1" if mode else "0"
+    inductor = sys.modules.get("torch._inductor.config")
+    if inductor is not None:
+        inductor.deterministic = mode
+    torch._C._set_deterministic_algorithms(mode, warn_only=warn_only)
 
 
 def configure_threads(num_threads: int | None = None) -> None:

@@ -2,7 +2,7 @@
 
 Subcommands are registered in :data:`COMMANDS` as ``name -> (module, help)``; the modules of this package
 (``synthesize``, ``import_trajectories``, ``evaluate``, ``tracking``, ``profile``,
-``check_params``) hold argument parsing only and call the library. A module
+``check_params``, ``repro``) hold argument parsing only and call the library. A module
 provides ``add_arguments(parser)`` and ``run(args) -> int``; it is imported only when its subcommand runs, so
 ``--help`` stays fast.
 """
@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "ui": ("motionhint.cli.tracking", "open the MLflow UI on the project's store (127.0.0.1)"),
     "profile": ("motionhint.cli.profile", "write params.yaml for a profile (default, smoke, paper)"),
     "check-params": ("motionhint.cli.check_params", "validate every params section of a profile, as the stages parse them"),
+    "repro": ("motionhint.cli.repro", "`dvc repro` with up to N independent stages at once"),
 }
 
 

@@ -1,0 +1,210 @@
+"""``dvc repro`` with several stages at once: ``motionhint repro --jobs N [TARGET ...]``.
+
+DVC runs the stages of one ``dvc repro`` one after the other, but it lets several DVC processes work in one
+workspace: a stage takes read locks on its dependencies and write locks on its outputs, and the repository lock
+is released while the stage's command runs (``dvc --wait-for-lock`` waits for it instead of failing). This
+module walks DVC's own stage graph and keeps up to N ``dvc --wait-for-lock repro --single-item <stage>``
+processes running, starting a stage once every stage it depends on has finished. Each stage is therefore run,
+skipped when up to date, hashed and recorded in dvc.lock by DVC exactly as ``dvc repro`` does; only the order of
+independent stages differs, and every stage's numbers are its own (none reads another's partial output).
+
+On a laptop most stages of the smoke and default profiles spend their time starting Python, DVC, torch and
+MLflow on one core; two at a time use both. Fine-tunes and evaluations of different rows are independent, so
+a machine with more cores (or GPUs, with ``CUDA_VISIBLE_DEVICES`` per job left to the user) runs them side by
+side.
+
+The pure part, :func:`ready_stages`, decides what may start; :func:`run_stages` does the processes and their
+logs (``.dvc/tmp/repro/<stage>.log``, the stage's whole output).
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable, Mapping, Sequence
+
+from motionhint.errors import MotionHintError
+
+__all__ = ["StageOutcome", "stage_graph", "ready_stages", "run_stages", "log_path"]
+
+SKIPPED_MARK = "didn't change, skipping"
+
+
+@dataclass
+class StageOutcome:
+    stage: str
+    rc: int
+    wall_s: float
+    peak_rss_mb: float       # the stage's process tree (DVC and the stage's command): ru_maxrss of os.wait4
+    skipped: bool            # DVC found the stage up to date
+    log: str                 # the stage's captured output
+
+    def to_dict(self) -> dict:
+        return {"stage": self.stage, "wall_s": round(self.wall_s, 2), "peak_rss_mb": round(self.peak_rss_mb, 1),
+                "rc": self.rc, **({"skipped": True} if self.skipped else {})}
+
+
+def stage_graph(root: str | Path, targets: Sequence[str] = ()) -> tuple[dict[str, list[str]], list[str]]:
+    """DVC's pipeline stages of the project at ``root``: ``({stage: the stages it depends on}, order)``.
+
+    ``order`` is a topological order (dependencies first; among independent stages, DVC's own order of
+    dvc.yaml). ``targets`` (stage names, or a foreach group's name for all its items) restricts both to those
+    stages and everything upstream of them, as ``dvc repro TARGET`` would run.
+    """
+    import networkx as nx
+    from dvc.repo import Repo
+
+    with Repo(str(root)) as repo:
+        graph = repo.index.graph          # an edge a -> b: stage a depends on stage b
+        runnable = [s for s in graph.nodes if getattr(s, "cmd", None)]
+        names = {s: _address(s, root) for s in runnable}
+        listed = [s.addressing for s in repo.index.stages if s in names]
+        rank = {n: i for i, n in enumerate(listed)}
+        if targets:
+            chosen = set()
+            for t in targets:
+                hit = [s for s in runnable if names[s] == t or names[s].startswith(f"{t}@")]
+                if not hit:
+                    raise MotionHintError(f"repro: no stage '{t}' in dvc.yaml (stages: "
+                                          f"{', '.join(sorted(names.values()))})")
+                for s in hit:
+                    chosen.add(s)
+                    chosen.update(d for d in nx.descendants(graph, s) if d in names)
+        else:
+            chosen = set(runnable)
+        deps = {names[s]: sorted(names[d] for d in graph.successors(s) if d in names and d in chosen)
+                for s in chosen}
+    order: list[str] = []
+    placed: set[str] = set()
+    remaining = sorted(deps, key=lambda n: rank.get(n, len(rank)))
+    while remaining:              # Kahn's algorithm, taking the earliest stage of dvc.yaml among the ready
+        ready = [n for n in remaining if all(d in placed for d in deps[n])]
+        if not ready:
+            raise MotionHintError(f"repro: the stage graph has a cycle among {', '.join(remaining)}")
+        order.append(ready[0])
+        placed.add(ready[0])
+        remaining.remove(ready[0])
+    return deps, order
+
+
+def _address(stage, root: str | Path) -> str:
+    """The stage's name as ``dvc repro`` takes it run from ``root`` (``name``, or ``sub/dvc.yaml:name``)."""
+    rel = os.path.relpath(stage.path, root)
+    return stage.name if rel == "dvc.yaml" else f"{rel}:{stage.name}"
+
+
+def ready_stages(deps: Mapping[str, Sequence[str]], order: Sequence[str], done: Iterable[str],
+                 started: Iterable[str], slots: int) -> list[str]:
+    """The stages to start now, at most ``slots``, in ``order``: not started yet, every dependency done."""
+    done, started = set(done), set(started)
+    out: list[str] = []
+    for name in order:
+        if len(out) >= slots:
+            break
+        if name not in started and all(d in done for d in deps.get(name, ())):
+            out.append(name)
+    return out
+
+
+def log_path(root: str | Path, stage: str) -> Path:
+    safe = "".join(c if c.isalnum() or c in "@-_." else "_" for c in stage)
+    return Path(root) / ".dvc" / "tmp" / "repro" / f"{safe}.log"
+
+
+def _dvc_env(jobs: int, env: Mapping[str, str] | None) -> dict[str, str]:
+    out = dict(os.environ if env is None else env)
+    # the stages' `python` is this environment's, whether or not it is activated
+    out["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{out.get('PATH', '')}"
+    out.pop("DVC_ROOT", None)
+    if jobs > 1:
+        # OpenMP threads that spin while they wait starve the other stage's threads on a shared core (a
+        # training step several times slower); passive waiting changes no number
+        out.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    return out
+
+
+def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), force: bool = False,
+               env: Mapping[str, str] | None = None,
+               on_event: Callable[[str, str, StageOutcome | None], None] | None = None) -> list[StageOutcome]:
+    """Bring the stages of ``targets`` (all when empty) up to date with at most ``jobs`` stages at once.
+
+    ``on_event(kind, stage, outcome)`` is told ``start`` (outcome None) and ``end``. After a failed stage no
+    further stage starts; the ones running finish (their results are kept, as DVC keeps those of finished
+    stages). Returns the outcomes in the order the stages ended; a stage never started has none.
+    SIGINT / SIGTERM while waiting are passed to the running stages (which save their resume state), then this
+    waits for them and re-raises.
+    """
+    if jobs < 1:
+        raise MotionHintError(f"repro: --jobs must be >= 1, not {jobs}")
+    root = Path(root)
+    deps, order = stage_graph(root, targets)
+    run_env = _dvc_env(jobs, env)
+    events: queue.Queue = queue.Queue()
+    running: dict[str, subprocess.Popen] = {}
+    done: set[str] = set()
+    outcomes: list[StageOutcome] = []
+    failed = False
+
+    def start(name: str) -> None:
+        log = log_path(root, name)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "dvc", "--wait-for-lock", "repro", "--single-item", *(["-f"] if force else []),
+               name]
+        fh = open(log, "w", encoding="utf-8")
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, cwd=root, env=run_env, stdout=fh, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+        running[name] = proc
+
+        def wait() -> None:
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            fh.close()
+            text = log.read_text(encoding="utf-8", errors="replace")
+            events.put(StageOutcome(name, proc.returncode, time.perf_counter() - t0, usage.ru_maxrss / 1024,
+                                    proc.returncode == 0 and SKIPPED_MARK in text, str(log)))
+
+        threading.Thread(target=wait, name=f"wait-{name}", daemon=True).start()
+        if on_event:
+            on_event("start", name, None)
+
+    def forward(signum: int) -> None:
+        for proc in running.values():
+            if proc.returncode is None:
+                try:
+                    os.kill(proc.pid, signum)
+                except ProcessLookupError:
+                    pass
+
+    try:
+        while True:
+            if not failed:
+                for name in ready_stages(deps, order, done, set(running) | done | {o.stage for o in outcomes},
+                                         jobs - len(running)):
+                    start(name)
+            if not running:
+                break
+            outcome = events.get()
+            running.pop(outcome.stage)
+            outcomes.append(outcome)
+            if outcome.rc == 0:
+                done.add(outcome.stage)
+            else:
+                failed = True
+            if on_event:
+                on_event("end", outcome.stage, outcome)
+    except BaseException as e:      # Ctrl-C or SIGTERM (as an exception) while stages run: stop them cleanly
+        forward(int(signal.SIGTERM) if not isinstance(e, KeyboardInterrupt) else int(signal.SIGINT))
+        while running:
+            outcome = events.get()
+            running.pop(outcome.stage)
+            outcomes.append(outcome)
+        raise
+    return outcomes

@@ -1,0 +1,106 @@
+"""``motionhint repro --jobs N``: DVC's own stages, several at once, on a small real DVC project."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from motionhint.errors import MotionHintError
+from motionhint.repro import ready_stages, run_stages, stage_graph
+
+# a diamond: src -> (left, right) -> join; `left` waits until `right` has started (a file it writes), so the
+# pipeline can only finish when two stages run at the same time
+WAIT = """import os, sys, time
+t = time.time() + 60
+while not os.path.exists('right.started') and time.time() < t:
+    time.sleep(0.05)
+if not os.path.exists('right.started'):
+    sys.exit(3)
+"""
+
+
+def _py(code: str) -> str:
+    return f"python -c {json.dumps(code)}"
+
+
+def make_project(root: Path, fail_right: bool = False, rendezvous: bool = True) -> Path:
+    root.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@e", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@e"}
+    right = "open('right.started', 'w').close(); " + ("import sys; sys.exit(4)" if fail_right else
+                                                       "open('right.txt', 'w').write(open('src.txt').read() + 'R')")
+    (root / "left.py").write_text((WAIT if rendezvous else "")
+                                  + "open('left.txt', 'w').write(open('src.txt').read() + 'L')\n")
+    stages = {
+        "src": {"cmd": _py("open('src.txt', 'w').write('s')"), "outs": ["src.txt"]},
+        "left": {"cmd": "python left.py", "deps": ["src.txt", "left.py"], "outs": ["left.txt"]},
+        "right": {"cmd": _py(right), "deps": ["src.txt"], "outs": ["right.txt"]},
+        "join": {"cmd": _py("open('join.txt', 'w').write(open('left.txt').read() + open('right.txt').read())"),
+                 "deps": ["left.txt", "right.txt"], "outs": ["join.txt"]},
+    }
+    (root / "dvc.yaml").write_text(yaml.safe_dump({"stages": stages}, sort_keys=False))
+    for cmd in (["git", "init", "-q"], [sys.executable, "-m", "dvc", "init", "-q"],
+                ["git", "add", "-A"], ["git", "commit", "-qm", "init"]):
+        subprocess.run(cmd, cwd=root, env=env, check=True, capture_output=True)
+    return root
+
+
+def test_ready_stages_respects_dependencies_order_and_slots():
+    deps = {"a": [], "b": ["a"], "c": ["a"], "d": ["b", "c"], "e": []}
+    order = ["a", "e", "b", "c", "d"]
+    assert ready_stages(deps, order, done=[], started=[], slots=4) == ["a", "e"]
+    assert ready_stages(deps, order, done=["a"], started=["a", "e"], slots=1) == ["b"]
+    assert ready_stages(deps, order, done=["a"], started=["a", "e", "b"], slots=2) == ["c"]
+    assert ready_stages(deps, order, done=["a", "b"], started=["a", "b", "c", "e"], slots=2) == []
+    assert ready_stages(deps, order, done=["a", "b", "c"], started=["a", "b", "c"], slots=2) == ["e", "d"]
+    assert ready_stages(deps, order, done=[], started=[], slots=0) == []
+
+
+def test_stage_graph_is_dvcs(tmp_path):
+    proj = make_project(tmp_path / "p")
+    deps, order = stage_graph(proj)
+    assert deps == {"src": [], "left": ["src"], "right": ["src"], "join": ["left", "right"]}
+    assert order == ["src", "left", "right", "join"]
+    deps, order = stage_graph(proj, ["left"])
+    assert deps == {"src": [], "left": ["src"]} and order == ["src", "left"]
+    with pytest.raises(MotionHintError, match="no stage 'nope'"):
+        stage_graph(proj, ["nope"])
+
+
+def test_two_jobs_run_independent_stages_at_once_and_dvc_records_them(tmp_path):
+    proj = make_project(tmp_path / "p")
+    events = []
+    out = run_stages(proj, jobs=2, on_event=lambda kind, name, o: events.append((kind, name)))
+    assert [o.rc for o in out] == [0, 0, 0, 0], [Path(o.log).read_text()[-2000:] for o in out if o.rc]
+    assert (proj / "join.txt").read_text() == "sLsR"
+    assert events[0] == ("start", "src") and events[-1] == ("end", "join")
+    assert events.index(("start", "join")) > max(events.index(("end", "left")), events.index(("end", "right")))
+    st = subprocess.run([sys.executable, "-m", "dvc", "status", "--json"], cwd=proj, capture_output=True,
+                        text=True, check=True)
+    assert json.loads(st.stdout or "{}") == {}, st.stdout          # dvc.lock holds every stage
+    assert set(yaml.safe_load((proj / "dvc.lock").read_text())["stages"]) == {"src", "left", "right", "join"}
+    again = run_stages(proj, jobs=2)
+    assert [o.skipped for o in again] == [True] * 4
+
+
+def test_a_failed_stage_stops_what_depends_on_it(tmp_path):
+    proj = make_project(tmp_path / "p", fail_right=True, rendezvous=False)
+    out = {o.stage: o for o in run_stages(proj, jobs=2)}
+    assert out["right"].rc != 0 and "join" not in out
+    assert out["src"].rc == 0
+    assert "right" in Path(out["right"].log).name
+    r = subprocess.run([sys.executable, "-m", "motionhint", "repro", "--jobs", "2", "--cwd", str(proj)],
+                       capture_output=True, text=True)
+    assert r.returncode == 1
+    assert "--- right (exit" in r.stderr and "1 failed" in r.stdout
+
+
+def test_jobs_must_be_positive(tmp_path):
+    with pytest.raises(MotionHintError, match="--jobs must be >= 1"):
+        run_stages(tmp_path, jobs=0)
