@@ -330,3 +330,35 @@ def test_dvc_hash_equals_what_dvc_add_records(tmp_path):
         assert mine["md5"] == rec["md5"] and mine["size"] == rec["size"]
         if target.is_dir():
             assert mine["nfiles"] == rec["nfiles"] == 4
+
+
+def test_hash_cache_gives_dvcs_hash_and_rehashes_only_changed_files(tmp_path, monkeypatch):
+    import motionhint.tracking as tracking
+
+    d = tmp_path / "data"
+    (d / "s").mkdir(parents=True)
+    for i in range(5):
+        (d / "s" / f"{i}.bin").write_bytes(os.urandom(1000 + i))
+    plain = tracking.dvc_hash(d)
+    store = tmp_path / "cache" / "hashes.json"
+    cache = tracking.HashCache(store)
+    assert tracking.dvc_hash(d, cache) == plain
+    cache.save()
+    read = []
+    real = tracking._file_md5
+    monkeypatch.setattr(tracking, "_file_md5", lambda p: read.append(os.path.basename(p)) or real(p))
+    again = tracking.HashCache(store)
+    assert tracking.dvc_hash(d, again) == plain and read == []          # every file from the cache
+    (d / "s" / "3.bin").write_bytes(os.urandom(1003))                   # same size, new bytes and mtime
+    (d / "s" / "0.bin").unlink()
+    changed = tracking.dvc_hash(d, again)
+    assert read == ["3.bin"]
+    monkeypatch.setattr(tracking, "_file_md5", real)
+    assert changed == tracking.dvc_hash(d) != plain
+    again.save()
+    import json
+
+    kept = json.loads(store.read_text())["files"]
+    assert len(kept) == 4 and not any(k.endswith("0.bin") for k in kept)   # the deleted file's entry dropped
+    store.write_text("not json")
+    assert tracking.dvc_hash(d, tracking.HashCache(store)) == changed      # a broken cache is only a miss

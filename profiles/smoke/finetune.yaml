@@ -10,5 +10,5 @@ finetune:
     checkpoint_every: 0
   cache: true
   fill: pose
-  predict_batch: 8
+  predict_batch: 32
   mlra_samples: 2

@@ -5,7 +5,7 @@ pretrain:
     height: 64
     width: 96
     cache: false
-    inference_batch_size: 8
+    inference_batch_size: 32
     step_stride: 10
     train:
       epochs: 1

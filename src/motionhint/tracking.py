@@ -91,12 +91,61 @@ def _file_md5(path: Path) -> str:
     return h.hexdigest()
 
 
-def dvc_hash(path: str | Path) -> dict[str, Any]:
+class HashCache:
+    """File md5s remembered by (inode, size, mtime in ns), as DVC's own state database does, in one JSON file.
+
+    A stage that records its dataset (:meth:`StageRun.log_dataset`) would otherwise read every byte of it again
+    (the default benchmark: hundreds of MB, in each of ~45 stages). A file whose inode, size or modification time
+    changed is hashed again; entries of files that are gone are dropped when the cache is saved. Several stages
+    running at once may each save: the file is replaced whole (atomically), and a lost entry is only hashed again.
+    """
+
+    def __init__(self, path: Path | None):
+        self.path = path
+        self.entries: dict[str, list] = {}
+        self.changed = False
+        if path is not None and path.is_file():
+            with contextlib.suppress(OSError, ValueError):
+                data = json.loads(path.read_text(encoding="utf-8"))
+                if isinstance(data, dict) and data.get("version") == 1:
+                    self.entries = dict(data.get("files") or {})
+
+    def md5(self, f: Path, st: os.stat_result) -> str:
+        key = str(f)
+        stamp = [st.st_ino, st.st_size, st.st_mtime_ns]
+        hit = self.entries.get(key)
+        if hit is not None and hit[:3] == stamp:
+            return hit[3]
+        digest = _file_md5(f)
+        self.entries[key] = [*stamp, digest]
+        self.changed = True
+        return digest
+
+    def save(self) -> None:
+        if self.path is None or not self.changed:
+            return
+        live = {k: v for k, v in self.entries.items() if os.path.exists(k)}
+        with contextlib.suppress(OSError):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=".hashes.", dir=self.path.parent)
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                json.dump({"version": 1, "files": live}, fh)
+            os.replace(tmp, self.path)
+
+
+def hash_cache_path(root: Path | None = None) -> Path | None:
+    """Where a project keeps its :class:`HashCache` (``.dvc/tmp/motionhint-hashes.json``; None outside DVC)."""
+    root = root or project_root()
+    return root / ".dvc" / "tmp" / "motionhint-hashes.json" if (root / ".dvc").is_dir() else None
+
+
+def dvc_hash(path: str | Path, cache: HashCache | None = None) -> dict[str, Any]:
     """The hash DVC 3 records for ``path`` in dvc.lock (``md5``), with its ``size`` and (folders) ``nfiles``.
 
     A file: the md5 of its bytes. A folder: the md5 of DVC's manifest, the JSON list (sorted by ``relpath``,
     keys sorted) of ``{"md5": <file md5>, "relpath": <posix path>}`` of every file below it, plus ``.dir``.
-    Files listed in a ``.dvcignore`` are not left out here (the project has none). Reads every byte once.
+    Files listed in a ``.dvcignore`` are not left out here (the project has none). Reads every byte once, or
+    (with ``cache``) only the files that changed since the cache saw them.
     """
     path = Path(path)
     if path.is_file():
@@ -104,12 +153,15 @@ def dvc_hash(path: str | Path) -> dict[str, Any]:
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: no such file or folder")
     entries, size = [], 0
+    base = path.resolve()
     for dirpath, dirnames, filenames in os.walk(path, followlinks=True):
         dirnames[:] = [d for d in dirnames if d not in _IGNORED_DIRS]
         for name in filenames:
             f = Path(dirpath) / name
-            entries.append({"md5": _file_md5(f), "relpath": f.relative_to(path).as_posix()})
-            size += f.stat().st_size
+            st = f.stat()
+            digest = cache.md5(base / f.relative_to(path), st) if cache is not None else _file_md5(f)
+            entries.append({"md5": digest, "relpath": f.relative_to(path).as_posix()})
+            size += st.st_size
     entries.sort(key=lambda e: e["relpath"])
     manifest = json.dumps(entries, sort_keys=True).encode("utf-8")
     return {"md5": hashlib.md5(manifest).hexdigest() + ".dir", "size": size, "nfiles": len(entries)}
@@ -338,7 +390,9 @@ class StageRun:
             from mlflow.data.meta_dataset import MetaDataset
             from mlflow.entities import DatasetInput, InputTag
 
-            h = dvc_hash(root)
+            cache = HashCache(hash_cache_path(self.root))
+            h = dvc_hash(root, cache)
+            cache.save()
             with warnings.catch_warnings():          # "can be interpreted in multiple ways": both are local
                 warnings.simplefilter("ignore")
                 source = resolve_dataset_source(Path(root).resolve().as_uri())

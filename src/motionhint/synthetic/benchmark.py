@@ -313,8 +313,10 @@ def write_preview(root: str | Path, path: str | Path, samples: int = 6) -> None:
     ncols = 6
     nrows_traj = math.ceil(len(names) / ncols)
     fig = plt.figure(figsize=(15, 2.0 * len(pick) / 2 + 2.3 * nrows_traj + 0.5))
+    # a fixed layout: matplotlib's tight_layout measured every one of the ~70 axes' text (3-4 s of a smoke run)
     gs = fig.add_gridspec(math.ceil(len(pick) / 2) + nrows_traj, 4,
-                          height_ratios=[1.0] * math.ceil(len(pick) / 2) + [2.2] * nrows_traj)
+                          height_ratios=[1.0] * math.ceil(len(pick) / 2) + [2.2] * nrows_traj,
+                          left=0.03, right=0.99, bottom=0.03, top=0.95, hspace=0.35, wspace=0.08)
     for k, name in enumerate(pick):
         seq = ds.sequence(name)
         i = seq.num_frames // 2
@@ -332,7 +334,7 @@ def write_preview(root: str | Path, path: str | Path, samples: int = 6) -> None:
         ax.set_xticks([])
         ax.set_yticks([])
     base = math.ceil(len(pick) / 2)
-    inner = gs[base:, :].subgridspec(nrows_traj, ncols)
+    inner = gs[base:, :].subgridspec(nrows_traj, ncols, hspace=0.45, wspace=0.35)
     for k, name in enumerate(names):
         p = root / "poses" / f"{name}.txt"
         if not p.is_file():
@@ -349,7 +351,6 @@ def write_preview(root: str | Path, path: str | Path, samples: int = 6) -> None:
         ax.tick_params(labelsize=6)
     fig.suptitle("Synthetic benchmark: sample frames, depth and bird's-eye trajectories (x right, z forward; m)",
                  fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
     with atomic_path(path, suffix=".png") as tmp:
         fig.savefig(tmp, dpi=72, format="png")
     plt.close(fig)
