@@ -256,7 +256,10 @@ def run_one(args: argparse.Namespace) -> dict:
         source = make_frames(root, h, w, frames)
         seed_everything(0)
         system = build_system(name, SystemConfig(height=h, width=w))
-        ds = TripletDataset(root, ["00"], h, w, augment=True, cache=False, seed=0)
+        cache = {"false": False, "true": True, "memory": "memory"}[args.cache]
+        t_ds = time.perf_counter()
+        ds = TripletDataset(root, ["00"], h, w, augment=True, cache=cache, seed=0)
+        cache_s = time.perf_counter() - t_ds      # cache "memory": every frame decoded and resized once, here
         cfg = TrainConfig(epochs=1, batch_size=args.batch, lr=1e-4, num_workers=args.workers,
                           max_steps_per_epoch=steps, log_every=10 ** 6, disp_image_every=0, seed=0)
         sps = total = train_rss = workers_rss = None
@@ -286,6 +289,7 @@ def run_one(args: argparse.Namespace) -> dict:
     ref = REFERENCE.get(key) if name == "monodepth2" else None
     return {
         "system": name, "height": h, "width": w, "batch": args.batch, "workers": args.workers,
+        "cache": args.cache, "dataset_build_s": cache_s,
         "threads": torch.get_num_threads(), "load_average": os.getloadavg(), "frames": source, "warmup_steps": args.warmup, "steps": args.steps,
         "samples_per_s": sps, "bare_samples_per_s": bare, "total_train_s": total,
         "peak_rss_mb": train_rss, "peak_worker_rss_mb": workers_rss,
@@ -303,6 +307,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="HxW list (default: 192x640, 96x320 and pretrain.common's size from params.yaml)")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--cache", choices=("false", "true", "memory"), default="memory",
+                   help="the dataset's frame cache (default memory, as pretrain.common.cache: every frame decoded "
+                        "once, before training, its time reported as dataset_build_s; false: PNGs decoded for "
+                        "every sample, as the authors' trainer does)")
     p.add_argument("--warmup", type=int, default=1, help="steps not timed (worker start-up, allocator warm-up)")
     p.add_argument("--steps", type=int, default=3, help="timed training steps")
     p.add_argument("--bare-steps", type=int, default=2, help="timed bare forward+backward steps")
@@ -332,7 +340,8 @@ def main(argv: list[str] | None = None) -> int:
         for size in sizes:
             cmd = [sys.executable, __file__, "--one", name, size, "--batch", str(args.batch), "--workers",
                    str(args.workers), "--warmup", str(args.warmup), "--steps", str(args.steps), "--bare-steps",
-                   str(args.bare_steps), "--threads", str(args.threads), "--bare-rounds", str(args.bare_rounds)]
+                   str(args.bare_steps), "--threads", str(args.threads), "--bare-rounds", str(args.bare_rounds),
+                   "--cache", args.cache]
             cmd += (["--bare"] if args.bare else []) + (["--skip-trainer"] if args.skip_trainer else [])
             proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "MOTIONHINT_TRACKING": "0"})
             if proc.returncode != 0:

@@ -524,3 +524,21 @@ def test_ground_truth_setup_on_real_kitti(shared_data):
     # a constant-velocity model is a strong baseline at 10 Hz: about a centimetre per step
     assert 0.005 < m["cv_trans_err_m"] < 0.03
     assert res.history[0]["val_loss"] < 5.0 and math.isfinite(m["trans_err_m"])
+
+
+def test_spearman_equals_scipys_with_ties_and_refuses_degenerate_input():
+    from scipy.stats import rankdata, spearmanr
+
+    from motionhint.ppnet.evaluate import average_ranks, spearman
+
+    rng = np.random.default_rng(4)
+    for n in (3, 7, 50, 400):
+        a = rng.integers(0, 6, n).astype(float)          # many ties
+        b = a * 0.3 + rng.normal(size=n)
+        b[: n // 3] = np.round(b[: n // 3])
+        np.testing.assert_array_equal(average_ranks(a), rankdata(a))
+        assert spearman(a, b) == pytest.approx(spearmanr(a, b).statistic, abs=1e-12)
+    assert spearman(np.arange(5.0), -np.arange(5.0)) == pytest.approx(-1.0)
+    assert spearman(np.ones(5), np.arange(5.0)) is None
+    assert spearman(np.arange(2.0), np.arange(2.0)) is None
+    assert spearman(np.array([1.0, np.nan, 3.0, 4.0]), np.arange(4.0)) is None

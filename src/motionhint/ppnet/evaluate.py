@@ -58,13 +58,34 @@ def constant_velocity(inputs: np.ndarray) -> np.ndarray:
     return last @ (geo.invert_se3(prev) @ last)
 
 
-def _spearman(a: np.ndarray, b: np.ndarray) -> float | None:
-    from scipy.stats import spearmanr
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of ``x``, ties given the mean of the ranks they span (``scipy.stats.rankdata``'s default)."""
+    x = np.asarray(x, dtype=np.float64).ravel()
+    order = np.argsort(x, kind="mergesort")
+    sx = x[order]
+    new_group = np.r_[True, sx[1:] != sx[:-1]]
+    group = np.cumsum(new_group) - 1
+    starts = np.flatnonzero(new_group)
+    counts = np.diff(np.r_[starts, len(x)])
+    ranks = np.empty(len(x), dtype=np.float64)
+    ranks[order] = (starts + (counts - 1) / 2.0 + 1.0)[group]
+    return ranks
 
-    if len(a) < 3 or np.all(a == a[0]) or np.all(b == b[0]):
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float | None:
+    """Spearman's rank correlation (Pearson's of the average ranks; scipy's ``spearmanr`` without loading
+    scipy.stats, 1.3 s of a PPnet stage's start-up); None for fewer than 3 pairs, a constant or a non-finite
+    input."""
+    a, b = np.asarray(a, dtype=np.float64).ravel(), np.asarray(b, dtype=np.float64).ravel()
+    if len(a) < 3 or not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))) or np.all(a == a[0]) \
+            or np.all(b == b[0]):
         return None
-    r = spearmanr(a, b).statistic
-    return None if not np.isfinite(r) else float(r)
+    ra, rb = average_ranks(a), average_ranks(b)
+    ra -= ra.mean()
+    rb -= rb.mean()
+    r = float(np.dot(ra, rb) / np.sqrt(np.dot(ra, ra) * np.dot(rb, rb)))
+    return r if np.isfinite(r) else None
+
 
 
 def _mean_or_none(x: np.ndarray) -> float | None:
@@ -108,8 +129,8 @@ def evaluate_windows(model: Any, ws: WindowSet, factor: float = 1.0, threshold: 
         "mean_uncertainty": float(np.mean(u)),
         "median_uncertainty": float(np.median(u)),
         "pass_rate": float(np.mean(kept)),
-        "spearman_u_trans_err": _spearman(u, te),
-        "spearman_u_rot_err": _spearman(u, re),
+        "spearman_u_trans_err": spearman(u, te),
+        "spearman_u_rot_err": spearman(u, re),
         "kept_trans_err_m": _mean_or_none(te[kept]),
         "rejected_trans_err_m": _mean_or_none(te[~kept]),
         "kept_rot_err_deg": _mean_or_none(re[kept]),
