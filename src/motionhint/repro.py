@@ -58,7 +58,6 @@ def stage_graph(root: str | Path, targets: Sequence[str] = ()) -> tuple[dict[str
     dvc.yaml). ``targets`` (stage names, or a foreach group's name for all its items) restricts both to those
     stages and everything upstream of them, as ``dvc repro TARGET`` would run.
     """
-    import networkx as nx
     from dvc.repo import Repo
 
     with Repo(str(root)) as repo:
@@ -74,9 +73,12 @@ def stage_graph(root: str | Path, targets: Sequence[str] = ()) -> tuple[dict[str
                 if not hit:
                     raise MotionHintError(f"repro: no stage '{t}' in dvc.yaml (stages: "
                                           f"{', '.join(sorted(names.values()))})")
-                for s in hit:
-                    chosen.add(s)
-                    chosen.update(d for d in nx.descendants(graph, s) if d in names)
+                stack = list(hit)
+                while stack:                      # the targets and everything they depend on, transitively
+                    s = stack.pop()
+                    if s not in chosen:
+                        chosen.add(s)
+                        stack.extend(d for d in graph.successors(s) if d in names)
         else:
             chosen = set(runnable)
         deps = {names[s]: sorted(names[d] for d in graph.successors(s) if d in names and d in chosen)
