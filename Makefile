@@ -18,9 +18,13 @@ $(STAMP): requirements.txt pyproject.toml | $(BIN)/python
 
 setup: $(STAMP)
 
+# `make run JOBS=2`: up to 2 independent stages at once (motionhint repro --jobs; the same outputs and dvc.lock)
+JOBS ?= 1
+
 run: $(STAMP)
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m motionhint tracking-init
-	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/dvc repro
+	@if [ "$(JOBS)" = "1" ]; then PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/dvc repro; \
+	else PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m motionhint repro --jobs $(JOBS); fi
 
 # `dvc repro $(ARGS)` in the environment, without activating it (`make repro ARGS=report@table2`)
 repro: $(STAMP)
