@@ -104,3 +104,39 @@ def test_a_failed_stage_stops_what_depends_on_it(tmp_path):
 def test_jobs_must_be_positive(tmp_path):
     with pytest.raises(MotionHintError, match="--jobs must be >= 1"):
         run_stages(tmp_path, jobs=0)
+
+
+def test_sigterm_stops_the_running_stages_and_exits_143(tmp_path):
+    import signal
+    import time
+
+    proj = make_project(tmp_path / "p", rendezvous=True)
+    (proj / "right.py").write_text("import time\nopen('right.started', 'w').close()\ntime.sleep(120)\n")
+    params = yaml.safe_load((proj / "dvc.yaml").read_text())
+    params["stages"]["right"]["cmd"] = "python right.py"
+    (proj / "dvc.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    p = subprocess.Popen([sys.executable, "-m", "motionhint", "repro", "--jobs", "2", "--cwd", str(proj)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (proj / "right.started").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    assert (proj / "right.started").exists()
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 143, (out, err)
+    assert not (proj / "join.txt").exists()
+    import psutil
+
+    def stage_alive() -> bool:
+        for proc in psutil.process_iter(["cmdline", "cwd"]):
+            try:
+                if "right.py" in (proc.info["cmdline"] or []) and proc.info["cwd"] == str(proj):
+                    return True
+            except (psutil.Error, OSError):
+                continue
+        return False
+
+    deadline = time.time() + 30
+    while stage_alive() and time.time() < deadline:
+        time.sleep(0.2)
+    assert not stage_alive(), "the stage's command outlived the runner"

@@ -19,6 +19,7 @@ logs (``.dvc/tmp/repro/<stage>.log``, the stage's whole output).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import signal
@@ -64,8 +65,7 @@ def stage_graph(root: str | Path, targets: Sequence[str] = ()) -> tuple[dict[str
         graph = repo.index.graph          # an edge a -> b: stage a depends on stage b
         runnable = [s for s in graph.nodes if getattr(s, "cmd", None)]
         names = {s: _address(s, root) for s in runnable}
-        listed = [s.addressing for s in repo.index.stages if s in names]
-        rank = {n: i for i, n in enumerate(listed)}
+        rank = _dvcyaml_rank(root, list(names.values()))
         if targets:
             chosen = set()
             for t in targets:
@@ -85,7 +85,7 @@ def stage_graph(root: str | Path, targets: Sequence[str] = ()) -> tuple[dict[str
                 for s in chosen}
     order: list[str] = []
     placed: set[str] = set()
-    remaining = sorted(deps, key=lambda n: rank.get(n, len(rank)))
+    remaining = sorted(deps, key=lambda n: rank[n])
     while remaining:              # Kahn's algorithm, taking the earliest stage of dvc.yaml among the ready
         ready = [n for n in remaining if all(d in placed for d in deps[n])]
         if not ready:
@@ -94,6 +94,17 @@ def stage_graph(root: str | Path, targets: Sequence[str] = ()) -> tuple[dict[str
         placed.add(ready[0])
         remaining.remove(ready[0])
     return deps, order
+
+
+def _dvcyaml_rank(root: str | Path, names: list[str]) -> dict[str, tuple]:
+    """Sort keys that put stages in the order dvc.yaml lists them (a foreach group's items in name order)."""
+    import yaml
+
+    order: dict[str, int] = {}
+    with contextlib.suppress(OSError, yaml.YAMLError, AttributeError):
+        doc = yaml.safe_load((Path(root) / "dvc.yaml").read_text(encoding="utf-8")) or {}
+        order = {k: i for i, k in enumerate((doc.get("stages") or {}))}
+    return {n: (order.get(n.split("@")[0], len(order)), n) for n in names}
 
 
 def _address(stage, root: str | Path) -> str:
@@ -178,13 +189,30 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
             on_event("start", name, None)
 
     def forward(signum: int) -> None:
-        for proc in running.values():
-            if proc.returncode is None:
-                try:
-                    os.kill(proc.pid, signum)
-                except ProcessLookupError:
-                    pass
+        """The signal to each running stage's command (DVC ignores SIGINT while its command runs, and reports
+        the command's failure itself, releasing its locks); to DVC where no command runs yet."""
+        import psutil
 
+        for proc in running.values():
+            if proc.returncode is not None:
+                continue
+            try:
+                targets = psutil.Process(proc.pid).children(recursive=True) or [psutil.Process(proc.pid)]
+            except psutil.Error:
+                continue
+            for t in targets:
+                with contextlib.suppress(psutil.Error):
+                    t.send_signal(signum)
+
+    class _Terminated(Exception):
+        pass
+
+    def on_sigterm(signum: int, _frame) -> None:
+        raise _Terminated()
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, on_sigterm)
     try:
         while True:
             if not failed:
@@ -202,11 +230,16 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
                 failed = True
             if on_event:
                 on_event("end", outcome.stage, outcome)
-    except BaseException as e:      # Ctrl-C or SIGTERM (as an exception) while stages run: stop them cleanly
-        forward(int(signal.SIGTERM) if not isinstance(e, KeyboardInterrupt) else int(signal.SIGINT))
+    except BaseException as e:      # Ctrl-C or SIGTERM while stages run: stop them cleanly, then report it
+        forward(int(signal.SIGINT) if isinstance(e, KeyboardInterrupt) else int(signal.SIGTERM))
         while running:
             outcome = events.get()
             running.pop(outcome.stage)
             outcomes.append(outcome)
+        if isinstance(e, _Terminated):
+            raise SystemExit(143) from None
         raise
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return outcomes
