@@ -141,10 +141,15 @@ def test_loss_and_gradients_match_the_reference_code(name):
     got, want = pinned_case(name), PINNED[name]
     _close(got["loss"], want["loss"], 1e-5)
     assert sorted(got["terms"]) == sorted(want["terms"])
+    # the source weights and the auto-masked share count pixels (which source, or the identity, is the minimum):
+    # where two reprojection errors nearly tie, another CPU's rounding may pick the other one (seen: one pixel of
+    # 64x96 on an AMD EPYC, the loss equal to the last digit), so they are allowed two pixels of one scale
+    pixels = 2.0 / (H * W * 4)
     for k in want["terms"]:
-        _close(got["terms"][k], want["terms"][k], 1e-5, atol=1e-9)
+        _close(got["terms"][k], want["terms"][k], 0.0 if k == "automasked" else 1e-5,
+               atol=pixels if k == "automasked" else 1e-9)
     _close(got["sample_losses"], want["sample_losses"], 1e-5)
-    _close(got["source_weights"], want["source_weights"], 1e-5)
+    _close(got["source_weights"], want["source_weights"], 0.0, atol=pixels)
     _close(got["rel_prev"], want["rel_prev"], 1e-5)
     _close(got["disp_mean"], want["disp_mean"], 1e-6)
     assert sorted(got["grad_norms"]) == sorted(want["grad_norms"])
