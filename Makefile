@@ -10,6 +10,9 @@ PYTEST_ARGS ?=
 # out in the order tests/conftest.py collects them (the longest first).
 TEST_JOBS ?= 2
 TEST_XDIST = -n $(TEST_JOBS) --dist loadfile --no-loadscope-reorder
+# two workers' torch threads share the cores: OpenMP threads that spin while they wait would starve each other
+# (a training step several times slower); passive waiting changes no number. An OMP_WAIT_POLICY set outside wins.
+TEST_ENV = OMP_WAIT_POLICY=$${OMP_WAIT_POLICY:-PASSIVE}
 
 .PHONY: setup run repro test test-fast ui smoke bench clean-venv
 
@@ -37,10 +40,10 @@ repro: $(STAMP)
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/dvc repro $(ARGS)
 
 test: $(STAMP)
-	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m pytest $(TEST_XDIST) $(PYTEST_ARGS)
+	PATH=$(CURDIR)/$(BIN):$$PATH $(TEST_ENV) $(BIN)/python -m pytest $(TEST_XDIST) $(PYTEST_ARGS)
 
 test-fast: $(STAMP)
-	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m pytest -m "not slow" $(TEST_XDIST) $(PYTEST_ARGS)
+	PATH=$(CURDIR)/$(BIN):$$PATH $(TEST_ENV) $(BIN)/python -m pytest -m "not slow" $(TEST_XDIST) $(PYTEST_ARGS)
 
 ui: $(STAMP)
 	PATH=$(CURDIR)/$(BIN):$$PATH $(BIN)/python -m motionhint ui
