@@ -31,7 +31,7 @@ synthesize:
   stereo: false            # also render image_3 (0.54 m to the right)
   depth: true              # depth_2/NNNNNN.png, uint16 millimetres
   png_compression: 1
-  workers: 0               # processes rendering and PNG-encoding frames (0: one per core; 1: the stage's own; the frames are the same)
+  workers: 1               # processes rendering and PNG-encoding frames (1: the stage's own; 0: one per core; the frames are the same)
   vehicle: {}              # kinematic bicycle model, controller, driver errors, suspension, road surface (motionhint.synthetic.motion)
   world: {}                # densities of the procedural world (motionhint.synthetic.world)
   render: {}               # ray casting and texture settings (motionhint.synthetic.render)

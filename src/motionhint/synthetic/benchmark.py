@@ -160,6 +160,15 @@ def _frame_job(i: int) -> list[tuple[int, bytes, bytes | None, float, float]]:
     return out
 
 
+def _pool_worker_init() -> None:
+    """A forked worker drops the stage's SIGTERM handler (it raises to unwind the stage): ``Pool.terminate``
+    stops its workers with SIGTERM, and an idle worker that ran the inherited handler was seen to hang in its
+    exit instead of ending, leaving the stage waiting for it."""
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def _frames(n: int, workers: int):
     """The frame jobs in order, in ``workers`` forked processes (or in this process)."""
     import multiprocessing
@@ -174,7 +183,7 @@ def _frames(n: int, workers: int):
     before = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        with multiprocessing.get_context("fork").Pool(workers) as pool:
+        with multiprocessing.get_context("fork").Pool(workers, initializer=_pool_worker_init) as pool:
             yield from pool.imap(_frame_job, range(n), chunksize=4)
     finally:
         cv2.setNumThreads(before)
