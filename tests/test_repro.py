@@ -140,3 +140,44 @@ def test_sigterm_stops_the_running_stages_and_exits_143(tmp_path):
     while stage_alive() and time.time() < deadline:
         time.sleep(0.2)
     assert not stage_alive(), "the stage's command outlived the runner"
+
+
+# a stage that counts the SIGINTs it gets: after the first it waits 3 s for a second, then stops as a trainer
+# does after saving its resume state
+COUNT_SIGINT = """import signal, sys, time
+got = []
+signal.signal(signal.SIGINT, lambda s, f: got.append(time.time()))
+open('right.started', 'w').close()
+t = time.time() + 120
+while not got and time.time() < t:
+    time.sleep(0.05)
+time.sleep(3)
+open('right.sigints', 'w').write(str(len(got)))
+sys.exit(130)
+"""
+
+
+def test_a_terminals_ctrl_c_reaches_each_stage_once(tmp_path):
+    """Ctrl-C in a terminal signals the whole foreground process group: the stages, in sessions of their own,
+    get it once, passed on by the runner, not a second time directly."""
+    import signal
+    import time
+
+    proj = make_project(tmp_path / "p", rendezvous=True)
+    (proj / "right.py").write_text(COUNT_SIGINT)
+    params = yaml.safe_load((proj / "dvc.yaml").read_text())
+    params["stages"]["right"]["cmd"] = "python right.py"
+    (proj / "dvc.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
+    # the runner leads a process group of its own, as a shell's foreground job does
+    p = subprocess.Popen([sys.executable, "-m", "motionhint", "repro", "--jobs", "2", "--cwd", str(proj)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while not (proj / "right.started").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    assert (proj / "right.started").exists()
+    time.sleep(0.5)
+    os.killpg(p.pid, signal.SIGINT)             # what the terminal does on Ctrl-C
+    out, err = p.communicate(timeout=120)
+    assert p.returncode != 0, (out, err)
+    assert (proj / "right.sigints").read_text() == "1", (out, err)
+    assert not (proj / "join.txt").exists()

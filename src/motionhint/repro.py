@@ -152,7 +152,9 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
     further stage starts; the ones running finish (their results are kept, as DVC keeps those of finished
     stages). Returns the outcomes in the order the stages ended; a stage never started has none.
     SIGINT / SIGTERM while waiting are passed to the running stages (which save their resume state), then this
-    waits for them and re-raises.
+    waits for them and re-raises. Each stage runs in a session of its own, so a terminal's Ctrl-C reaches it
+    once, through this function, not also directly; a runner killed outright (SIGKILL) leaves its running
+    stages to finish on their own.
     """
     if jobs < 1:
         raise MotionHintError(f"repro: --jobs must be >= 1, not {jobs}")
@@ -172,8 +174,10 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
                name]
         fh = open(log, "w", encoding="utf-8")
         t0 = time.perf_counter()
+        # a session of its own: a terminal's Ctrl-C reaches this runner only, which passes it on once (a stage
+        # that got it twice, from the terminal and from here, could be stopped while saving its resume state)
         proc = subprocess.Popen(cmd, cwd=root, env=run_env, stdout=fh, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
+                                stdin=subprocess.DEVNULL, start_new_session=True)
         running[name] = proc
 
         def wait() -> None:
