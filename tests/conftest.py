@@ -20,10 +20,12 @@ SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 # The files that take longest, longest first (under -n 2 on the 2-core machine: test_e2e.py's smoke DAG 20+ minutes,
 # then 50 to 150 s each, slow tests included, then 10 to 35 s). Under pytest-xdist they go to the workers first, so
 # that none of them starts while the other worker has nothing left to do. Only the order of the files changes: a
-# file missing here, or a stale ranking, changes no result.
+# file missing here, or a stale ranking, changes no result. test_e2e_repro.py (a second smoke DAG, ~6 min, compared
+# with test_e2e.py's run once that is done) comes after the others, so the other worker reaches it while the first
+# runs test_e2e.py, and need not wait for that file's reference run.
 LONG_FILES = ("test_e2e.py", "test_tracking.py", "test_trainer.py", "test_ddp_finetune.py", "test_inference.py",
               "test_evaluation.py", "test_finetune.py", "test_finetune_paper.py", "test_seeds.py", "test_dag.py",
-              "test_bad_inputs.py", "test_ddp.py")
+              "test_bad_inputs.py", "test_ddp.py", "test_e2e_repro.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:

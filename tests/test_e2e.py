@@ -5,9 +5,7 @@ Marked slow: CI runs it; `make test-fast` skips it.
 
 from __future__ import annotations
 
-import filecmp
 import json
-import os
 import re
 import shutil
 import subprocess
@@ -18,51 +16,14 @@ import pytest
 import yaml
 
 from dag_closure import params_problems
+from e2e_project import ROOT, changed_stages, make_copy, publish_reference, reference_lock, sh, stage_names
+from e2e_project import env_for as _env
 from readme_blocks import readme_blocks
 from mlflow_server import mlflow_server
 from motionhint.config import PARAMS_LOG_ENV
 from motionhint.tracking import stage_runs
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.slow
-
-
-def _env(extra=None):
-    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}",
-           "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@example.com", "GIT_COMMITTER_NAME": "t",
-           "GIT_COMMITTER_EMAIL": "t@example.com", "PYTHONHASHSEED": "0"}
-    env.pop("DVC_ROOT", None)
-    env.pop("MLFLOW_TRACKING_URI", None)
-    env.update(extra or {})
-    return env
-
-
-def sh(cmd, cwd, env=None, check=True, timeout=1800):
-    r = subprocess.run(cmd, cwd=cwd, env=env or _env(), capture_output=True, text=True, timeout=timeout,
-                       shell=isinstance(cmd, str))
-    if check and r.returncode != 0:
-        raise AssertionError(f"{cmd} failed ({r.returncode}):\nSTDOUT:\n{r.stdout[-6000:]}\nSTDERR:\n{r.stderr[-6000:]}")
-    return r
-
-
-def make_copy(dest: Path) -> Path:
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT, capture_output=True,
-                           text=True, check=True).stdout.split("\n")
-    for f in filter(None, files):
-        src = ROOT / f
-        if src.is_file():
-            (dest / f).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, dest / f)
-    sh(["git", "init", "-q"], dest)
-    sh([sys.executable, "-m", "motionhint", "profile", "smoke"], dest)
-    sh(["git", "add", "-A"], dest)
-    sh(["git", "commit", "-qm", "smoke copy"], dest)
-    return dest
-
-
-def stage_names(cwd: Path) -> list[str]:
-    out = sh([sys.executable, "-m", "dvc", "stage", "list", "--names-only"], cwd).stdout
-    return [line.strip() for line in out.splitlines() if line.strip()]
 
 
 def params_log(proj: Path) -> Path:
@@ -84,24 +45,19 @@ def dry_run(cwd: Path, *args: str) -> set[str]:
     return set(re.findall(r"Running stage '([^']+)'", out))
 
 
-def changed_stages(cwd: Path) -> set[str]:
-    out = sh([sys.executable, "-m", "dvc", "status", "--json"], cwd).stdout
-    return set(json.loads(out or "{}"))
-
-
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     proj = make_copy(tmp_path_factory.mktemp("e2e") / "proj")
     work = tmp_path_factory.mktemp("mlflow")
-    with mlflow_server(work) as url:
+    # the session's reference run (tests/test_e2e_repro.py compares a second run from scratch with it): its
+    # lock is held while the DAG runs, so that test waits for these results instead of making its own
+    with reference_lock(tmp_path_factory) as ref, mlflow_server(work) as url:
         # every stage records the params keys it reads (test_stage_params_are_the_keys_they_read)
         r = sh([sys.executable, "-m", "dvc", "repro"], proj,
                env=_env({"MLFLOW_TRACKING_URI": url, PARAMS_LOG_ENV: str(params_log(proj))}))
         runs = stage_runs(url)
-    # a snapshot of the results of the first run, before later tests change the workspace
-    snap = tmp_path_factory.mktemp("snapshot")
-    shutil.copytree(proj / "metrics", snap / "metrics")
-    shutil.copytree(proj / "reports", snap / "reports")
+        # a snapshot of the results of the first run, before later tests change the workspace
+        snap = publish_reference(ref, proj)
     return proj, r, runs, snap
 
 
@@ -326,38 +282,3 @@ def test_experiments_carry_their_metrics(smoke):
     ran = set(re.findall(r"Running stage '([^']+)'", sh([sys.executable, "-m", "dvc", "repro"], proj).stdout))
     assert ran <= {"report@table1", "report@table3", "figures"}, ran
     assert changed_stages(proj) == set()
-
-
-def test_smoke_pipeline_is_bit_reproducible(smoke, tmp_path_factory):
-    _, _, _, proj = smoke
-    # the second run goes through `motionhint repro --jobs 2` (two stages at once, each its own
-    # `dvc repro --single-item`): the same numbers as the plain `dvc repro` of the fixture, and a complete dvc.lock
-    again = make_copy(tmp_path_factory.mktemp("e2e-again") / "proj")
-    r = sh([sys.executable, "-m", "motionhint", "repro", "--jobs", "2", "--json", str(again.parent / "repro.json")],
-           again, env=_env({"MOTIONHINT_TRACKING": "0"}))
-    record = json.loads((again.parent / "repro.json").read_text())
-    assert len(record["stages"]) == len(stage_names(again)), r.stdout[-3000:]
-    assert all(s["rc"] == 0 and not s.get("skipped") for s in record["stages"]), record
-    assert changed_stages(again) == set(), "motionhint repro left stages out of date"
-    metrics = sorted(p.relative_to(again) for p in (again / "metrics").rglob("*.json"))
-    assert metrics
-    for rel in metrics:
-        a, b = json.loads((proj / rel).read_text()), json.loads((again / rel).read_text())
-        for d in (a, b):
-            _drop_timings(d)
-        assert a == b, f"{rel} differs between two runs from scratch"
-    for rel in ("reports/table1.md", "reports/table2.md", "reports/table3.md"):
-        assert filecmp.cmp(proj / rel, again / rel, shallow=False), rel
-
-
-def _drop_timings(d):
-    """Wall-clock figures (seconds, samples/s) are measurements of the machine, not results."""
-    if isinstance(d, dict):
-        for k in list(d):
-            if any(t in k for t in ("time", "seconds", "per_s", "throughput", "fps")):
-                del d[k]
-            else:
-                _drop_timings(d[k])
-    elif isinstance(d, list):
-        for v in d:
-            _drop_timings(v)
