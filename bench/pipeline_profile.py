@@ -8,8 +8,9 @@ Peak memory is the maximum resident set size of the stage's process tree (os.wai
 ``--resume DIR`` continues a copy kept by ``--keep`` after a failed stage: the workspace's files are copied in
 again, the stages that succeeded before (read from ``--out``) are kept as recorded and the rest run;
 ``--rerun-from STAGE`` also runs that stage and every later one again (after a change to their code).
-``--jobs N`` runs up to N independent stages at once, as ``motionhint repro --jobs N`` does (motionhint.repro);
-each stage's wall time is then its own process's, and the total is the pipeline's elapsed time.
+The stages run through ``motionhint.repro.run_stages``, the runner of ``motionhint repro``: one at a time by
+default, ``--jobs N`` up to N independent stages at once; each stage's wall time is its own process's, and the
+total is the pipeline's elapsed time.
 """
 
 from __future__ import annotations
@@ -79,52 +80,34 @@ def main() -> int:
         run(sys.executable, "-m", "motionhint", "tracking-init")
     names = [s for s in run(sys.executable, "-m", "dvc", "stage", "list", "--names-only").stdout.split() if s]
 
+    from motionhint.repro import run_stages
+
     stages = [s for s in done if s["stage"] in names]
-    finished = {s["stage"] for s in stages}
-    t_all = time.perf_counter() - elapsed_before
-    if args.jobs > 1:
-        from motionhint.repro import run_stages
+    clock = {"start": time.perf_counter() - elapsed_before}
+    partial = Path(args.out).with_suffix(".partial.json")
 
-        def record(kind, name, outcome):
-            if kind != "end":
-                return
-            rec = outcome.to_dict()
-            rec.pop("skipped", None)
-            if outcome.rc == 0 and outcome.skipped and name in recorded:
-                rec = {**recorded[name], "reused": True}
-            stages.append(rec)
-            print(json.dumps(rec), file=sys.stderr, flush=True)
-            if outcome.rc != 0:
-                print(Path(outcome.log).read_text(errors="replace")[-4000:], file=sys.stderr)
-
-        run_stages(proj, jobs=args.jobs, env=env, on_event=record)
-        names_left = []
-    else:
-        names_left = names
-    for name in names_left:
-        if name in finished:
-            continue
-        t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "dvc", "repro", "--single-item", name], cwd=proj, env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        out = proc.stdout.read()
-        _, status, usage = os.wait4(proc.pid, 0)
-        proc.returncode = os.waitstatus_to_exitcode(status)
-        wall = time.perf_counter() - t0
-        rec = {"stage": name, "wall_s": round(wall, 2), "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
-               "rc": proc.returncode}
-        if proc.returncode == 0 and "didn't change, skipping" in out and name in recorded:
-            rec = {**recorded[name], "reused": True}      # unchanged since it was measured: keep that figure
-            t_all -= rec["wall_s"] - wall
+    def record(kind, name, outcome):
+        if kind != "end":
+            return
+        if any(s["stage"] == name for s in stages):
+            return                                  # recorded by the run this one resumes
+        rec = outcome.to_dict()
+        rec.pop("skipped", None)
+        if outcome.rc == 0 and outcome.skipped and name in recorded:
+            rec = {**recorded[name], "reused": True}        # unchanged since it was measured: keep that figure
+            if args.jobs == 1:
+                clock["start"] -= rec["wall_s"] - outcome.wall_s
         stages.append(rec)
         print(json.dumps(rec), file=sys.stderr, flush=True)
-        partial = Path(args.out).with_suffix(".partial.json")
         partial.parent.mkdir(parents=True, exist_ok=True)
-        partial.write_text(json.dumps({"profile": args.profile, "stages": stages,
-                                       "elapsed_s": round(time.perf_counter() - t_all, 1)}, indent=2) + "\n")
-        if proc.returncode != 0:
-            print(out[-4000:], file=sys.stderr)
-            break
+        partial.write_text(json.dumps({"profile": args.profile, "jobs": args.jobs, "stages": stages,
+                                       "elapsed_s": round(time.perf_counter() - clock["start"], 1)}, indent=2) + "\n")
+        if outcome.rc != 0:
+            print(Path(outcome.log).read_text(errors="replace")[-4000:], file=sys.stderr)
+
+    # one stage at a time or N at once, as `motionhint repro --jobs N`; no new stage starts after a failure
+    run_stages(proj, jobs=args.jobs, env=env, on_event=record)
+    t_all = clock["start"]
     total = time.perf_counter() - t_all
     result = {"profile": args.profile, "jobs": args.jobs, "total_wall_s": round(total, 1),
               "total_wall_min": round(total / 60, 2),

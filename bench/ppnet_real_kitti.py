@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=2000,
                     help="training epochs on real 00-08 (default 2000, 140k steps of 256 windows, ~0.45 s of CPU "
                          "an epoch: ~15 min on one idle core; 600 epochs reach 2 %% less)")
+    ap.add_argument("--batch-size", type=int, default=None,
+                    help="windows per Adam step (default: the params' ppnet.train.batch_size)")
+    ap.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the params' ppnet.train.lr)")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1; the tiny LSTM "
                                                           "is fastest on one)")
     ap.add_argument("--scales", type=float, nargs="+", default=list(DEFAULT_SCALES),
@@ -108,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     params = parse_ppnet_params(full.get("ppnet", {}))
     epochs = args.epochs
     tp = dataclasses.replace(params.train, epochs=epochs, progress=False, threads=args.threads,
-                             mirror=params.train.mirror if args.mirror is None else args.mirror)
+                             mirror=params.train.mirror if args.mirror is None else args.mirror,
+                             batch_size=params.train.batch_size if args.batch_size is None else args.batch_size,
+                             lr=params.train.lr if args.lr is None else args.lr)
     mp = params.model
 
     segs, _ = load_segments([SetupEntry(GROUND_TRUTH, TRAIN_SEQUENCES)], kitti)
