@@ -3,7 +3,8 @@
 The second run goes through ``motionhint repro --jobs 2`` (two stages at once, each its own ``dvc repro
 --single-item``) and is compared with the session's reference run, the plain ``dvc repro`` of tests/test_e2e.py's
 fixture (tests/e2e_project.py: under pytest-xdist the two files run on different workers, side by side; run alone,
-this file makes the reference itself). Marked slow: CI runs it; ``make test-fast`` skips it.
+this file makes the reference itself). Its stages log to the project's SQLite store, two at a time: each has
+its finished MLflow run under one pipeline run. Marked slow: CI runs it; ``make test-fast`` skips it.
 """
 
 from __future__ import annotations
@@ -14,19 +15,28 @@ import sys
 
 import pytest
 
-from e2e_project import changed_stages, drop_timings, env_for, make_copy, reference_run, sh, stage_names
+from e2e_project import changed_stages, drop_timings, make_copy, reference_run, sh, stage_names
 
 pytestmark = pytest.mark.slow
 
 
 def test_smoke_pipeline_is_bit_reproducible(tmp_path_factory):
+    from motionhint.tracking import stage_runs
+
     again = make_copy(tmp_path_factory.mktemp("e2e-again") / "proj")
+    # tracking on, into the project's SQLite store (the default), which two stages at once write to
     r = sh([sys.executable, "-m", "motionhint", "repro", "--jobs", "2", "--json", str(again.parent / "repro.json")],
-           again, env=env_for({"MOTIONHINT_TRACKING": "0"}))
+           again)
     record = json.loads((again.parent / "repro.json").read_text())
-    assert len(record["stages"]) == len(stage_names(again)), r.stdout[-3000:]
+    names = stage_names(again)
+    assert len(record["stages"]) == len(names), r.stdout[-3000:]
     assert all(s["rc"] == 0 and not s.get("skipped") for s in record["stages"]), record
     assert changed_stages(again) == set(), "motionhint repro left stages out of date"
+    runs = stage_runs(f"sqlite:///{again / 'mlflow.db'}")
+    finished = {x["tags"].get("motionhint.dvc_stage") for x in runs
+                if x["tags"].get("motionhint.kind") == "stage" and x["status"] == "FINISHED"}
+    assert set(names) <= finished, f"stages without a finished MLflow run: {sorted(set(names) - finished)}"
+    assert len([x for x in runs if x["tags"].get("motionhint.kind") == "pipeline"]) == 1
     ref = reference_run(tmp_path_factory)
     metrics = sorted(p.relative_to(again) for p in (again / "metrics").rglob("*.json"))
     assert metrics
