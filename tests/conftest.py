@@ -21,8 +21,8 @@ SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 # then 50 to 150 s each, slow tests included, then 10 to 35 s). Under pytest-xdist they go to the workers first, so
 # that none of them starts while the other worker has nothing left to do. Only the order of the files changes: a
 # file missing here, or a stale ranking, changes no result. test_e2e_repro.py (a second smoke DAG, ~6 min, compared
-# with test_e2e.py's run once that is done) comes after the others, so the other worker reaches it while the first
-# runs test_e2e.py, and need not wait for that file's reference run.
+# with test_e2e.py's run) comes after the others: the other worker reaches it while the first runs test_e2e.py, and
+# its comparison waits (a file lock, tests/e2e_project.py) until that file's reference run is done.
 LONG_FILES = ("test_e2e.py", "test_tracking.py", "test_trainer.py", "test_ddp_finetune.py", "test_inference.py",
               "test_evaluation.py", "test_finetune.py", "test_finetune_paper.py", "test_seeds.py", "test_dag.py",
               "test_bad_inputs.py", "test_ddp.py", "test_e2e_repro.py")
