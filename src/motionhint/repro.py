@@ -201,12 +201,12 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
             if proc.returncode is not None:
                 continue
             try:
-                targets = psutil.Process(proc.pid).children(recursive=True) or [psutil.Process(proc.pid)]
+                receivers = psutil.Process(proc.pid).children(recursive=True) or [psutil.Process(proc.pid)]
             except psutil.Error:
                 continue
-            for t in targets:
+            for r in receivers:
                 with contextlib.suppress(psutil.Error):
-                    t.send_signal(signum)
+                    r.send_signal(signum)
 
     class _Terminated(Exception):
         pass
