@@ -1,6 +1,6 @@
 """Run the pipeline from scratch, stage by stage, and record wall time and peak memory per stage.
 
-    python bench/pipeline_profile.py [--profile default|smoke] [--jobs N] [--keep] [--resume DIR]
+    python bench/pipeline_profile.py [--profile default|smoke] [--jobs N] [--no-server] [--keep] [--resume DIR]
 
 Works in a fresh copy of the project (a temporary git + DVC repository), so the workspace is untouched; writes
 reports/pipeline_profile.json here and prints the figures as one JSON object on its last line.
@@ -10,7 +10,8 @@ again, the stages that succeeded before (read from ``--out``) are kept as record
 ``--rerun-from STAGE`` also runs that stage and every later one again (after a change to their code).
 The stages run through ``motionhint.repro.run_stages``, the runner of ``motionhint repro``: one at a time by
 default, ``--jobs N`` up to N independent stages at once; each stage's wall time is its own process's, and the
-total is the pipeline's elapsed time.
+total is the pipeline's elapsed time. As with ``motionhint repro``, the stages log to the copy's SQLite store
+through a private MLflow server on 127.0.0.1 once it answers (``--no-server``: each stage opens the store itself).
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ def main() -> int:
     ap.add_argument("--out", default=str(ROOT / "reports" / "pipeline_profile.json"))
     ap.add_argument("--resume", metavar="DIR", help="continue the project copy DIR (kept by an earlier --keep run)")
     ap.add_argument("--jobs", type=int, default=1, help="stages at once (motionhint repro --jobs; default 1)")
+    ap.add_argument("--no-server", dest="server", action="store_false",
+                    help="stages log to the SQLite store directly, not through motionhint repro's MLflow server")
     ap.add_argument("--rerun-from", metavar="STAGE",
                     help="with --resume: run again from the first stage named STAGE (or STAGE@...) onwards")
     args = ap.parse_args()
@@ -106,10 +109,10 @@ def main() -> int:
             print(Path(outcome.log).read_text(errors="replace")[-4000:], file=sys.stderr)
 
     # one stage at a time or N at once, as `motionhint repro --jobs N`; no new stage starts after a failure
-    run_stages(proj, jobs=args.jobs, env=env, on_event=record)
+    run_stages(proj, jobs=args.jobs, env=env, on_event=record, tracking_server=args.server)
     t_all = clock["start"]
     total = time.perf_counter() - t_all
-    result = {"profile": args.profile, "jobs": args.jobs, "total_wall_s": round(total, 1),
+    result = {"profile": args.profile, "jobs": args.jobs, "tracking_server": args.server, "total_wall_s": round(total, 1),
               "total_wall_min": round(total / 60, 2),
               "peak_rss_mb": max((s["peak_rss_mb"] for s in stages), default=0.0),
               "ok": all(s["rc"] == 0 for s in stages) and len(stages) == len(names),

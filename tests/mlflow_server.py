@@ -21,6 +21,8 @@ import uuid
 from pathlib import Path
 from typing import IO, Iterator
 
+from motionhint.tracking_server import server_env
+
 TOKEN_TAG = "motionhint.test_server"
 
 
@@ -44,7 +46,7 @@ def _start(workdir: Path, db: Path, port: int, log: IO[str]) -> subprocess.Popen
     return subprocess.Popen(
         [sys.executable, "-m", "mlflow", "server", "--host", "127.0.0.1", "--port", str(port), "--workers", "1",
          "--backend-store-uri", f"sqlite:///{db}", "--artifacts-destination", str(workdir / "artifacts")],
-        stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "MLFLOW_TRACKING_URI": ""})
+        stdout=log, stderr=subprocess.STDOUT, env=server_env(os.environ))   # MLflow's job runner off
 
 
 def _stop(proc: subprocess.Popen) -> None:

@@ -95,8 +95,8 @@ def test_a_failed_stage_stops_what_depends_on_it(tmp_path):
     assert out["right"].rc != 0 and "join" not in out
     assert out["src"].rc == 0
     assert "right" in Path(out["right"].log).name
-    r = subprocess.run([sys.executable, "-m", "motionhint", "repro", "--jobs", "2", "--cwd", str(proj)],
-                       capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "motionhint", "repro", "--jobs", "2", "--no-server", "--cwd",
+                        str(proj)], capture_output=True, text=True)
     assert r.returncode == 1
     assert "--- right (exit" in r.stderr and "1 failed" in r.stdout
 
@@ -140,6 +140,84 @@ def test_sigterm_stops_the_running_stages_and_exits_143(tmp_path):
     while stage_alive() and time.time() < deadline:
         time.sleep(0.2)
     assert not stage_alive(), "the stage's command outlived the runner"
+    assert not _server_alive(proj), "the runner's MLflow server outlived it"
+
+
+def _server_alive(proj) -> bool:
+    import psutil
+
+    for proc in psutil.process_iter(["cmdline", "cwd"]):
+        try:
+            cmd = " ".join(proc.info["cmdline"] or [])
+            if ("mlflow" in cmd or "tracking_server" in cmd) and proc.info["cwd"] == str(proj):
+                return True
+        except (psutil.Error, OSError):
+            continue
+    return False
+
+
+# a stage that logs an MLflow run and writes the tracking URI it was given; `src` first waits until the runner's
+# server answers (its port from the server's log), so that the stages after it start with the server up
+LOG_STAGE = r"""import json, os, re, sys, time, urllib.request
+from pathlib import Path
+from motionhint.tracking import stage_run
+
+name = sys.argv[1]
+if name == "src":
+    log, t = Path(".dvc/tmp/repro/mlflow-server.log"), time.time() + 300
+    while time.time() < t:
+        m = re.search(r"127\.0\.0\.1:(\d+)", log.read_text() if log.exists() else "")
+        try:
+            if m and urllib.request.urlopen(f"http://127.0.0.1:{m.group(1)}/health", timeout=2).status == 200:
+                break
+        except OSError:
+            pass
+        time.sleep(0.2)
+    time.sleep(1.5)         # the runner's own check polls every 0.25 s
+with stage_run(name, params={"stage": name}) as run:
+    run.log_metrics({"value": len(name)})
+    Path(name + ".txt").write_text(os.environ.get("MLFLOW_TRACKING_URI", ""))
+    run.log_artifact(name + ".txt", "out")
+print("mlflow imported:", "mlflow" in sys.modules)
+"""
+
+
+def test_the_runners_mlflow_server_carries_the_runs_of_the_stages_after_it_is_up(tmp_path):
+    from motionhint.tracking import stage_runs
+
+    proj = tmp_path / "p"
+    proj.mkdir()
+    (proj / "log.py").write_text(LOG_STAGE)
+    (proj / "params.yaml").write_text("seed: 0\n")
+    stages = {"src": {"cmd": "python log.py src", "deps": ["log.py"], "outs": ["src.txt"]},
+              "left": {"cmd": "python log.py left", "deps": ["src.txt"], "outs": ["left.txt"]},
+              "right": {"cmd": "python log.py right", "deps": ["src.txt"], "outs": ["right.txt"]}}
+    (proj / "dvc.yaml").write_text(yaml.safe_dump({"stages": stages}, sort_keys=False))
+    (proj / ".gitignore").write_text("mlflow.db\nmlartifacts/\n")
+    env = {**os.environ, "GIT_AUTHOR_NAME": "t", "GIT_AUTHOR_EMAIL": "t@e", "GIT_COMMITTER_NAME": "t",
+           "GIT_COMMITTER_EMAIL": "t@e", "MLFLOW_TRACKING_URI": "", "DVC_EXP_NAME": "served"}
+    env.pop("MLFLOW_TRACKING_URI")
+    for cmd in (["git", "init", "-q"], [sys.executable, "-m", "dvc", "init", "-q"],
+                ["git", "add", "-A"], ["git", "commit", "-qm", "init"]):
+        subprocess.run(cmd, cwd=proj, env=env, check=True, capture_output=True)
+    out = run_stages(proj, jobs=2, env=env, tracking_server=True)
+    assert [o.rc for o in out] == [0, 0, 0], [Path(o.log).read_text()[-3000:] for o in out]
+    seen = {n: (proj / f"{n}.txt").read_text() for n in stages}
+    assert seen["src"] == ""                         # started before the server answered: the store itself
+    assert seen["left"] == seen["right"] and seen["left"].startswith("http://127.0.0.1:")
+    logs = {o.stage: Path(o.log).read_text() for o in out}
+    assert "mlflow imported: True" in logs["src"] and "mlflow imported: False" in logs["left"]
+    runs = stage_runs(f"sqlite:///{proj / 'mlflow.db'}")
+    (parent,) = [r for r in runs if r["tags"]["motionhint.kind"] == "pipeline"]
+    st = {r["name"]: r for r in runs if r["tags"]["motionhint.kind"] == "stage"}
+    assert set(st) == set(stages) and parent["name"] == "served"
+    for name, r in st.items():
+        assert r["status"] == "FINISHED" and r["tags"]["mlflow.parentRunId"] == parent["run_id"]
+        assert r["metrics"] == {"value": len(name)} and r["params"] == {"stage": name}
+        # artifacts in the project's folder either way, where a later `dvc repro` (no server) puts its own
+        art = proj / "mlartifacts" / r["run_id"] / "artifacts" / "out" / f"{name}.txt"
+        assert art.read_text() == seen[name]
+    assert not _server_alive(proj)
 
 
 # a stage that counts the SIGINTs it gets: after the first it waits 3 s for a second, then stops as a trainer

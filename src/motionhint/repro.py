@@ -145,12 +145,15 @@ def _dvc_env(jobs: int, env: Mapping[str, str] | None) -> dict[str, str]:
 
 def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), force: bool = False,
                env: Mapping[str, str] | None = None,
-               on_event: Callable[[str, str, StageOutcome | None], None] | None = None) -> list[StageOutcome]:
+               on_event: Callable[[str, str, StageOutcome | None], None] | None = None,
+               tracking_server: bool = False) -> list[StageOutcome]:
     """Bring the stages of ``targets`` (all when empty) up to date with at most ``jobs`` stages at once.
 
     ``on_event(kind, stage, outcome)`` is told ``start`` (outcome None) and ``end``. After a failed stage no
     further stage starts; the ones running finish (their results are kept, as DVC keeps those of finished
     stages). Returns the outcomes in the order the stages ended; a stage never started has none.
+    ``tracking_server``: where the stages log to a SQLite store, run a private MLflow server on it meanwhile
+    (:mod:`motionhint.tracking_server`) and give its URL to each stage that starts once it answers.
     SIGINT / SIGTERM while waiting are passed to the running stages (which save their resume state), then this
     waits for them and re-raises. Each stage runs in a session of its own, so a terminal's Ctrl-C reaches it
     once, through this function, not also directly; a runner killed outright (SIGKILL) leaves its running
@@ -166,8 +169,24 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
     done: set[str] = set()
     outcomes: list[StageOutcome] = []
     failed = False
+    server = None
+    if tracking_server and deps:
+        from motionhint.tracking_server import LocalServer, store_to_serve
+
+        store = store_to_serve(root, run_env)
+        if store is not None:
+            server = LocalServer(root, store, run_env, log_path(root, "mlflow-server"))
+    store_env = run_env.get("MLFLOW_TRACKING_URI")
 
     def start(name: str) -> None:
+        if server is not None:      # the server once it answers; the store itself before (or if it stopped)
+            url = server.url()
+            if url:
+                run_env["MLFLOW_TRACKING_URI"] = url
+            elif store_env is None:
+                run_env.pop("MLFLOW_TRACKING_URI", None)
+            else:
+                run_env["MLFLOW_TRACKING_URI"] = store_env
         log = log_path(root, name)
         log.parent.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "dvc", "--wait-for-lock", "repro", "--single-item", *(["-f"] if force else []),
@@ -246,4 +265,6 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+        if server is not None:
+            server.stop()
     return outcomes

@@ -24,6 +24,10 @@
   a ``.`` in a name becomes ``/``. Metrics are sent in batches (``log_batch``, at most 1000 a request) every
   10 s, when 1000 are pending, and when the run ends; images with a step go through ``log_image(key, step)``
   (the UI's image slider).
+- Clients (:mod:`motionhint.tracking_clients`): a stage talks to an ``http(s)://`` server through MLflow's REST
+  API without importing MLflow (~2 CPU-s less a stage), and to every other store through MLflow's own client.
+  ``motionhint repro`` starts such a server on 127.0.0.1 for the project's SQLite store while it runs
+  (:mod:`motionhint.tracking_server`), so its stages start as fast as with tracking off but for DVC.
 - Tracking is never fatal: when the store is unreachable or locked, a warning is printed once and the stage goes on
   (its outputs are the DVC outputs; MLflow is the place to compare them).
 """
@@ -43,7 +47,6 @@ import threading
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -261,7 +264,7 @@ def init_store(uri: str | None = None, experiment: str | None = None, root: Path
     caller does it under ``<root>/.dvc/tmp/mlflow.lock`` (or a temp-dir lock) and the others wait.
     """
     _quiet_env()
-    from mlflow.tracking import MlflowClient
+    from motionhint.tracking_clients import open_client
 
     root = root or project_root()
     uri = uri or tracking_uri(root=root)
@@ -269,10 +272,10 @@ def init_store(uri: str | None = None, experiment: str | None = None, root: Path
     lock = (root / ".dvc" / "tmp" / "mlflow.lock") if (root / ".dvc").is_dir() else \
         Path(tempfile.gettempdir()) / f"motionhint-mlflow-{hashlib.sha1(uri.encode()).hexdigest()[:8]}.lock"
     with _file_lock(lock):
-        client = MlflowClient(tracking_uri=uri)
-        exp = client.get_experiment_by_name(experiment)
-        if exp is not None:
-            return exp.experiment_id
+        client = open_client(uri)
+        exp_id = client.experiment_id(experiment)
+        if exp_id is not None:
+            return exp_id
         artifacts = None
         if uri.startswith("sqlite:") or uri.startswith("file:") or "://" not in uri:
             artifacts = (root / "mlartifacts").resolve().as_uri()
@@ -314,10 +317,8 @@ class StageRun:
     def log_params(self, params: dict[str, Any]) -> None:
         if not self.active:
             return
-        from mlflow.entities import Param
-
         flat = flatten(params)
-        items = [Param(k[:250], str(v)[:_MAX_PARAM_LEN]) for k, v in sorted(flat.items())]
+        items = [(k[:250], str(v)[:_MAX_PARAM_LEN]) for k, v in sorted(flat.items())]
         for i in range(0, len(items), 100):
             self._call("log_batch", self.run_id, params=items[i:i + 100])
 
@@ -325,8 +326,6 @@ class StageRun:
         """Queue ``metrics`` (nested dicts flattened, names with ``/``) at ``step``; sent in batches."""
         if not self.active:
             return
-        from mlflow.entities import Metric
-
         now = int(time.time() * 1000)
         for k, v in flatten(metrics).items():
             try:
@@ -335,7 +334,7 @@ class StageRun:
                 continue
             if fv != fv or fv in (float("inf"), float("-inf")):
                 continue
-            self._pending.append(Metric(metric_name(k), fv, now, int(step or 0)))
+            self._pending.append((metric_name(k), fv, now, int(step or 0)))
         if len(self._pending) >= _BATCH or time.monotonic() - self._last_flush >= _FLUSH_SECONDS:
             self.flush()
 
@@ -386,23 +385,14 @@ class StageRun:
         if not self.active:
             return None
         try:
-            from mlflow.data.dataset_source_registry import resolve_dataset_source
-            from mlflow.data.meta_dataset import MetaDataset
-            from mlflow.entities import DatasetInput, InputTag
-
             cache = HashCache(hash_cache_path(self.root))
             h = dvc_hash(root, cache)
             cache.save()
-            with warnings.catch_warnings():          # "can be interpreted in multiple ways": both are local
-                warnings.simplefilter("ignore")
-                source = resolve_dataset_source(Path(root).resolve().as_uri())
-            ds = MetaDataset(source, name=name or str(root), digest=h["md5"])
-            entity = ds._to_mlflow_entity()
         except Exception as e:
             logger.warning(f"warning: MLflow dataset of {root} not recorded ({type(e).__name__}: {str(e)[:200]})")
             return None
-        self._call("log_inputs", self.run_id, datasets=[DatasetInput(entity, tags=[
-            InputTag("mlflow.data.context", context)])])
+        # what MLflow's MetaDataset over a local folder records: source type "local", source {"uri": file://...}
+        self._call("log_dataset", self.run_id, name or str(root), h["md5"], Path(root).resolve().as_uri(), context)
         self.set_tags({f"{TAG_PREFIX}dataset.path": str(root), f"{TAG_PREFIX}dataset.dvc_md5": h["md5"]})
         return h["md5"]
 
@@ -443,19 +433,15 @@ def _source_tags(root: Path, name: str, source_name: str) -> dict[str, str]:
 
 
 def _find_or_create_parent(client: Any, exp_id: str, pid: str, root: Path) -> str:
-    from mlflow.entities import ViewType
-
-    runs = client.search_runs([exp_id], filter_string=f"tags.`{TAG_PREFIX}pipeline_id` = '{pid}' and "
-                                                      f"tags.`{TAG_PREFIX}kind` = 'pipeline'",
-                              run_view_type=ViewType.ACTIVE_ONLY, max_results=1)
+    runs = client.search_run_ids(exp_id, f"tags.`{TAG_PREFIX}pipeline_id` = '{pid}' and "
+                                         f"tags.`{TAG_PREFIX}kind` = 'pipeline'", max_results=1)
     if runs:
-        return runs[0].info.run_id
-    run = client.create_run(exp_id, run_name=pid, tags={
+        return runs[0]
+    return client.create_run(exp_id, run_name=pid, tags={
         f"{TAG_PREFIX}kind": "pipeline", f"{TAG_PREFIX}pipeline_id": pid,
         f"{TAG_PREFIX}git_commit": git_commit(root),
         **_source_tags(root, pid, "dvc exp run" if os.environ.get("DVC_EXP_NAME") else "dvc repro"),
     })
-    return run.info.run_id
 
 
 @contextlib.contextmanager
@@ -511,11 +497,11 @@ def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None
         return
     parent = None
     try:
-        from mlflow.tracking import MlflowClient
+        from motionhint.tracking_clients import open_client
 
         uri = tracking_uri(all_params, root)
         exp_id = init_store(uri, experiment_name(all_params), root)
-        client = MlflowClient(tracking_uri=uri)
+        client = open_client(uri)
         pid = pipeline_id(root)
         with _file_lock((root / ".dvc" / "tmp" / "mlflow-parent.lock") if (root / ".dvc").is_dir()
                         else Path(tempfile.gettempdir()) / "motionhint-mlflow-parent.lock"):
@@ -534,8 +520,7 @@ def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None
         for k, v in (tags or {}).items():
             if v is not None:
                 all_tags[k if "." in k else f"{TAG_PREFIX}{k}"] = str(v)
-        run = client.create_run(exp_id, run_name=name, tags=all_tags)
-        handle = StageRun(client, run.info.run_id, stage, uri, root)
+        handle = StageRun(client, client.create_run(exp_id, run_name=name, tags=all_tags), stage, uri, root)
         _OPENED.append(handle)
         handle._call("update_run", parent, status="RUNNING")
         if section:

@@ -23,6 +23,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "start-up bound)")
     p.add_argument("-f", "--force", action="store_true", help="run every stage even when it is up to date")
     p.add_argument("--cwd", default=".", help="project folder (default: the current one)")
+    p.add_argument("--no-server", dest="server", action="store_false",
+                   help="stages log to the SQLite store directly (default: through a private MLflow server on "
+                        "127.0.0.1 over the same store while this runs, which saves each stage ~2 CPU-s of "
+                        "MLflow imports; the runs are the same)")
     p.add_argument("--json", metavar="FILE", help="also write each stage's wall time, peak memory and exit code")
 
 
@@ -46,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"[{time.perf_counter() - t0:7.1f} s] {what:<7} {stage} ({outcome.wall_s:.1f} s"
               + (f", exit {outcome.rc}" if outcome.rc else "") + ")", flush=True)
 
-    outcomes = run_stages(root, jobs=args.jobs, targets=args.targets, force=args.force, on_event=report)
+    outcomes = run_stages(root, jobs=args.jobs, targets=args.targets, force=args.force, on_event=report,
+                          tracking_server=args.server)
     total = time.perf_counter() - t0
     bad = [o for o in outcomes if o.rc]
     for o in bad:
