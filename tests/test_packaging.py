@@ -19,7 +19,7 @@ from packaging.utils import canonicalize_name
 ROOT = Path(__file__).resolve().parents[1]
 
 # import name -> distribution, where they differ
-DISTRIBUTION_OF = {"cv2": "opencv-python-headless", "yaml": "PyYAML", "ruamel": "ruamel.yaml"}
+DISTRIBUTION_OF = {"cv2": "opencv-python-headless", "yaml": "PyYAML", "ruamel": "ruamel.yaml", "PIL": "pillow"}
 
 
 def _declared() -> dict[str, Requirement]:
