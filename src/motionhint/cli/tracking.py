@@ -43,7 +43,9 @@ def run_ui(args: argparse.Namespace) -> int:
            "--backend-store-uri", uri, "--default-artifact-root", (root / "mlartifacts").as_uri()]
     print("running:", " ".join(cmd))
     print(f"open http://{args.host}:{args.port} (experiment '{tracking.experiment_name(_params())}')")
-    return subprocess.call(cmd, env=os.environ.copy())
+    from motionhint.tracking_server import server_env
+
+    return subprocess.call(cmd, env=server_env(os.environ))      # MLflow's GenAI job runner off: 8 idle workers
 
 
 def _params() -> dict:
