@@ -66,6 +66,7 @@ stages:
         - src/motionhint/trajectory.py
         - src/motionhint/geometry.py
         - src/motionhint/config.py
+        - src/motionhint/optim.py
         - src/motionhint/fileio.py
         - src/motionhint/runtime.py
         - ${dataset.root}
@@ -118,6 +119,7 @@ stages:
         - src/motionhint/trajectory.py
         - src/motionhint/kitti.py
         - src/motionhint/config.py
+        - src/motionhint/optim.py
         - src/motionhint/fileio.py
         - src/motionhint/runtime.py
         - ${item.t1}
@@ -210,6 +212,7 @@ stages:
         - src/motionhint/kitti.py
         - src/motionhint/trajectory.py
         - src/motionhint/config.py
+        - src/motionhint/optim.py
         - src/motionhint/fileio.py
         - src/motionhint/runtime.py
         - models/pretrain/${item.system}

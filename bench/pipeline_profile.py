@@ -115,6 +115,7 @@ def main() -> int:
     result = {"profile": args.profile, "jobs": args.jobs, "tracking_server": args.server, "total_wall_s": round(total, 1),
               "total_wall_min": round(total / 60, 2),
               "peak_rss_mb": max((s["peak_rss_mb"] for s in stages), default=0.0),
+              "stages_cpu_s": round(sum(s.get("cpu_s", 0.0) for s in stages), 1),
               "ok": all(s["rc"] == 0 for s in stages) and len(stages) == len(names),
               "resumed": bool(args.resume), "stages": stages, "cpu_count": os.cpu_count()}
     for t in ("table1", "table2", "table3"):

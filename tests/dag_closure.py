@@ -26,6 +26,8 @@ EXEMPT: dict[str, str] = {
     "src/motionhint/synthetic/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/errors.py": "exception classes: a failing stage writes nothing, so only error messages change",
     "src/motionhint/tracking.py": "MLflow runs, params, metrics and artifacts (never fatal, never a stage output)",
+    "src/motionhint/tracking_clients.py": "how tracking.py talks to MLflow (REST or MLflow's client; never an output)",
+    "src/motionhint/tracking_server.py": "the runner's MLflow server (imported by tracking.py's callers only; no output)",
 }
 
 # Where an exempt module does reach an output, the stage depends on it after all.

@@ -46,10 +46,12 @@ class StageOutcome:
     peak_rss_mb: float       # the stage's process tree (DVC and the stage's command): ru_maxrss of os.wait4
     skipped: bool            # DVC found the stage up to date
     log: str                 # the stage's captured output
+    cpu_s: float = 0.0       # user + system CPU of the stage's process tree (os.wait4)
 
     def to_dict(self) -> dict:
-        return {"stage": self.stage, "wall_s": round(self.wall_s, 2), "peak_rss_mb": round(self.peak_rss_mb, 1),
-                "rc": self.rc, **({"skipped": True} if self.skipped else {})}
+        return {"stage": self.stage, "wall_s": round(self.wall_s, 2), "cpu_s": round(self.cpu_s, 2),
+                "peak_rss_mb": round(self.peak_rss_mb, 1), "rc": self.rc,
+                **({"skipped": True} if self.skipped else {})}
 
 
 def stage_graph(root: str | Path, targets: Sequence[str] = ()) -> tuple[dict[str, list[str]], list[str]]:
@@ -205,7 +207,8 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
             fh.close()
             text = log.read_text(encoding="utf-8", errors="replace")
             events.put(StageOutcome(name, proc.returncode, time.perf_counter() - t0, usage.ru_maxrss / 1024,
-                                    proc.returncode == 0 and SKIPPED_MARK in text, str(log)))
+                                    proc.returncode == 0 and SKIPPED_MARK in text, str(log),
+                                    usage.ru_utime + usage.ru_stime))
 
         threading.Thread(target=wait, name=f"wait-{name}", daemon=True).start()
         if on_event:

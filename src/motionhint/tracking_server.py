@@ -85,6 +85,15 @@ def _experiment(root: Path, env: Mapping[str, str]) -> str:
         tracking.experiment_name({})
 
 
+def _stop_with_parent() -> None:
+    """In the server's process (Linux): SIGTERM when the runner that started it dies, even by SIGKILL."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))      # PR_SET_PDEATHSIG
+
+
 class LocalServer:
     """``mlflow server`` over ``backend_uri`` on a free port of 127.0.0.1, started in a session of its own.
 
@@ -107,7 +116,8 @@ class LocalServer:
         cmd = [sys.executable, "-m", "motionhint.tracking_server", "--root", str(self.root),
                "--backend-uri", backend_uri, "--experiment", _experiment(self.root, env), "--port", str(self.port)]
         self.proc = subprocess.Popen(cmd, cwd=self.root, env=server_env(env), stdout=self._log,
-                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                     preexec_fn=_stop_with_parent)
         self._watch = threading.Thread(target=self._wait_ready, args=(timeout,), name="mlflow-server",
                                        daemon=True)
         self._watch.start()

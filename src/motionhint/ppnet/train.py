@@ -14,6 +14,7 @@ from typing import Any, Callable
 import torch
 
 from motionhint.errors import DatasetError, MotionHintError
+from motionhint.optim import Adam
 from motionhint.ppnet.model import PPNet, ppnet_loss
 from motionhint.ppnet.params import ModelParams, TrainParams
 from motionhint.ppnet.windows import WindowSet, to_tensor
@@ -106,7 +107,7 @@ def _train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tr
         Yv = Yv.clone()
         Xv[..., :3] *= fv[:, None, None]
         Yv[:, :3] *= fv[:, None]
-    opt = torch.optim.Adam(model.parameters(), lr=tp.lr, betas=tuple(tp.betas))
+    opt = Adam(model.parameters(), lr=tp.lr, betas=tuple(tp.betas))
     n = len(train)
     best = (math.inf, 0, copy.deepcopy(model.state_dict()))
     history = []

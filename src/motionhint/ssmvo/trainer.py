@@ -62,6 +62,7 @@ from torch.utils.data import DataLoader, Sampler
 from motionhint.config import from_dict, params_hash, require, to_dict
 from motionhint.errors import CheckpointError, DatasetError, MotionHintError
 from motionhint.fileio import atomic_path, write_json
+from motionhint.optim import Adam
 
 __all__ = ["TrainConfig", "train", "TrainingInterrupted", "DistInfo", "dist_info", "is_main_process",
            "EpochBatchSampler", "lr_at", "step_seed", "CHECKPOINT_NAME", "HISTORY_NAME", "to_device",
@@ -520,7 +521,7 @@ class _Trainer:
         self.params = [p for p in self.system.parameters() if p.requires_grad]
         if not self.params:
             raise MotionHintError("the system has no trainable parameters")
-        self.optimizer = torch.optim.Adam(self.params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
+        self.optimizer = Adam(self.params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
 
         fingerprint = _fingerprint(cfg, self.system, n, info.world_size)
         if info.distributed:      # every rank follows rank 0's weights (DDP broadcasts them), so its fingerprint
