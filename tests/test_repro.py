@@ -259,3 +259,29 @@ def test_a_terminals_ctrl_c_reaches_each_stage_once(tmp_path):
     assert p.returncode != 0, (out, err)
     assert (proj / "right.sigints").read_text() == "1", (out, err)
     assert not (proj / "join.txt").exists()
+
+
+def test_the_runners_server_stops_when_the_runner_is_killed_outright(tmp_path):
+    """SIGKILL leaves no handler to stop the server: the kernel tells it (PR_SET_PDEATHSIG), and it stops."""
+    import signal
+    import time
+
+    import psutil
+
+    code = ("import sys, os\nfrom pathlib import Path\nfrom motionhint.tracking_server import LocalServer\n"
+            "root = Path(sys.argv[1])\n"
+            "s = LocalServer(root, f'sqlite:///{root}/mlflow.db', dict(os.environ), root / 'server.log')\n"
+            "assert s.ready.wait(300), (root / 'server.log').read_text()\n"
+            "print(s.proc.pid, flush=True)\nimport time; time.sleep(600)\n")
+    runner = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        server_pid = int(runner.stdout.readline())
+        tree = [psutil.Process(server_pid), *psutil.Process(server_pid).children(recursive=True)]
+        assert len(tree) >= 2                           # mlflow's command and its uvicorn server
+        runner.send_signal(signal.SIGKILL)
+        runner.wait(timeout=30)
+        gone, alive = psutil.wait_procs(tree, timeout=60)
+        assert not alive, [p.cmdline() for p in alive]
+    finally:
+        if runner.poll() is None:
+            runner.kill()

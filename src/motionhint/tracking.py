@@ -25,7 +25,7 @@
   10 s, when 1000 are pending, and when the run ends; images with a step go through ``log_image(key, step)``
   (the UI's image slider).
 - Clients (:mod:`motionhint.tracking_clients`): a stage talks to an ``http(s)://`` server through MLflow's REST
-  API without importing MLflow (~2 CPU-s less a stage), and to every other store through MLflow's own client.
+  API without importing MLflow (3-5 CPU-s less a stage), and to every other store through MLflow's own client.
   ``motionhint repro`` starts such a server on 127.0.0.1 for the project's SQLite store while it runs
   (:mod:`motionhint.tracking_server`), so its stages start as fast as with tracking off but for DVC.
 - Tracking is never fatal: when the store is unreachable or locked, a warning is printed once and the stage goes on

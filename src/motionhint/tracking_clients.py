@@ -2,7 +2,7 @@
 
 - :class:`RestClient`: MLflow's public REST API (``/api/2.0/mlflow/...``) over ``urllib``, for ``http(s)://``
   tracking URIs. It imports nothing of MLflow, so a stage that logs to a server starts in a fraction of a second
-  instead of the ~2 CPU-s that ``import mlflow`` and its client take. Artifacts go where the run's
+  instead of the 3-5 CPU-s that ``import mlflow`` and its client take. Artifacts go where the run's
   ``artifact_uri`` says: copied into a ``file://`` folder (what the project's own server and the SQLite store
   use), or uploaded to the server's artifact proxy (``mlflow-artifacts:``). Anything else (an ``s3://`` root,
   an image series for the UI's slider) is handed to MLflow's own client, imported only then.
@@ -10,7 +10,7 @@
   ``databricks``, ...), or for a server when ``MOTIONHINT_MLFLOW_CLIENT=mlflow``.
 
 Both take plain data: metrics as ``(key, value, timestamp_ms, step)``, params as ``(key, value)``, a dataset as
-name, digest and source URI; both record the same run (tests/test_tracking_clients.py compares them field by
+name, digest and source URI; both record the same run (tests/test_tracking.py compares them field by
 field on a real server). Errors raise; :class:`motionhint.tracking.StageRun` turns them into one warning.
 
 Server settings are MLflow's documented environment variables: ``MLFLOW_HTTP_REQUEST_TIMEOUT`` (seconds),

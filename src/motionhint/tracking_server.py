@@ -1,9 +1,10 @@
 """A private MLflow tracking server on 127.0.0.1 over the project's SQLite store, while ``motionhint repro`` runs.
 
-A stage that logs to the SQLite store directly imports MLflow and opens its SQLAlchemy store: ~2 CPU-s of the
-~5 that a stage of the smoke profile spends before its own work, in each of the pipeline's 50 stages. A stage
-that logs to a server goes through :class:`motionhint.tracking_clients.RestClient` and imports nothing of MLflow.
-So the runner starts one ``mlflow server`` for the whole run (~10 CPU-s, once) and hands its URL to the stages
+A stage that logs to the SQLite store directly imports MLflow, opens its SQLAlchemy store and logs through them:
+3-5.6 CPU-s a stage of the smoke profile (measured side by side, docs/performance.md), in each of the pipeline's
+50 stages. A stage that logs to a server goes through :class:`motionhint.tracking_clients.RestClient` and imports
+nothing of MLflow. So the runner starts one ``mlflow server`` for the whole run (~10 CPU-s, once; ~0.2-0.4 CPU-s
+of requests a stage) and hands its URL to the stages
 that start once it answers; the stages started before log to the store directly, as ``dvc repro`` does. Either
 way the runs land in the same store with the same content, and their artifacts in the same
 ``<project root>/mlartifacts`` folder (the server does not proxy artifacts: ``--no-serve-artifacts`` with that

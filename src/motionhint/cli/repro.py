@@ -25,8 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cwd", default=".", help="project folder (default: the current one)")
     p.add_argument("--no-server", dest="server", action="store_false",
                    help="stages log to the SQLite store directly (default: through a private MLflow server on "
-                        "127.0.0.1 over the same store while this runs, which saves each stage ~2 CPU-s of "
-                        "MLflow imports; the runs are the same)")
+                        "127.0.0.1 over the same store while this runs, which saves each stage 3-5 CPU-s of "
+                        "MLflow client; the runs are the same)")
     p.add_argument("--json", metavar="FILE", help="also write each stage's wall time, peak memory and exit code")
 
 
