@@ -246,9 +246,12 @@ def test_a_terminals_ctrl_c_reaches_each_stage_once(tmp_path):
     params = yaml.safe_load((proj / "dvc.yaml").read_text())
     params["stages"]["right"]["cmd"] = "python right.py"
     (proj / "dvc.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
-    # the runner leads a process group of its own, as a shell's foreground job does
+    # the runner leads a process group of its own, as a shell's foreground job does; SIGINT back to its default
+    # there (a test run started in the background, `make test &`, hands its children SIGINT ignored, and a
+    # Python started so never raises KeyboardInterrupt: the stage would then count 0)
     p = subprocess.Popen([sys.executable, "-m", "motionhint", "repro", "--jobs", "2", "--cwd", str(proj)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while not (proj / "right.started").exists() and time.time() < deadline:
         time.sleep(0.1)
