@@ -19,6 +19,10 @@ WORKER = textwrap.dedent('''
     from motionhint.ssmvo.systems import SystemConfig, build_system
     from motionhint.ssmvo.trainer import TrainConfig, train
 
+    def say(line):          # one write a line: the two ranks share the pipe, and print() writes the newline apart
+        sys.stdout.write(line + "\\n")
+        sys.stdout.flush()
+
     root, out = Path(sys.argv[1]), Path(sys.argv[2])
     rank = int(os.environ["RANK"])
     seed_everything(rank)                     # different initial weights per rank: DDP must broadcast rank 0's
@@ -26,12 +30,11 @@ WORKER = textwrap.dedent('''
     ds = TripletDataset(root, ["00", "01"], 64, 64, augment=True, seed=0)
     cfg = TrainConfig(epochs=1, batch_size=1, lr=1e-3, num_workers=0, max_steps_per_epoch=2, log_every=1, seed=0)
     hist = train(system, ds, cfg, out_dir=out / "model", resume_dir=out / "resume", device="cpu",
-                 progress=False, step_callback=lambda b, o, s: print(f"rank {rank} step {s} frames "
-                                                                  f"{b['sequence'].tolist()}:{b['frame'].tolist()}",
-                                                                  flush=True))
+                 progress=False, step_callback=lambda b, o, s: say(f"rank {rank} step {s} frames "
+                                                                f"{b['sequence'].tolist()}:{b['frame'].tolist()}"))
     torch.save({k: v for k, v in system.state_dict().items()}, out / f"rank{rank}.pt")
-    print(f"rank {rank} done: steps {hist['global_step']} world {hist['world_size']} "
-          f"agree {hist.get('ranks_agree')}", flush=True)
+    say(f"rank {rank} done: steps {hist['global_step']} world {hist['world_size']} "
+        f"agree {hist.get('ranks_agree')}")
 ''')
 
 
