@@ -86,13 +86,19 @@ def _experiment(root: Path, env: Mapping[str, str]) -> str:
         tracking.experiment_name({})
 
 
-def _stop_with_parent() -> None:
-    """In the server's process (Linux): SIGTERM when the runner that started it dies, even by SIGKILL."""
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(Exception):
-            import ctypes
+def _stop_with_parent():
+    """What the server's process runs before ``exec`` (Linux): ask for SIGTERM when the thread that started it
+    ends, so that a runner killed outright (SIGKILL) does not leave it behind. Looked up here, in the parent: the
+    child of a forking process with threads should call, not import. None elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
 
-            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))      # PR_SET_PDEATHSIG
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(1, int(signal.SIGTERM))          # PR_SET_PDEATHSIG
 
 
 class LocalServer:
@@ -118,7 +124,7 @@ class LocalServer:
                "--backend-uri", backend_uri, "--experiment", _experiment(self.root, env), "--port", str(self.port)]
         self.proc = subprocess.Popen(cmd, cwd=self.root, env=server_env(env), stdout=self._log,
                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
-                                     preexec_fn=_stop_with_parent)
+                                     preexec_fn=_stop_with_parent())
         self._watch = threading.Thread(target=self._wait_ready, args=(timeout,), name="mlflow-server",
                                        daemon=True)
         self._watch.start()
