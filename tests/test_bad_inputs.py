@@ -212,6 +212,7 @@ def test_times_count_mismatch(tmp_kitti):
         KittiOdometry(root).sequence("00")
 
 
+@pytest.mark.slow
 def test_short_sequences_give_no_ppnet_windows(tmp_path, monkeypatch, capsys):
     """A setup whose sequences are all shorter than PPnet's 21-frame window is refused by name."""
     from motionhint.trajectory import Trajectory, write_trajectory
@@ -323,6 +324,7 @@ def test_monodepth2_missing_file(md2_dir, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- DVC state
+@pytest.mark.slow
 def test_failed_stage_leaves_dvc_state_untouched(tmp_path):
     env = {**os.environ, "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}",
            "MOTIONHINT_TRACKING": "0"}

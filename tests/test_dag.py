@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,6 +83,7 @@ def test_cli_help_lists_commands():
         assert cmd in out.stdout
 
 
+@pytest.mark.slow
 def test_fill_stage_runs_under_dvc_and_its_run_names_the_locked_output(tmp_path, tmp_kitti):
     """`dvc repro -s fill@monodepth2` in a copy of the project (a tiny dataset, an untrained pre-trained model):
     the stage's command, params and outs resolve, and its MLflow run carries the output hash dvc.lock records

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
 import torch
 
 WORKER = textwrap.dedent('''
@@ -38,6 +39,7 @@ WORKER = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow
 def test_torchrun_two_cpu_processes(tmp_kitti, tmp_path):
     root = tmp_kitti(sequences={"00": 4, "01": 4}, size=(64, 128))
     script = tmp_path / "worker.py"

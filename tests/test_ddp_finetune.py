@@ -11,6 +11,7 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 TESTS = Path(__file__).resolve().parent
@@ -85,6 +86,7 @@ def _run(argv, env):
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]
 
 
+@pytest.mark.slow
 def test_fine_tuning_on_two_processes_equals_one(tmp_kitti, tmp_path):
     root = tmp_kitti(sequences={"00": 40}, size=(64, 64))
     script = tmp_path / "worker.py"
@@ -134,6 +136,7 @@ def test_fine_tuning_on_two_processes_equals_one(tmp_kitti, tmp_path):
     assert moved > 0.1 and diff < 1e-8 * moved, (diff, moved)
 
 
+@pytest.mark.slow
 def test_finetune_stage_under_torchrun(tmp_kitti, tmp_path):
     """``torchrun --nproc_per_node 2 stages/finetune.py``: rank 0 writes the row's outputs, every rank trains."""
     import yaml

@@ -458,6 +458,7 @@ def _write_pretrained_and_ppnet(tmp_path: Path, system_name: str) -> tuple[Path,
     return pre, ppn
 
 
+@pytest.mark.slow
 def test_stage_fine_tunes_end_to_end(tmp_kitti, tmp_path, monkeypatch, capsys, one_thread):
     import yaml
 

@@ -243,6 +243,7 @@ def _tensors(obj, prefix=""):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["monodepth2", "scdepth"])
 def test_pretrain_imports_published_weights_unchanged(tmp_kitti, tmp_path, name):
     import json
@@ -506,6 +507,7 @@ def test_paper_profile_resolves_to_the_documented_numbers(tmp_path):
 # bench/gpu_check.py without a GPU: it says so and exits 0 without figures
 # --------------------------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA: the check would really run")
 def test_gpu_check_without_cuda_says_so():
     import json

@@ -180,6 +180,7 @@ def _check_stage_outputs(proj, name, steps):
     return m
 
 
+@pytest.mark.slow
 def test_pretrain_stage_from_a_checkpoint_folder(tmp_kitti, tmp_path):
     proj = _project(tmp_kitti, tmp_path)
     start = tmp_path / "published"

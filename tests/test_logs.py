@@ -7,6 +7,8 @@ import logging
 import subprocess
 import sys
 
+import pytest
+
 from motionhint import logs
 
 
@@ -40,6 +42,7 @@ def test_configured_handler_writes_to_the_current_stderr(capsys):
         log.setLevel(before[1])
 
 
+@pytest.mark.slow
 def test_the_command_shows_the_library_s_warnings(tmp_path):
     """`motionhint tracking-init` against an unusable store warns (tracking never fails a command)."""
     bad = tmp_path / "file"

@@ -61,6 +61,7 @@ def test_a_state_saved_by_either_resumes_in_the_other():
     assert fresh.state_dict()["state"][0]["step"] == 3
 
 
+@pytest.mark.slow
 def test_training_with_it_does_not_import_dynamo():
     code = ("import sys, torch\nfrom motionhint.optim import Adam\nm = torch.nn.Linear(3, 2)\n"
             "o = Adam(m.parameters(), lr=0.1)\nfor _ in range(2):\n    o.zero_grad()\n"

@@ -466,6 +466,7 @@ def test_bad_checkpoints_raise_checkpoint_errors(tmp_path):
 # the stage
 # --------------------------------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_stage_writes_model_metrics_and_figure(tmp_path):
     gt = write_gt_root(tmp_path / "data" / "gt", {"00": 120, "01": 100, "09": 70, "10": 50})
     params = {

@@ -73,6 +73,7 @@ def test_stage_graph_is_dvcs(tmp_path):
         stage_graph(proj, ["nope"])
 
 
+@pytest.mark.slow
 def test_two_jobs_run_independent_stages_at_once_and_dvc_records_them(tmp_path):
     proj = make_project(tmp_path / "p")
     events = []
@@ -89,6 +90,7 @@ def test_two_jobs_run_independent_stages_at_once_and_dvc_records_them(tmp_path):
     assert [o.skipped for o in again] == [True] * 4
 
 
+@pytest.mark.slow
 def test_a_failed_stage_stops_what_depends_on_it(tmp_path):
     proj = make_project(tmp_path / "p", fail_right=True, rendezvous=False)
     out = {o.stage: o for o in run_stages(proj, jobs=2)}
@@ -106,6 +108,7 @@ def test_jobs_must_be_positive(tmp_path):
         run_stages(tmp_path, jobs=0)
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_running_stages_and_exits_143(tmp_path):
     import signal
     import time
@@ -182,6 +185,7 @@ print("mlflow imported:", "mlflow" in sys.modules)
 """
 
 
+@pytest.mark.slow
 def test_the_runners_mlflow_server_carries_the_runs_of_the_stages_after_it_is_up(tmp_path):
     from motionhint.tracking import stage_runs
 
@@ -235,6 +239,7 @@ sys.exit(130)
 """
 
 
+@pytest.mark.slow
 def test_a_terminals_ctrl_c_reaches_each_stage_once(tmp_path):
     """Ctrl-C in a terminal signals the whole foreground process group: the stages, in sessions of their own,
     get it once, passed on by the runner, not a second time directly."""
@@ -264,6 +269,7 @@ def test_a_terminals_ctrl_c_reaches_each_stage_once(tmp_path):
     assert not (proj / "join.txt").exists()
 
 
+@pytest.mark.slow
 def test_the_runners_server_stops_when_the_runner_is_killed_outright(tmp_path):
     """SIGKILL leaves no handler to stop the server: the kernel tells it (PR_SET_PDEATHSIG), and it stops."""
     import signal

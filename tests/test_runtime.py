@@ -6,6 +6,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 PROBE = r"""
 import json, sys
 import torch
@@ -23,6 +25,7 @@ print("RESULT " + json.dumps(out))
 """
 
 
+@pytest.mark.slow
 def test_deterministic_mode_without_importing_inductor():
     p = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=300)
     line = [x for x in p.stdout.splitlines() if x.startswith("RESULT ")]

@@ -80,6 +80,7 @@ def _stage(name: str, monkeypatch):
     return importlib.import_module(f"stages.{name}")
 
 
+@pytest.mark.slow
 def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     """finetune (two rows x two seeds) -> evaluate -> report: different models per seed, mean +- std in the
     table, and the same seeds give the same numbers again."""

@@ -71,6 +71,7 @@ def _metrics(tmp_path: Path, rows: list[str]) -> None:
         (tmp_path / "metrics" / "eval" / f"{row}.json").write_text(json.dumps({"name": row, "sequences": seqs}))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tracking", [False, True], ids=["untracked", "mlflow"])
 def test_report_run_imports_no_torch_nor_plotting(tmp_path, tracking):
     rows = ["monodepth2-baseline", "monodepth2-paired"]
@@ -112,6 +113,7 @@ def _models(tmp_path: Path, root: Path, frames: dict[str, int]) -> None:
                                                         "labelled_share": [1.0] * 5}))
 
 
+@pytest.mark.slow
 def test_evaluate_and_figures_runs_import_no_torch_nor_mlflow(tmp_path, tmp_kitti):
     frames = {"09": 40, "10": 32}
     root = tmp_kitti(sequences=frames, size=(8, 24), gt=("09", "10"))

@@ -38,6 +38,7 @@ def project(tmp_path):
     return tmp_path
 
 
+@pytest.mark.slow
 def test_sqlite_store_parent_and_stage_runs(project):
     env = {"MLFLOW_TRACKING_URI": "", "DVC_EXP_NAME": "exp-one", "DVC_STAGE": "ppnet@unpaired"}
     r = _run(project, env)
@@ -58,6 +59,7 @@ def test_sqlite_store_parent_and_stage_runs(project):
         assert s["status"] == "FINISHED"
 
 
+@pytest.mark.slow
 def test_real_server_receives_runs(project, server):
     # the module's server (one start-up, ~45 s under load, instead of two); this run's own pipeline id picks
     # its runs out of the others the module's tests send there
@@ -80,6 +82,7 @@ def test_unreachable_store_warns_and_finishes(project):
     assert time.time() - t0 < 90
 
 
+@pytest.mark.slow
 def test_locked_store_warns_and_finishes(project):
     db = project / "mlflow.db"
     # create the store first (in this process: the schema a stage run would create), then hold an exclusive
@@ -185,6 +188,7 @@ def _runs_of(url, pid_prefix=None):
     return [r for r in stage_runs(url) if pid_prefix is None or r["tags"].get("motionhint.pipeline_id") == pid_prefix]
 
 
+@pytest.mark.slow
 def test_dvc_repro_run_has_mlflow_tags_dataset_and_output_hash_of_dvc_lock(dvc_project, server):
     import yaml
 
@@ -225,6 +229,7 @@ def test_dvc_repro_run_has_mlflow_tags_dataset_and_output_hash_of_dvc_lock(dvc_p
     assert parent.data.tags["mlflow.source.git.commit"] == commit
 
 
+@pytest.mark.slow
 def test_metrics_are_sent_in_batches_with_one_separator(project, server, monkeypatch):
     from motionhint.tracking import stage_run
 
@@ -250,6 +255,7 @@ def test_metrics_are_sent_in_batches_with_one_separator(project, server, monkeyp
     assert set(m) == {"train/loss", "val/loss", "09/t_err_pct", "09/per_length/100/r_err"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["fail", "sigterm", "sigint"])
 def test_failed_or_killed_stage_ends_its_parent_so(project, server, mode):
     """A failing stage ends FAILED, one stopped by SIGTERM or SIGINT KILLED; the parent follows; the atomic
@@ -293,6 +299,7 @@ def test_failed_or_killed_stage_ends_its_parent_so(project, server, mode):
     assert st["metrics"]["epoch/loss"] == pytest.approx(1 / 1200)          # what was logged before got there
 
 
+@pytest.mark.slow
 def test_trainer_interrupted_by_a_signal_ends_the_run_killed(project, server, monkeypatch):
     from motionhint.ssmvo.trainer import TrainingInterrupted
     from motionhint.tracking import stage_run
@@ -308,6 +315,7 @@ def test_trainer_interrupted_by_a_signal_ends_the_run_killed(project, server, mo
     assert _client(server).get_run(info.data.tags["mlflow.parentRunId"]).info.status == "KILLED"
 
 
+@pytest.mark.slow
 def test_dvc_hash_equals_what_dvc_add_records(tmp_path):
     """dvc_hash against real DVC on a folder with nested files, an empty file and a name that sorts oddly."""
     import yaml
@@ -465,6 +473,7 @@ def _snapshot(url, pipeline, tmp):
     }
 
 
+@pytest.mark.slow
 def test_rest_client_records_what_mlflows_client_records(logging_project, server, tmp_path):
     out_rest = _log(logging_project, server, "via-rest", {})
     out_mlflow = _log(logging_project, server, "via-mlflow", {"MOTIONHINT_MLFLOW_CLIENT": "mlflow"})
@@ -491,6 +500,7 @@ def test_rest_client_records_what_mlflows_client_records(logging_project, server
     assert "motionhint.setup" not in ref["tags"] and ref["tags"]["motionhint.system"] == "monodepth2"
 
 
+@pytest.mark.slow
 def test_rest_client_names_what_the_server_refused(server):
     c = RestClient(server)
     assert c.experiment_id("no-such-experiment-here") is None
@@ -501,6 +511,7 @@ def test_rest_client_names_what_the_server_refused(server):
         RestClient("http://127.0.0.1:9").experiment_id("x")
 
 
+@pytest.mark.slow
 def test_the_client_is_chosen_by_the_uri(monkeypatch, tmp_path):
     assert uses_rest("http://127.0.0.1:5000") and uses_rest("https://mlflow.example.org/prefix")
     assert not uses_rest(f"sqlite:///{tmp_path}/m.db") and not uses_rest("databricks")
@@ -509,6 +520,7 @@ def test_the_client_is_chosen_by_the_uri(monkeypatch, tmp_path):
     assert isinstance(open_client(f"sqlite:///{tmp_path}/m.db"), MlflowClientBackend)
 
 
+@pytest.mark.slow
 def test_a_stage_that_logs_to_a_server_does_not_import_mlflow(logging_project, server):
     code = ("import sys\nfrom motionhint.tracking import stage_run\n"
             "with stage_run('report', params={'a': 1}) as run:\n    run.log_metrics({'x': 1.0})\n"

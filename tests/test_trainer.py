@@ -162,6 +162,7 @@ def test_sampler_shards_are_disjoint_and_deterministic():
     assert capped.steps_per_epoch == 2 and len(capped) == 2
 
 
+@pytest.mark.slow
 def test_train_learns_saves_and_logs(root, tmp_path):
     ds = _dataset(root, augment=False)
     system = _system()
@@ -212,6 +213,7 @@ def test_hooks(root):
         assert torch.equal(v.detach(), params0[k]), k
 
 
+@pytest.mark.slow
 def test_resume_after_sigterm_is_bit_identical(root, tmp_path):
     """Uninterrupted vs. stopped by SIGTERM mid-epoch and resumed (other worker counts): the same weights."""
     ref_state, ref = _reference(root)
@@ -290,6 +292,7 @@ if __name__ == "__main__":
 """
 
 
+@pytest.mark.slow
 def test_sigint_to_a_training_process_saves_state_and_resumes_identically(root, tmp_path):
     """A real training subprocess with two loader workers gets SIGINT (process group, as from Ctrl-C): it
     finishes the step, writes its resume state and exits 130 without a worker dying; run again, it ends with
@@ -351,6 +354,7 @@ def test_sigint_in_process_is_treated_like_sigterm(root, tmp_path):
     assert torch.load(tmp_path / "r" / CHECKPOINT_NAME, weights_only=True)["global_step"] == 2
 
 
+@pytest.mark.slow
 def test_resume_after_crash_from_step_checkpoint(root, tmp_path):
     """SC-Depth, a crash (exception) in the third step, checkpoints every 2 steps: resume from step 2."""
     cfg = _cfg(epochs=1, batch_size=1, max_steps_per_epoch=3, checkpoint_every=2)
@@ -380,6 +384,7 @@ def test_resume_after_crash_from_step_checkpoint(root, tmp_path):
     _assert_same_state(ref_sys.state_dict(), third.state_dict())
 
 
+@pytest.mark.slow
 def test_mismatched_or_corrupt_checkpoint(root, tmp_path, caplog, monkeypatch):
     ds = _dataset(root)
     res = tmp_path / "resume"
