@@ -7,6 +7,8 @@ module walks DVC's own stage graph and keeps up to N ``dvc --wait-for-lock repro
 processes running, starting a stage once every stage it depends on has finished. Each stage is therefore run,
 skipped when up to date, hashed and recorded in dvc.lock by DVC exactly as ``dvc repro`` does; only the order of
 independent stages differs, and every stage's numbers are its own (none reads another's partial output).
+The DVC processes run through :mod:`motionhint.dvc_cli`, DVC's own command line with dvc.lock read by its C YAML
+loader when DVC rewrites it after a stage (the same bytes written, ~2 CPU-s a stage less once the lock is full).
 
 On a laptop most stages of the smoke and default profiles spend their time starting Python, DVC, torch and
 MLflow on one core; two at a time use both. Fine-tunes and evaluations of different rows are independent, so
@@ -191,8 +193,9 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
                 run_env["MLFLOW_TRACKING_URI"] = store_env
         log = log_path(root, name)
         log.parent.mkdir(parents=True, exist_ok=True)
-        cmd = [sys.executable, "-m", "dvc", "--wait-for-lock", "repro", "--single-item", *(["-f"] if force else []),
-               name]
+        # DVC's command line, reading dvc.lock with its C loader when it rewrites the lock (motionhint.dvc_cli)
+        cmd = [sys.executable, "-m", "motionhint.dvc_cli", "--wait-for-lock", "repro", "--single-item",
+               *(["-f"] if force else []), name]
         fh = open(log, "w", encoding="utf-8")
         t0 = time.perf_counter()
         # a session of its own: a terminal's Ctrl-C reaches this runner only, which passes it on once (a stage
