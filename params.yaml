@@ -88,10 +88,12 @@ ppnet:
     layers: 1
     input_norm: step            # step: each window's translations divided by its mean step length s, the predicted
                                 # translation x s, its variance x s^2 (scale-invariant; none = the paper's form)
-    residual: constant_velocity # the heads correct the constant-velocity pose (none = the paper's form)
+    residual: constant_velocity # the heads correct the constant-velocity pose (none = the paper's form;
+                                # constant_velocity_local: the correction in the predicted camera's own frame)
+    features: steps             # the LSTM reads the window's frame-to-frame motions (poses = the paper's form)
                                 # Real KITTI 00-08, next-pose error on the validation blocks (constant velocity
                                 # 0.0161 m; docs/performance.md "PPnet on real KITTI"): after 40 epochs step alone
-                                # 0.071 m, step + residual 0.0140 m; 600 epochs 0.0134 m
+                                # 0.071 m, step + residual 0.0140 m; 600 epochs 0.0134 m, with steps 0.0125 m
   train:
     epochs: 2000                # ~14k Adam steps of 256 on the ~1.8k default windows: 0.052 s of CPU per epoch on
                                 # 1.7k windows (the former paper form at batch 64: 0.080 s), i.e. ~103 s against ~96 s

@@ -67,9 +67,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shared", default=str(SHARED), help="the reference material (default ../shared)")
     ap.add_argument("--params", default=str(REPO / "params.yaml"), help="params.yaml whose ppnet section to use")
     ap.add_argument("--profile", default=None, help="merge profiles/<name>/ppnet.yaml over it (e.g. paper)")
-    ap.add_argument("--epochs", type=int, default=2000,
-                    help="training epochs on real 00-08 (default 2000, 140k steps of 256 windows, ~0.45 s of CPU "
-                         "an epoch: ~15 min on one idle core; 600 epochs reach 2 %% less)")
+    ap.add_argument("--epochs", type=int, default=1000,
+                    help="training epochs on real 00-08 (default 1000, 70k steps of 256 windows, 0.45-0.9 s of CPU "
+                         "an epoch: 8-15 min on one core; 2000 epochs are no better on validation)")
     ap.add_argument("--batch-size", type=int, default=None,
                     help="windows per Adam step (default: the params' ppnet.train.batch_size)")
     ap.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the params' ppnet.train.lr)")

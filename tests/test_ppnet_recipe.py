@@ -18,7 +18,7 @@ from motionhint.ppnet.checkpoints import load_ppnet, save_ppnet
 from motionhint.ppnet.data import GROUND_TRUTH, load_segments
 from motionhint.ppnet.evaluate import constant_velocity, evaluate_windows
 from motionhint.ppnet.labels import pseudo_label, window_inputs
-from motionhint.ppnet.model import STATE_DICT_KEYS, PPNet, window_scale
+from motionhint.ppnet.model import STATE_DICT_KEYS, PPNet, step_features, window_scale
 from motionhint.ppnet.params import ModelParams, SetupEntry, TrainParams, parse_ppnet_params
 from motionhint.ppnet.train import epoch_lr, mirror_windows, train_ppnet
 from motionhint.ppnet.windows import Segment, make_windows, split_windows
@@ -59,10 +59,12 @@ def model_of(seed: int = 0, **form) -> PPNet:
 # the switches' numerics
 # --------------------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("residual", ["none", "constant_velocity"])
-def test_step_normalisation_is_exactly_scale_invariant(residual):
+@pytest.mark.parametrize("residual,features", [("none", "poses"), ("constant_velocity", "poses"),
+                                               ("constant_velocity", "steps"), ("constant_velocity_local", "steps"),
+                                               ("constant_velocity_local", "poses")])
+def test_step_normalisation_is_exactly_scale_invariant(residual, features):
     """Translations x f -> predicted translation x f, translation variance x f^2, rotation and its variance as is."""
-    model = model_of(input_norm="step", residual=residual)
+    model = model_of(input_norm="step", residual=residual, features=features)
     x = car_windows()
     with torch.no_grad():
         m1, lv1 = model(x)
@@ -116,6 +118,73 @@ def test_constant_velocity_residual_starts_at_constant_velocity():
     np.testing.assert_allclose(geo.invert_se3(last) @ geo.vec_to_se3(cv), geo.invert_se3(prev) @ last, atol=1e-10)
 
 
+def test_step_features_are_the_frame_to_frame_motions():
+    """features: steps feeds the LSTM inv(T_{k-1}) T_k (rotation as sin(angle) * axis), zeros first."""
+    model = model_of(input_norm="step", residual="constant_velocity", features="steps")
+    x = car_windows()
+    s = window_scale(x).numpy()
+    seen = []
+    handle = model.lstm.register_forward_hook(lambda mod, inp, out: seen.append(inp[0]))
+    with torch.no_grad():
+        model(x)
+    handle.remove()
+    T = geo.vec_to_se3(x.numpy())
+    rel = geo.invert_se3(T[:, :-1]) @ T[:, 1:]
+    f = seen[0].numpy()
+    np.testing.assert_array_equal(f[:, 0], 0.0)
+    np.testing.assert_allclose(f[:, 1:, :3], rel[..., :3, 3] / s[:, None, None], atol=1e-12)
+    angle = geo.rotation_angle(rel[..., :3, :3])
+    np.testing.assert_allclose(f[:, 1:, 3:], geo.matrix_to_axis_angle(rel[..., :3, :3]) *
+                               (np.sin(angle) / np.where(angle > 0, angle, 1.0))[..., None], atol=1e-12)
+    # what training caches is what the forward pass computes, at any scale of the inputs
+    cached = model.lstm_inputs(scaled(x, 1 / 70))
+    torch.testing.assert_close(cached, seen[0], rtol=0, atol=1e-12)
+    with torch.no_grad():
+        for a, b in zip(model(x), model(x, cached)):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    assert model_of(input_norm="step").lstm_inputs(x) is None
+    # the motions do not depend on the window's reference frame
+    rel_in = np.zeros((3, 19, 6))
+    rel_in[..., 2] = 1.0 + 0.2 * np.arange(19) / 19
+    rel_in[..., 4] = 0.03
+    a = step_features(torch.from_numpy(window_inputs(rel_in, centralize=True)))
+    b = step_features(torch.from_numpy(window_inputs(rel_in, centralize=False)))
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("features", ["poses", "steps"])
+def test_local_residual_corrects_in_the_predicted_cameras_frame(features):
+    """constant_velocity_local: zero heads give constant velocity; a head of [0, 0, d, 0, 0, 0] moves that
+    pose d * s along its own optical axis; with step features the prediction does not depend on the
+    window's reference frame."""
+    model = model_of(input_norm="step", residual="constant_velocity_local", features=features)
+    x = car_windows()
+    with torch.no_grad():
+        model.fn_mean.weight.zero_()
+        model.fn_mean.bias.zero_()
+        mean, _ = model(x)
+        cv = constant_velocity(x.numpy())
+        np.testing.assert_allclose(mean.numpy(), geo.se3_to_vec(cv), rtol=0, atol=1e-10)
+        model.fn_mean.bias[2] = 0.1
+        moved, _ = model(x)
+    s = window_scale(x).numpy()
+    np.testing.assert_allclose(moved[:, :3].numpy(), cv[:, :3, 3] + 0.1 * s[:, None] * cv[:, :3, 2], atol=1e-10)
+    np.testing.assert_allclose(moved[:, 3:].numpy(), mean[:, 3:].numpy(), atol=1e-12)
+    if features == "steps":
+        model = model_of(3, input_norm="step", residual="constant_velocity_local", features="steps")
+        rng = np.random.default_rng(4)
+        rel = np.zeros((5, 19, 6))
+        rel[..., 2] = 1.0 + 0.1 * rng.standard_normal((5, 19))
+        rel[..., 3:] = 0.02 * rng.standard_normal((5, 19, 3))
+        xc = torch.from_numpy(window_inputs(rel, centralize=True))
+        xs = torch.from_numpy(window_inputs(rel, centralize=False))
+        with torch.no_grad():
+            pc, _ = model(xc)
+            ps, _ = model(xs)
+        to_centre = geo.invert_se3(geo.vec_to_se3(xs[:, 10].numpy()))
+        np.testing.assert_allclose(geo.vec_to_se3(pc.numpy()), to_centre @ geo.vec_to_se3(ps.numpy()), atol=1e-10)
+
+
 def test_pseudo_label_confidence_scales_with_the_system():
     """Phase 3 through the model: labels scale with the SSM-VO's scale, u by f^2 in translation."""
     model = model_of(input_norm="step", residual="constant_velocity").float()
@@ -147,6 +216,8 @@ def test_params_reject_unknown_forms():
         parse_ppnet_params({"model": {"input_norm": "window"}})
     with pytest.raises(ParamsError, match="residual"):
         parse_ppnet_params({"model": {"residual": "cv"}})
+    with pytest.raises(ParamsError, match="features"):
+        parse_ppnet_params({"model": {"features": "velocities"}})
     with pytest.raises(ParamsError, match="lr_schedule"):
         parse_ppnet_params({"train": {"lr_schedule": "step"}})
     with pytest.raises(ParamsError, match="lr_final"):
@@ -159,13 +230,14 @@ def test_params_reject_unknown_forms():
 # checkpoints
 # --------------------------------------------------------------------------------------------------------------
 
-def test_round_trip_records_the_form(tmp_path):
-    model = model_of(5, input_norm="step", residual="constant_velocity").float()
+@pytest.mark.parametrize("residual,features", [("constant_velocity", "poses"), ("constant_velocity_local", "steps")])
+def test_round_trip_records_the_form(tmp_path, residual, features):
+    model = model_of(5, input_norm="step", residual=residual, features=features).float()
     save_ppnet(tmp_path / "m", model, {"centralize": True, "scale_range_used": None})
     info = json.loads((tmp_path / "m" / "ppnet.json").read_text())
-    assert info["input_norm"] == "step" and info["residual"] == "constant_velocity"
+    assert info["input_norm"] == "step" and info["residual"] == residual and info["features"] == features
     back = load_ppnet(tmp_path / "m")
-    assert back.input_norm == "step" and back.residual == "constant_velocity"
+    assert back.input_norm == "step" and back.residual == residual and back.features == features
     x = car_windows().float()
     with torch.no_grad():
         for a, b in zip(model(scaled(x, 0.03)), back(scaled(x, 0.03))):
@@ -175,10 +247,10 @@ def test_round_trip_records_the_form(tmp_path):
     paper.load_state_dict(model.state_dict())
     with torch.no_grad():
         assert not torch.allclose(paper(x)[0], back(x)[0])
-    info["input_norm"] = "median"
-    (tmp_path / "m" / "ppnet.json").write_text(json.dumps(info))
-    with pytest.raises(CheckpointError, match="input_norm"):
-        load_ppnet(tmp_path / "m")
+    for key, bad in (("input_norm", "median"), ("features", "flow")):
+        (tmp_path / "m" / "ppnet.json").write_text(json.dumps({**info, key: bad}))
+        with pytest.raises(CheckpointError, match=key):
+            load_ppnet(tmp_path / "m")
 
 
 def test_released_weights_load_in_the_papers_form():
@@ -187,7 +259,7 @@ def test_released_weights_load_in_the_papers_form():
         pytest.skip(f"the authors' released weights are not at {path} (a fresh clone has no ../shared)")
     for name in ("gt", "paired", "unpaired"):
         m = load_ppnet(RELEASED / f"ppnet_origin_{name}.pth")
-        assert m.input_norm == "none" and m.residual == "none"
+        assert m.input_norm == "none" and m.residual == "none" and m.features == "poses"
         assert set(m.state_dict()) == set(STATE_DICT_KEYS)
 
 

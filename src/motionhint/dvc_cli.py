@@ -31,12 +31,12 @@ def install() -> None:
     round_trip = _yaml.parse_yaml_for_update
 
     def parse_yaml_for_update(text: str, path: Any) -> Any:
+        """DVC's loader for files it rewrites, but safe (C) mappings for dvc.lock, round-trip for the rest."""
         if os.path.basename(os.fspath(path)) == LOCK_NAME:
             return _yaml.parse_yaml(text, path)
         return round_trip(text, path)
 
     parse_yaml_for_update._motionhint_lock_loader = True          # type: ignore[attr-defined]
-    parse_yaml_for_update.__doc__ = round_trip.__doc__
     _yaml.parse_yaml_for_update = parse_yaml_for_update
 
 

@@ -11,7 +11,7 @@ import torch
 
 from motionhint.errors import CheckpointError, FormatError
 from motionhint.ppnet.labels import centre_index
-from motionhint.ppnet.model import INPUT_NORMS, RESIDUALS, PPNet, state_dict_shapes
+from motionhint.ppnet.model import FEATURES, INPUT_NORMS, RESIDUALS, PPNet, state_dict_shapes
 
 __all__ = ["FORMAT_VERSION", "save_ppnet", "read_ppnet_info", "load_ppnet"]
 
@@ -86,7 +86,7 @@ def load_ppnet(path: str | Path) -> Any:
     info = read_ppnet_info(path)
     cfg = {k: int(info[k]) for k in ("seq_len", "hidden", "layers") if k in info} or _infer_config(state, path)
     form = {}
-    for key, allowed in (("input_norm", INPUT_NORMS), ("residual", RESIDUALS)):
+    for key, allowed in (("input_norm", INPUT_NORMS), ("residual", RESIDUALS), ("features", FEATURES)):
         if key in info:          # absent (the released weights, older checkpoints): the paper's form
             if info[key] not in allowed:
                 raise CheckpointError(f"ppnet.json: {key} must be one of {', '.join(allowed)}, got {info[key]!r}",

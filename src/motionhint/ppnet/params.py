@@ -9,7 +9,7 @@ from typing import Any, Literal
 
 from motionhint.config import require
 from motionhint.ppnet.labels import CENTRALIZE_MODES
-from motionhint.ppnet.model import INPUT_NORMS, RESIDUALS
+from motionhint.ppnet.model import FEATURES, INPUT_NORMS, RESIDUALS
 
 __all__ = ["ModelParams", "TrainParams", "SetupEntry", "VariantParams", "PPnetParams", "parse_ppnet_params"]
 
@@ -24,7 +24,8 @@ class ModelParams:
     hidden: int = 8
     layers: int = 1
     input_norm: Literal["none", "step"] = "none"                 # "step": see PPNet (scale-invariant form)
-    residual: Literal["none", "constant_velocity"] = "none"      # "constant_velocity": heads predict a correction
+    residual: Literal["none", "constant_velocity", "constant_velocity_local"] = "none"   # heads correct CV
+    features: Literal["poses", "steps"] = "poses"                # "steps": the LSTM reads frame-to-frame motions
 
     def validate(self, where: str) -> None:
         require(self.seq_len >= 2, f"{where}.seq_len", f"must be at least 2, got {self.seq_len}")
@@ -32,6 +33,8 @@ class ModelParams:
                 f"must be one of {', '.join(INPUT_NORMS)}, got {self.input_norm!r}")
         require(self.residual in RESIDUALS, f"{where}.residual",
                 f"must be one of {', '.join(RESIDUALS)}, got {self.residual!r}")
+        require(self.features in FEATURES, f"{where}.features",
+                f"must be one of {', '.join(FEATURES)}, got {self.features!r}")
         require(self.hidden >= 1, f"{where}.hidden", f"must be at least 1, got {self.hidden}")
         require(self.layers >= 1, f"{where}.layers", f"must be at least 1, got {self.layers}")
 

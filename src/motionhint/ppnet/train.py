@@ -94,7 +94,7 @@ def _train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tr
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         model = PPNet(model_params.seq_len, model_params.hidden, model_params.layers, model_params.input_norm,
-                      model_params.residual)
+                      model_params.residual, model_params.features)
     gen = torch.Generator().manual_seed(int(seed))
     val_gen = torch.Generator().manual_seed(int(seed) + 1)
     X, Y = to_tensor(train.inputs), to_tensor(train.targets)
@@ -107,6 +107,11 @@ def _train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tr
         Yv = Yv.clone()
         Xv[..., :3] *= fv[:, None, None]
         Yv[:, :3] *= fv[:, None]
+    # step features depend on the windows alone (their scale too, when normalised): computed once, not per step
+    cached = None
+    if not tp.mirror and (scale_range is None or model.input_norm == "step"):
+        with torch.no_grad():
+            cached = model.lstm_inputs(X)
     opt = Adam(model.parameters(), lr=tp.lr, betas=tuple(tp.betas))
     n = len(train)
     best = (math.inf, 0, copy.deepcopy(model.state_dict()))
@@ -134,7 +139,7 @@ def _train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tr
                 fb = f[idx]
                 x = torch.cat([x[..., :3] * fb[:, None, None], x[..., 3:]], -1)
                 y = torch.cat([y[:, :3] * fb[:, None], y[:, 3:]], -1)
-            mean, logvar = model(x)
+            mean, logvar = model(x, None if cached is None else cached[idx])
             loss = ppnet_loss(mean, logvar, y, tp.gamma, tp.k)
             opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -99,6 +99,7 @@ def run_variant(name: str, params: PPnetParams, seed: int, dataset_root: str | P
         "scale_augmentation": variant.scale_augmentation,
         "input_norm": mp.input_norm,
         "residual": mp.residual,
+        "features": mp.features,
         "scale_range": variant.scale_range if isinstance(variant.scale_range, str) else list(variant.scale_range),
         "scale_range_used": info["scale_range_used"],
         "system_scales": system_scales(pretrain),
