@@ -356,3 +356,20 @@ def test_bench_json_on_real_kitti(shared_data, tmp_path, capsys):
             metric["constant_velocity"][s]["trans_err_m"], rel=1e-9)
         if "released_gt" in metric:
             assert small["released_gt"][s]["trans_err_m"] > 5 * metric["released_gt"][s]["trans_err_m"]
+
+
+def test_synthetic_bench_trains_each_form_on_the_drives(capsys):
+    """bench/ppnet_synthetic.py: the ground-truth setup on the default benchmark's drives, one JSON object."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ppnet_synthetic", REPO / "bench" / "ppnet_synthetic.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--epochs", "1", "--features", "steps"]) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["epochs"] == 1 and list(line["forms"]) == ["steps"]
+    entry = line["forms"]["steps"]
+    assert entry["model"]["features"] == "steps" and entry["train_windows"] > 1000
+    for s in ("09", "10"):
+        assert entry[s]["windows"] > 800          # the default test sequences are driven to >= 850 m
+        assert math.isfinite(entry[s]["trans_err_m"]) and 0 < entry[s]["cv_trans_err_m"] < 0.05
