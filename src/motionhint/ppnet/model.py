@@ -145,14 +145,17 @@ def window_scale(x: torch.Tensor) -> torch.Tensor:
 
 def constant_velocity_torch(x: torch.Tensor) -> torch.Tensor:
     """The 6-vector of ``T_last @ inv(T_prev) @ T_last`` for windows ``x[B, L, 6]`` (any reference frame)."""
-    R_l = geo.axis_angle_to_matrix_torch(x[:, -1, 3:])
-    R_p = geo.axis_angle_to_matrix_torch(x[:, -2, 3:])
+    R, t = _constant_velocity_pose(x, geo.axis_angle_to_matrix_torch(x[:, -1, 3:]),
+                                   geo.axis_angle_to_matrix_torch(x[:, -2, 3:]))
+    return torch.cat([t[..., 0], geo.matrix_to_axis_angle_torch(R)], -1)
+
+
+def _constant_velocity_pose(x: torch.Tensor, R_l: torch.Tensor, R_p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(R[B, 3, 3], t[B, 3, 1])`` of ``T_last @ inv(T_prev) @ T_last``; ``R_l``, ``R_p``: the last two rotations."""
     t_l, t_p = x[:, -1, :3, None], x[:, -2, :3, None]
     R_rel = R_p.transpose(-1, -2) @ R_l
     t_rel = R_p.transpose(-1, -2) @ (t_l - t_p)
-    R = R_l @ R_rel
-    t = R_l @ t_rel + t_l
-    return torch.cat([t[..., 0], geo.matrix_to_axis_angle_torch(R)], -1)
+    return R_l @ R_rel, R_l @ t_rel + t_l
 
 
 def step_features(x: torch.Tensor, R: torch.Tensor | None = None) -> torch.Tensor:
@@ -174,11 +177,7 @@ def step_features(x: torch.Tensor, R: torch.Tensor | None = None) -> torch.Tenso
 def _compose_local(x: torch.Tensor, R: torch.Tensor, corr: torch.Tensor) -> torch.Tensor:
     """The 6-vector of ``T_cv @ [R(r) | t]`` for windows ``x`` (``R``: the rotations of their last two poses)
     and corrections ``[t, r]``."""
-    R_l, R_p = R[:, -1], R[:, -2]
-    t_l, t_p = x[:, -1, :3, None], x[:, -2, :3, None]
-    R_step = R_p.transpose(-1, -2) @ R_l
-    R_cv = R_l @ R_step
-    t_cv = R_l @ (R_p.transpose(-1, -2) @ (t_l - t_p)) + t_l
+    R_cv, t_cv = _constant_velocity_pose(x, R[:, -1], R[:, -2])
     R_out = R_cv @ geo.axis_angle_to_matrix_torch(corr[:, 3:])
     t_out = R_cv @ corr[:, :3, None] + t_cv
     return torch.cat([t_out[..., 0], geo.matrix_to_axis_angle_torch(R_out)], -1)
