@@ -264,6 +264,15 @@ def test_torch_matches_numpy(dtype: str, atol: float, kind: str) -> None:
                                atol=atol)
 
 
+def test_hat_vee_torch_match_numpy() -> None:
+    rng = np.random.default_rng(5)
+    w = rng.standard_normal((7, 2, 3))
+    M = rng.standard_normal((7, 2, 3, 3))          # not antisymmetric: vee reads the antisymmetric part
+    np.testing.assert_array_equal(_np(g.hat_torch(torch.tensor(w))), g.hat(w))
+    np.testing.assert_allclose(_np(g.vee_torch(torch.tensor(M))), g.vee(M), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(_np(g.vee_torch(g.hat_torch(torch.tensor(w)))), w)
+
+
 def test_torch_exact_pi_and_batching() -> None:
     r = torch.tensor(random_axes(np.random.default_rng(14), 20) * np.pi)
     R = g.axis_angle_to_matrix_torch(r)

@@ -20,7 +20,7 @@ from motionhint.ppnet.evaluate import constant_velocity, evaluate_windows
 from motionhint.ppnet.labels import pseudo_label, window_inputs
 from motionhint.ppnet.model import STATE_DICT_KEYS, PPNet, step_features, window_scale
 from motionhint.ppnet.params import ModelParams, SetupEntry, TrainParams, parse_ppnet_params
-from motionhint.ppnet.train import epoch_lr, mirror_windows, train_ppnet
+from motionhint.ppnet.train import _batched_loss, epoch_lr, mirror_windows, train_ppnet
 from motionhint.ppnet.windows import Segment, make_windows, split_windows
 
 REPO = Path(__file__).resolve().parents[1]
@@ -116,6 +116,17 @@ def test_constant_velocity_residual_starts_at_constant_velocity():
     # and that pose is the last one moved by the last motion again
     last, prev = geo.vec_to_se3(x[:, -1].numpy()), geo.vec_to_se3(x[:, -2].numpy())
     np.testing.assert_allclose(geo.invert_se3(last) @ geo.vec_to_se3(cv), geo.invert_se3(prev) @ last, atol=1e-10)
+
+
+@pytest.mark.parametrize("input_norm", ["none", "step"])
+def test_validation_loss_with_cached_step_features_is_bit_identical(input_norm):
+    """Training computes the validation windows' step features once: the loss equals the uncached one exactly."""
+    model = model_of(input_norm=input_norm, residual="constant_velocity", features="steps").float()
+    x = scaled(car_windows(23, seed=3), 1 / 70).to(torch.float32)
+    y = x[:, -1] + 0.01
+    cached = model.lstm_inputs(x)
+    for batch in (5, 8192):
+        assert _batched_loss(model, x, y, 2.0, 1.0, batch, steps=cached) == _batched_loss(model, x, y, 2.0, 1.0, batch)
 
 
 def test_step_features_are_the_frame_to_frame_motions():

@@ -31,7 +31,7 @@ __all__ = [
     "make_se3", "invert_se3", "compose", "relative_pose", "absolute_to_relative",
     "relative_to_absolute", "umeyama", "project_to_so3", "orthonormality_error",
     "vec_to_se3_torch", "se3_to_vec_torch", "axis_angle_to_matrix_torch",
-    "matrix_to_axis_angle_torch", "invert_se3_torch",
+    "matrix_to_axis_angle_torch", "invert_se3_torch", "hat_torch", "vee_torch",
 ]
 
 # Below this squared angle the closed forms are replaced by their Taylor series.
@@ -329,7 +329,8 @@ def _small_sq(dtype: Any) -> float:
     return _SMALL_SQ_F64 if dtype == torch.float64 else _SMALL_SQ_F32
 
 
-def _hat_torch(w: "torch.Tensor") -> "torch.Tensor":
+def hat_torch(w: "torch.Tensor") -> "torch.Tensor":
+    """:func:`hat` for tensors (differentiable, any dtype and device)."""
     import torch
 
     z = torch.zeros_like(w[..., 0])
@@ -341,7 +342,8 @@ def _hat_torch(w: "torch.Tensor") -> "torch.Tensor":
     ], -2)
 
 
-def _vee_torch(M: "torch.Tensor") -> "torch.Tensor":
+def vee_torch(M: "torch.Tensor") -> "torch.Tensor":
+    """:func:`vee` for tensors: the vector of the antisymmetric part of ``M[..., 3, 3]`` (differentiable)."""
     import torch
 
     return 0.5 * torch.stack([M[..., 2, 1] - M[..., 1, 2],
@@ -360,7 +362,7 @@ def axis_angle_to_matrix_torch(r: "torch.Tensor") -> "torch.Tensor":
     th = torch.sqrt(torch.where(small, torch.ones_like(th2), th2))
     a = torch.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, torch.sin(th) / th)
     b = torch.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0, 2.0 * (torch.sin(0.5 * th) / th) ** 2)
-    K = _hat_torch(r)
+    K = hat_torch(r)
     eye = torch.eye(3, dtype=r.dtype, device=r.device)
     return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
 
@@ -375,7 +377,7 @@ def matrix_to_axis_angle_torch(R: "torch.Tensor") -> "torch.Tensor":
 
     if R.shape[-2:] != (3, 3):
         raise ValueError(f"matrix_to_axis_angle_torch: expected shape [..., 3, 3], got {list(R.shape)}")
-    w = _vee_torch(R)
+    w = vee_torch(R)
     s2 = (w * w).sum(-1)
     c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
     small = (s2 < _small_sq(R.dtype)) & (c > 0)

@@ -169,7 +169,7 @@ def step_features(x: torch.Tensor, R: torch.Tensor | None = None) -> torch.Tenso
         R = geo.axis_angle_to_matrix_torch(x[..., 3:])
     Rp = R[:, :-1].transpose(-1, -2)
     t = (Rp @ (x[:, 1:, :3] - x[:, :-1, :3])[..., None])[..., 0]
-    w = geo._vee_torch(Rp @ R[:, 1:])
+    w = geo.vee_torch(Rp @ R[:, 1:])
     first = torch.zeros_like(x[:, :1])
     return torch.cat([first, torch.cat([t, w], -1)], 1)
 

@@ -33,11 +33,12 @@ class TrainResult:
 
 
 def _batched_loss(model: Any, x: torch.Tensor, y: torch.Tensor, gamma: float, k: float,
-                  batch: int = 8192) -> float:
+                  batch: int = 8192, steps: torch.Tensor | None = None) -> float:
+    """Mean eq. 2 loss of windows ``x`` against ``y``; ``steps``: their ``model.lstm_inputs(x)`` when cached."""
     total, n = 0.0, x.shape[0]
     with torch.no_grad():
         for i in range(0, n, batch):
-            m, lv = model(x[i:i + batch])
+            m, lv = model(x[i:i + batch], None if steps is None else steps[i:i + batch])
             total += float(ppnet_loss(m, lv, y[i:i + batch], gamma, k)) * min(batch, n - i)
     return total / max(n, 1)
 
@@ -108,9 +109,11 @@ def _train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tr
         Xv[..., :3] *= fv[:, None, None]
         Yv[:, :3] *= fv[:, None]
     # step features depend on the windows alone (their scale too, when normalised): computed once, not per step
+    # the validation windows (and their scale factors) are fixed: their step features too
     cached = None
-    if not tp.mirror and (scale_range is None or model.input_norm == "step"):
-        with torch.no_grad():
+    with torch.no_grad():
+        cached_val = model.lstm_inputs(Xv)
+        if not tp.mirror and (scale_range is None or model.input_norm == "step"):
             cached = model.lstm_inputs(X)
     opt = Adam(model.parameters(), lr=tp.lr, betas=tuple(tp.betas))
     n = len(train)
@@ -147,7 +150,7 @@ def _train_ppnet(train: WindowSet, val: WindowSet, model_params: ModelParams, tr
             total += float(loss.detach()) * len(idx)
         model.eval()
         train_loss = total / n
-        val_loss = _batched_loss(model, Xv, Yv, tp.gamma, tp.k)
+        val_loss = _batched_loss(model, Xv, Yv, tp.gamma, tp.k, steps=cached_val)
         if not math.isfinite(train_loss):
             raise MotionHintError(f"PPnet training diverged at epoch {epoch} (loss {train_loss})")
         rec = {"train_loss": train_loss, "val_loss": val_loss}
