@@ -327,6 +327,15 @@ stages:
         - metrics/eval/${item.v7}.json
         - metrics/eval/${item.v8}.json
         - metrics/eval/${item.v9}.json
+        - metrics/finetune/${item.v1}.json
+        - metrics/finetune/${item.v2}.json
+        - metrics/finetune/${item.v3}.json
+        - metrics/finetune/${item.v4}.json
+        - metrics/finetune/${item.v5}.json
+        - metrics/finetune/${item.v6}.json
+        - metrics/finetune/${item.v7}.json
+        - metrics/finetune/${item.v8}.json
+        - metrics/finetune/${item.v9}.json
       params:
         - report
         - dataset.root                   # the tables' caption names the data, the sequences and the alignment

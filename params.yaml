@@ -271,6 +271,7 @@ evaluate:
 report:
   out: reports
   metrics_dir: metrics/eval
+  finetune_metrics_dir: metrics/finetune   # the rows' fine-tune records: the label diagnostics under each table
   profile: default      # named in the tables' captions (the smoke and paper profiles set their own)
   # rows of each table, in the paper's order (dvc.yaml's report stage lists the same files as deps); a row the
   # paper does not have (the cv_hint rows) is shown after the paper's, marked as an addition and not ranked

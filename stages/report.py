@@ -1,4 +1,8 @@
-"""DVC stage report@<table>: rebuild one of the paper's tables (Markdown + LaTeX) from the evaluation metrics."""
+"""DVC stage report@<table>: rebuild one of the paper's tables (Markdown + LaTeX) from the evaluation metrics.
+
+The Markdown table also shows, under the paper's numbers, what each row's fine-tune recorded about its labels
+(``report.finetune_metrics_dir``/<row>.json: labelled share, label / prediction error, MLRA's motion weight).
+"""
 
 from __future__ import annotations
 
@@ -26,7 +30,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> int:
     from motionhint.fileio import atomic_open
-    from motionhint.reporting import build_table, load_table_inputs, to_latex, to_markdown
+    from motionhint.reporting import (build_table, diagnostics_markdown, load_finetune_records, load_table_inputs,
+                                      to_latex, to_markdown)
     from motionhint.tracking import stage_run
 
     params = load_params(args.params)
@@ -44,8 +49,10 @@ def run(args: argparse.Namespace) -> int:
                    all_params=params) as tracker:
         measured = load_table_inputs(Path(cfg.metrics_dir), rows)
         table = build_table(args.table, rows, measured, seqs)
+        diag = diagnostics_markdown(table, load_finetune_records(Path(cfg.finetune_metrics_dir), rows))
         out = Path(cfg.out)
-        for suffix, text in ((".md", to_markdown(table, note)), (".tex", to_latex(table, note))):
+        md = to_markdown(table, note) + ("\n" + diag if diag else "")
+        for suffix, text in ((".md", md), (".tex", to_latex(table, note))):
             with atomic_open(out / f"{args.table}{suffix}", "w", encoding="utf-8") as fh:
                 fh.write(text)
             tracker.log_artifact(out / f"{args.table}{suffix}", "reports")
@@ -56,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
                             for m, v in zip(names, r.values.get(s) or []) if v is not None},
                          **{f"{r.key}.{s}.{m}_std": v for r in table.rows for s in seqs
                             for m, v in zip(names, r.std.get(s) or []) if v is not None}})
-        print(to_markdown(table, note))
+        print(md)
     return 0
 
 

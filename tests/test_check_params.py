@@ -46,7 +46,7 @@ def _project(tmp_path: Path, edit=None, profile: dict[str, str] | None = None) -
     (lambda p: p["dataset"].update(rooot="x"),
      "dataset: unknown key 'rooot' (known: root, test_sequences, train_sequences)"),
     (lambda p: p["report"].update(tabels={}),
-     "report: unknown key 'tabels' (known: metrics_dir, out, profile, tables)"),
+     "report: unknown key 'tabels' (known: finetune_metrics_dir, metrics_dir, out, profile, tables)"),
     (lambda p: p.update(seed=-1), "seed: expected a non-negative integer, got -1"),
     (lambda p: p.update(device="gpu"), "device: expected auto, cpu, cuda, cuda:N or mps, got 'gpu'"),
     (lambda p: p.update(num_threads="4"), "num_threads: expected an integer, got '4'"),

@@ -63,3 +63,40 @@ def test_load_inputs_errors(tmp_path):
         load_table_inputs(tmp_path, ["monodepth2-baseline"])
     (tmp_path / "monodepth2-baseline.json").write_text(json.dumps({"sequences": {"09": _m(1, 2, 3)}}))
     assert load_table_inputs(tmp_path, ["monodepth2-baseline"])["monodepth2-baseline"]["09"]["ate_m"] == 3
+
+
+def _record(share, to_pred_t, to_pred_r, w2, motion_share, conf=0.9):
+    return {"labelled_share": share, "mean_confidence": None if share == 0 else conf,
+            "mlra_weights": [1.0 - w2, w2], "motion_loss_share": motion_share,
+            "label_diagnostics": {"labelled": {"label_to_pred_t": to_pred_t, "label_to_pred_r": to_pred_r}}
+            if share else None}
+
+
+def test_label_diagnostics_under_the_table(tmp_path):
+    from motionhint.reporting import diagnostics_markdown, load_finetune_records
+
+    t = build_table("table1", ROWS, measured())
+    one = {"monodepth2-baseline": _record(0.0, None, None, 0.5, 0.0),
+           "monodepth2-ground_truth": _record(0.8, 1.12, 1.23, 0.887, 0.376),
+           "monodepth2-paired": None}
+    # several seeds: mean +- std of each seed's value (the record's first seed at its top level, as finetune writes)
+    seeds = {"0": _record(0.82, 1.04, 1.15, 0.93, 0.33), "1": _record(0.70, 1.06, 1.17, 0.95, 0.35)}
+    one["monodepth2-unpaired"] = {**seeds["0"], "seeds": seeds}
+    md = diagnostics_markdown(t, one)
+    lines = {line.split(" | ")[0].strip("| "): line for line in md.splitlines() if line.startswith("| Mono")}
+    assert set(lines) == {"MonoDepth2 (Baseline)", "MonoDepth2 + PPnet (Ground Truth)",
+                          "MonoDepth2 + PPnet (Unpaired Pose)"}        # paired: no record, no line
+    assert lines["MonoDepth2 (Baseline)"] == "| MonoDepth2 (Baseline) | 0 % | – | – | – | – | – |"
+    assert lines["MonoDepth2 + PPnet (Ground Truth)"] == \
+        "| MonoDepth2 + PPnet (Ground Truth) | 80 % | 0.900 | 1.12 | 1.23 | 0.887 | 37.6 % |"
+    assert "| 76 ± 8 % | 0.900 ± 0.000 | 1.05 ± 0.01 | 1.16 ± 0.01 | 0.940 ± 0.014 | 34.0 ± 1.4 % |" in \
+        lines["MonoDepth2 + PPnet (Unpaired Pose)"]
+    assert md.startswith("#### What the fine-tunes record about their labels")
+    assert diagnostics_markdown(t, {}) == ""
+    # the stage's reader: absent files are None, a broken one names its file
+    (tmp_path / "monodepth2-baseline.json").write_text(json.dumps(one["monodepth2-baseline"]))
+    (tmp_path / "monodepth2-paired.json").write_text("{not json")
+    assert load_finetune_records(tmp_path, ["monodepth2-baseline", "monodepth2-unpaired"]) == \
+        {"monodepth2-baseline": one["monodepth2-baseline"], "monodepth2-unpaired": None}
+    with pytest.raises(FormatError, match="monodepth2-paired.json"):
+        load_finetune_records(tmp_path, ["monodepth2-paired"])

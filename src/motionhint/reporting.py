@@ -207,6 +207,87 @@ def to_markdown(table: Table, source_note: str = "") -> str:
     return "\n".join(out) + "\n"
 
 
+# what each fine-tune records about its labels (metrics/finetune/<row>.json), shown under the tables: the
+# labelled share, how accurate the labels were against the SSM-VO's own predictions, and MLRA's weights
+DIAGNOSTIC_COLUMNS = (
+    ("labelled", "labelled_share", 100.0, 0, " %"),
+    ("mean confidence", "mean_confidence", 1.0, 3, ""),
+    ("label / pred. (t)", "label_diagnostics.labelled.label_to_pred_t", 1.0, 2, ""),
+    ("label / pred. (r)", "label_diagnostics.labelled.label_to_pred_r", 1.0, 2, ""),
+    ("motion weight", "mlra_weights.1", 1.0, 3, ""),
+    ("motion share of the loss", "motion_loss_share", 100.0, 1, " %"),
+)
+
+
+def _record_value(record: dict[str, Any], dotted: str) -> float | None:
+    v: Any = record
+    for part in dotted.split("."):
+        if isinstance(v, list):
+            v = v[int(part)] if part.isdigit() and int(part) < len(v) else None
+        elif isinstance(v, dict):
+            v = v.get(part)
+        else:
+            return None
+    return _num(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
+def diagnostics_markdown(table: Table, records: dict[str, dict[str, Any] | None]) -> str:
+    """A Markdown block of what each row's fine-tune recorded about its labels (``records[row]``: the row's
+    ``metrics/finetune/<row>.json``; None or absent: no line). With several seeds (the record's ``seeds``) each
+    cell is the mean ± std over them. ``label / pred.`` is the RMS error of the pseudo labels over that of the
+    SSM-VO's own predictions on the same labelled pairs, both against the ground truth after a per-sequence
+    scale: above 1 the label is less accurate than the prediction it pulls on. Empty where no row has a record."""
+    lines = []
+    for r in table.rows:
+        rec = records.get(r.key)
+        if not rec:
+            continue
+        per_seed = list((rec.get("seeds") or {"": rec}).values())
+        cells = [_label(r)]
+        for _, key, scale, digits, unit in DIAGNOSTIC_COLUMNS:
+            st = seed_statistics([_record_value(x, key) for x in per_seed])
+            if st["mean"] is None or not (rec.get("labelled_share") or key == "labelled_share"):
+                cells.append("–")
+                continue
+            text = f"{st['mean'] * scale:.{digits}f}"
+            if st["std"] is not None:
+                text += f" ± {st['std'] * scale:.{digits}f}"
+            cells.append(text + unit)
+        lines.append("| " + " | ".join(cells) + " |")
+    if not lines:
+        return ""
+    head = ["Method"] + [c[0] for c in DIAGNOSTIC_COLUMNS]
+    return "\n".join([
+        "#### What the fine-tunes record about their labels", "",
+        "| " + " | ".join(head) + " |", "|" + "---|" * len(head), *lines, "",
+        "labelled = share of training samples with a motion loss; label / pred. = RMS error of the pseudo labels "
+        "over that of the SSM-VO's own predictions on the same labelled pairs (translation, rotation), both against "
+        "the ground truth after a per-sequence scale: above 1 the labels are less accurate than the predictions "
+        "they pull on (a row with metric ground-truth labels compares them in the predictions' scale); motion "
+        "weight = MLRA's weight of the motion loss at the end (1 without MLRA); "
+        "from metrics/finetune/<row>.json."]) + "\n"
+
+
+def load_finetune_records(metrics_dir: Path, row_keys: Sequence[str]) -> dict[str, dict[str, Any] | None]:
+    """Read ``metrics_dir/<row>.json`` (the finetune stage's record) for every row; None where it is absent."""
+    import json
+
+    out: dict[str, dict[str, Any] | None] = {}
+    for key in row_keys:
+        path = metrics_dir / f"{key}.json"
+        if not path.exists():
+            out[key] = None
+            continue
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as e:
+            raise FormatError(f"invalid JSON: {e.msg}", path, e.lineno) from None
+        if not isinstance(data, dict):
+            raise FormatError("expected a JSON object (a fine-tune's record)", path)
+        out[key] = data
+    return out
+
+
 def _tex_cell(v: float | None, rank: int | None, sd: float | None = None) -> str:
     s = r"$\times$" if v is None else f"{v:.3f}"
     if rank == 1:

@@ -55,6 +55,7 @@ class ReportParams:
 
     out: str = "reports"                          # folder of the tables, figures and README.md
     metrics_dir: str = "metrics/eval"             # where the rows' evaluation metrics are
+    finetune_metrics_dir: str = "metrics/finetune"   # where the rows' fine-tune records are (label diagnostics)
     profile: str = "default"                      # named in the tables' captions
     tables: dict[str, list[str]] | None = None    # table name -> its rows (ablation names), in order
 
