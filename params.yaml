@@ -193,9 +193,9 @@ pretrain:
 finetune:
   # Every row of Tables I-III uses these settings, the same pre-trained model and the same seed, so rows differ
   # only in their ablations block. The default is sized for the ~32-minute pipeline on 2 CPU cores (two stages at
-  # a time): 16 fine-tunes of 70-95 s each (20 steps, test-sequence inference; the fill is its own stage). The paper's lr 1e-7 suits
-  # 20 epochs (~33k steps) on a converged published model; with 20 steps it would leave the model unchanged
-  # and every row equal to the baseline. lr 5e-5 (half the pre-training rate) lets 20 Adam steps move the
+  # a time): 16 fine-tunes of 70-95 s each (20 steps, test-sequence inference; the fill is its own stage). The
+  # paper's lr 1e-7 suits 20 epochs (~33k steps) on a converged published model; with 20 steps it would leave the
+  # model unchanged and every row equal to the baseline. lr 5e-5 (half the pre-training rate) lets 20 Adam steps move the
   # networks measurably (lr x steps = 1e-3, a third of the paper's 3.3e-3) while refining rather than
   # re-training the pre-trained model. profiles/paper/finetune.yaml restores the authors' settings.
   train:                          # the shared trainer's keys, as in pretrain.common.train (seed: the top-level one)

@@ -243,10 +243,11 @@ def diagnostics_markdown(table: Table, records: dict[str, dict[str, Any] | None]
         if not rec:
             continue
         per_seed = list((rec.get("seeds") or {"": rec}).values())
+        labelled = any(_record_value(x, "labelled_share") for x in per_seed)   # a baseline's figures are all "–"
         cells = [_label(r)]
         for _, key, scale, digits, unit in DIAGNOSTIC_COLUMNS:
             st = seed_statistics([_record_value(x, key) for x in per_seed])
-            if st["mean"] is None or not (rec.get("labelled_share") or key == "labelled_share"):
+            if st["mean"] is None or not (labelled or key == "labelled_share"):
                 cells.append("–")
                 continue
             text = f"{st['mean'] * scale:.{digits}f}"
@@ -270,7 +271,7 @@ def diagnostics_markdown(table: Table, records: dict[str, dict[str, Any] | None]
 
 def load_finetune_records(metrics_dir: Path, row_keys: Sequence[str]) -> dict[str, dict[str, Any] | None]:
     """Read ``metrics_dir/<row>.json`` (the finetune stage's record) for every row; None where it is absent."""
-    import json
+    from motionhint.fileio import read_json
 
     out: dict[str, dict[str, Any] | None] = {}
     for key in row_keys:
@@ -278,10 +279,7 @@ def load_finetune_records(metrics_dir: Path, row_keys: Sequence[str]) -> dict[st
         if not path.exists():
             out[key] = None
             continue
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise FormatError(f"invalid JSON: {e.msg}", path, e.lineno) from None
+        data = read_json(path)
         if not isinstance(data, dict):
             raise FormatError("expected a JSON object (a fine-tune's record)", path)
         out[key] = data
@@ -340,17 +338,14 @@ def load_table_inputs(metrics_dir: Path, row_keys: Sequence[str]) -> dict[str, d
     "std", "n"}}}}``) gives each sequence the means with ``std`` and ``n_seeds`` beside them; otherwise the
     sequence's metrics as they are.
     """
-    import json
+    from motionhint.fileio import read_json
 
     out = {}
     for key in row_keys:
         path = metrics_dir / f"{key}.json"
         if not path.exists():
             raise FormatError(f"metrics of row '{key}' not found (run `dvc repro evaluate@{key}`)", path)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as e:
-            raise FormatError(f"invalid JSON: {e.msg}", path, e.lineno) from None
+        data = read_json(path)
         seqs = data.get("sequences")
         if not isinstance(seqs, dict):
             raise FormatError("expected a 'sequences' mapping of per-sequence metrics", path)
