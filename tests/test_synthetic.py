@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -107,6 +108,26 @@ def test_two_runs_are_byte_identical(tmp_path):
     c = tmp_path / "c"
     render_benchmark(p, seed=12, out=c)
     assert (a / "poses" / "00.txt").read_bytes() != (c / "poses" / "00.txt").read_bytes()
+
+
+def test_depth_only_for_the_listed_sequences_and_nothing_else_changes(tmp_path):
+    """``depth_sequences`` drops the other sequences' depth_2 folders; every other file is byte for byte the one
+    written with depth for all (the images, poses and ORB-SLAM2 files do not depend on which depth is written)."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    render_benchmark(synthesize_params({**TINY, "sequences": 2, "frames": 20}), seed=11, out=a)
+    manifest, _ = render_benchmark(synthesize_params({**TINY, "sequences": 2, "frames": 20,
+                                                      "depth_sequences": ["01"]}), seed=11, out=b)
+    files_a = {f.relative_to(a) for f in a.rglob("*") if f.is_file()}
+    files_b = {f.relative_to(b) for f in b.rglob("*") if f.is_file()}
+    assert files_a - files_b == {f for f in files_a if f.parts[:3] == ("sequences", "00", "depth_2")} != set()
+    assert not (b / "sequences" / "00" / "depth_2").exists()
+    assert KittiOdometry(b).sequence("00").load_depth(3) is None
+    assert KittiOdometry(b).sequence("01").load_depth(3) is not None
+    assert manifest["depth"]["sequences"] == ["01"]
+    for f in files_b - {Path("manifest.json")}:
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    with pytest.raises(Exception, match="depth_sequences"):
+        synthesize_params({**TINY, "depth_sequences": ["9"]})
 
 
 _LINE = re.compile(r"^\d+\.\d{6}( -?\d+\.\d{7}){7}$")

@@ -3,7 +3,8 @@
 Layout under the output folder::
 
     sequences/NN/image_2/NNNNNN.png     RGB, camera 2 (image_3: camera 3, 0.54 m to its right, when stereo)
-    sequences/NN/depth_2/NNNNNN.png     uint16 z-depth of camera 2 in millimetres, 0 = no depth (sky, > 65.535 m)
+    sequences/NN/depth_2/NNNNNN.png     uint16 z-depth of camera 2 in millimetres, 0 = no depth (sky, > 65.535 m);
+                                        the sequences of ``depth_sequences`` only (empty: every sequence)
     sequences/NN/calib.txt              P0..P3 (KITTI-like offsets of the four cameras) and Tr
     sequences/NN/times.txt              10 Hz
     poses/NN.txt                        ground truth of 00..10 (camera 0, KITTI convention: first pose identity)
@@ -34,7 +35,7 @@ from motionhint.config import to_dict
 from motionhint.fileio import atomic_dir, atomic_path, write_json
 from motionhint.synthetic.motion import Drive, kitti_poses, simulate_drive
 from motionhint.synthetic.orbslam_sim import simulate_orbslam, write_keyframe_trajectory
-from motionhint.synthetic.params import SynthesizeParams
+from motionhint.synthetic.params import SynthesizeParams, writes_depth
 from motionhint.synthetic.render import Renderer
 from motionhint.synthetic.world import Layout, build_scene, plan_layout, top_speed
 
@@ -207,12 +208,13 @@ def write_sequence(root: Path, plan: SequencePlan, p: SynthesizeParams, seed: in
     renderers = {s: Renderer(scene, K, H, W, p.render, texture_seed=seed) for s in sides}
     for s in sides:
         (seq_dir / f"image_{s}").mkdir(parents=True, exist_ok=True)
-    if p.depth:
+    depth = writes_depth(p, plan.name)
+    if depth:
         (seq_dir / "depth_2").mkdir(parents=True, exist_ok=True)
     t_render = t_write = 0.0
     workers = p.workers or (os.cpu_count() or 1)
     t_frames = time.perf_counter()
-    _JOB.update(renderers=renderers, poses=drive.cam_to_map, sides=sides, png=p.png_compression, depth=p.depth)
+    _JOB.update(renderers=renderers, poses=drive.cam_to_map, sides=sides, png=p.png_compression, depth=depth)
     try:
         for i, res in enumerate(_frames(n, workers)):
             for s, img, dep, tr, tw in res:
@@ -285,7 +287,8 @@ def render_benchmark(p: SynthesizeParams, seed: int, out: str | Path | None = No
             "image_size": [p.height, p.width],
             "cameras": [2, 3] if p.stereo else [2],
             "rate_hz": RATE_HZ,
-            "depth": {"folder": "depth_2", "units": "millimetres", "invalid": 0, "max_m": 65.535} if p.depth else None,
+            "depth": {"folder": "depth_2", "units": "millimetres", "invalid": 0, "max_m": 65.535,
+                      "sequences": sorted(s for s in entries if writes_depth(p, s))} if p.depth else None,
             "ground_truth_sequences": sorted(s for s in entries if s in GROUND_TRUTH),
             "diagnostic_sequences": sorted(s for s in entries if s not in GROUND_TRUTH),
             "frames_total": int(sum(e["frames"] for e in entries.values())),
@@ -317,7 +320,11 @@ def write_preview(root: str | Path, path: str | Path, samples: int = 6) -> None:
     root = Path(root)
     ds = KittiOdometry(root)
     names = ds.sequences()
-    pick = [names[int(round(i))] for i in np.linspace(0, len(names) - 1, min(samples, len(names)))]
+    # the sequences with depth maps first (they may be few: synthesize.depth_sequences), then evenly spaced others
+    with_depth = [n for n in names if (root / "sequences" / n / "depth_2").is_dir()][:samples]
+    others = [n for n in names if n not in with_depth]
+    k = min(samples - len(with_depth), len(others))
+    pick = with_depth + [others[int(round(i))] for i in np.linspace(0, len(others) - 1, k)] if k > 0 else with_depth
     pick = list(dict.fromkeys(pick))
     ncols = 6
     nrows_traj = math.ceil(len(names) / ncols)

@@ -35,6 +35,9 @@ class SynthesizeParams:
     extend_factor: float = 8.0      # a sequence of min_length_m gets at most this many times its frame count
     stereo: bool = False
     depth: bool = True
+    # the sequences whose depth maps are written (empty: all): the pipeline reads depth of the test sequences
+    # only, and every depth file is one more that DVC hashes for each stage that depends on the dataset
+    depth_sequences: list[str] = field(default_factory=list)
     png_compression: int = 1
     workers: int = 1                # processes rendering and encoding frames (1: this one; 0: one per core)
     vehicle: VehicleParams = field(default_factory=VehicleParams)
@@ -66,6 +69,9 @@ class SynthesizeParams:
             require(len(k) == 2 and k.isdigit() and int(k) < MAX_SEQUENCES, f"{where}.min_length_m",
                     f"keys must be sequence names 00..21, got {k!r}")
             require(v >= 0, f"{where}.min_length_m.{k}", f"must be >= 0 metres, got {v}")
+        for k in self.depth_sequences:
+            require(isinstance(k, str) and len(k) == 2 and k.isdigit() and int(k) < MAX_SEQUENCES,
+                    f"{where}.depth_sequences", f"must list sequence names 00..21, got {k!r}")
         require(1.0 <= self.extend_factor <= 20.0, f"{where}.extend_factor",
                 f"must be in [1, 20], got {self.extend_factor}")
         require(0 <= self.workers <= 64, f"{where}.workers",
@@ -74,9 +80,14 @@ class SynthesizeParams:
                 f"must be in 0..9, got {self.png_compression}")
 
 
+def writes_depth(p: SynthesizeParams, name: str) -> bool:
+    """Whether sequence ``name`` gets depth maps (``depth``, and listed in ``depth_sequences`` unless empty)."""
+    return p.depth and (not p.depth_sequences or name in p.depth_sequences)
+
+
 def synthesize_params(section: dict[str, Any] | None, where: str = "synthesize") -> SynthesizeParams:
     """Build (and validate) :class:`SynthesizeParams` from the params.yaml section."""
     return from_dict(SynthesizeParams, section or {}, where)
 
 
-__all__ = ["SynthesizeParams", "synthesize_params", "MAX_SEQUENCES"]
+__all__ = ["SynthesizeParams", "synthesize_params", "writes_depth", "MAX_SEQUENCES"]
