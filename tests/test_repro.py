@@ -12,7 +12,8 @@ import pytest
 import yaml
 
 from motionhint.errors import MotionHintError
-from motionhint.repro import ready_stages, run_stages, stage_graph
+from motionhint.repro import (CHECKED_MARK, SKIPPED_MARK, ready_stages, run_stages, stage_graph,
+                              up_to_date_stages)
 
 # a diamond: src -> (left, right) -> join; `left` waits until `right` has started (a file it writes), so the
 # pipeline can only finish when two stages run at the same time
@@ -86,8 +87,32 @@ def test_two_jobs_run_independent_stages_at_once_and_dvc_records_them(tmp_path):
                         text=True, check=True)
     assert json.loads(st.stdout or "{}") == {}, st.stdout          # dvc.lock holds every stage
     assert set(yaml.safe_load((proj / "dvc.lock").read_text())["stages"]) == {"src", "left", "right", "join"}
-    again = run_stages(proj, jobs=2)
+    events.clear()
+    again = run_stages(proj, jobs=2, on_event=lambda kind, name, o: events.append((kind, name)))
     assert [o.skipped for o in again] == [True] * 4
+    # all four found up to date by one DVC status before anything starts: no DVC process is started
+    assert [kind for kind, _ in events] == ["end"] * 4
+    assert all(CHECKED_MARK in Path(o.log).read_text() for o in again)
+
+
+@pytest.mark.slow
+def test_only_what_may_have_changed_is_started(tmp_path):
+    """After an edit of left.py, the stages upstream and beside it are not started; left runs; join, downstream
+    of a stage that runs, is started and DVC itself skips it (left's output is the same)."""
+    proj = make_project(tmp_path / "p", rendezvous=False)
+    assert [o.rc for o in run_stages(proj, jobs=2)] == [0] * 4
+    (proj / "left.py").write_text((proj / "left.py").read_text() + "# an edit that changes no output\n")
+    assert up_to_date_stages(proj, *stage_graph(proj)) == {"src", "right"}
+    started = []
+    out = {o.stage: o for o in run_stages(proj, jobs=2,
+                                          on_event=lambda kind, name, o: started.append(name) if kind == "start"
+                                          else None)}
+    assert sorted(started) == ["join", "left"]
+    assert out["src"].skipped and out["right"].skipped and not out["left"].skipped and out["join"].skipped
+    assert CHECKED_MARK in Path(out["src"].log).read_text()
+    assert SKIPPED_MARK in Path(out["join"].log).read_text()
+    assert [o.stage for o in run_stages(proj, jobs=1, force=True) if not o.skipped] == ["src", "left", "right",
+                                                                                         "join"]
 
 
 @pytest.mark.slow

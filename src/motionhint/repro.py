@@ -35,9 +35,10 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 from motionhint.errors import MotionHintError
 
-__all__ = ["StageOutcome", "stage_graph", "ready_stages", "run_stages", "log_path"]
+__all__ = ["StageOutcome", "stage_graph", "up_to_date_stages", "ready_stages", "run_stages", "log_path"]
 
 SKIPPED_MARK = "didn't change, skipping"
+CHECKED_MARK = "up to date: DVC found nothing changed in it or upstream of it, so motionhint repro did not start it"
 
 
 @dataclass
@@ -100,6 +101,34 @@ def stage_graph(root: str | Path, targets: Sequence[str] = ()) -> tuple[dict[str
     return deps, order
 
 
+def up_to_date_stages(root: str | Path, deps: Mapping[str, Sequence[str]], order: Sequence[str]) -> set[str]:
+    """The stages of ``order`` that ``dvc repro`` would skip and that no stage upstream of them will run.
+
+    One DVC process asks DVC's own question (``Stage.changed``: the stage's definition, its deps' and outs'
+    hashes) stage by stage in ``order``, under the repository lock; a stage downstream of one that will run is
+    not asked (DVC decides once its inputs exist). Starting a ``dvc repro --single-item`` only to hear "didn't
+    change" costs ~1.5 CPU-s a stage; this costs each stage the hashing its own process would have done. Empty
+    when the repository is locked (another DVC command runs): every stage is then started and DVC decides.
+    """
+    from dvc.lock import LockError
+    from dvc.repo import Repo
+
+    fresh: set[str] = set()
+    with Repo(str(root)) as repo:
+        try:
+            with repo.lock:
+                stages = {_address(s, root): s for s in repo.index.stages}
+                for name in order:
+                    stage = stages.get(name)
+                    if stage is None or any(d not in fresh for d in deps.get(name, ())):
+                        continue
+                    if not stage.changed():
+                        fresh.add(name)
+        except LockError:
+            return set()
+    return fresh
+
+
 def _dvcyaml_rank(root: str | Path, names: list[str]) -> dict[str, tuple]:
     """Sort keys that put stages in the order dvc.yaml lists them (a foreach group's items in name order)."""
     import yaml
@@ -158,6 +187,8 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
     stages). Returns the outcomes in the order the stages ended; a stage never started has none.
     ``tracking_server``: where the stages log to a SQLite store, run a private MLflow server on it meanwhile
     (:mod:`motionhint.tracking_server`) and give its URL to each stage that starts once it answers.
+    Without ``force``, the stages that :func:`up_to_date_stages` finds up to date are not started: each ends at
+    once as skipped (its log says so), as ``dvc repro`` would have skipped it.
     SIGINT / SIGTERM while waiting are passed to the running stages (which save their resume state), then this
     waits for them and re-raises. Each stage runs in a session of its own, so a terminal's Ctrl-C reaches it
     once, through this function, not also directly; a runner killed outright (SIGKILL) leaves its running
@@ -167,6 +198,7 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
         raise MotionHintError(f"repro: --jobs must be >= 1, not {jobs}")
     root = Path(root)
     deps, order = stage_graph(root, targets)
+    fresh = set() if force else up_to_date_stages(root, deps, order)
     run_env = _dvc_env(jobs, env)
     events: queue.Queue = queue.Queue()
     running: dict[str, subprocess.Popen] = {}
@@ -174,7 +206,17 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
     outcomes: list[StageOutcome] = []
     failed = False
     server = None
-    if tracking_server and deps:
+    for name in order:
+        if name in fresh:
+            log = log_path(root, name)
+            log.parent.mkdir(parents=True, exist_ok=True)
+            log.write_text(CHECKED_MARK + "\n", encoding="utf-8")
+            outcome = StageOutcome(name, 0, 0.0, 0.0, True, str(log))
+            outcomes.append(outcome)
+            done.add(name)
+            if on_event:
+                on_event("end", name, outcome)
+    if tracking_server and len(done) < len(deps):
         from motionhint.tracking_server import LocalServer, store_to_serve
 
         store = store_to_serve(root, run_env)
