@@ -216,6 +216,8 @@ stages:
         - src/motionhint/fileio.py
         - src/motionhint/runtime.py
         - models/pretrain/${item.system}
+        # read by the rows with a motion loss; a baseline depends on it without reading it (foreach cannot leave
+        # a dep out of one item): a new fill reruns the baselines, whose numbers it cannot move
         - models/fill/${item.system}
         - models/ppnet/${item.ppnet}
         - ${dataset.root}

@@ -178,3 +178,30 @@ def params_problems(stage: str, declared: list[str], read: set[str], params: dic
         elif unread:
             problems.append(f"{stage}: declares {d} but never reads {', '.join(unread)}")
     return problems
+
+
+# --------------------------------------------------------------------------------------------------------------
+# data: the files a stage reads (recorded by motionhint.stage under MOTIONHINT_READS_LOG) against its data deps
+# --------------------------------------------------------------------------------------------------------------
+
+def _within(path: str, folder: str) -> bool:
+    return path == folder or path.startswith(folder.rstrip("/") + "/")
+
+
+def data_dep_problems(stage: str, data_deps: list[str], own_outs: list[str], produced: list[str],
+                      reads: set[str]) -> list[str]:
+    """A stage's data deps against what it read (absolute paths): every file or folder it read inside what
+    another stage produces (``produced``: every stage's outputs, its own excluded through ``own_outs``) lies under
+    a data dep (else a change there reruns nothing), and every data dep had something read under it (else a
+    change there reruns the stage needlessly)."""
+    problems = []
+    foreign = [o for o in produced if not any(_within(o, own) for own in own_outs)]
+    for r in sorted(reads):
+        if any(_within(r, own) for own in own_outs) or not any(_within(r, o) for o in foreign):
+            continue
+        if not any(_within(r, d) for d in data_deps):
+            problems.append(f"{stage}: reads {r}, which no dep covers")
+    for d in data_deps:
+        if not any(_within(r, d) for r in reads):
+            problems.append(f"{stage}: dep {d} is never read (needless reruns)")
+    return problems

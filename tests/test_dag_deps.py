@@ -10,7 +10,8 @@ import copy
 
 import pytest
 
-from dag_closure import EXEMPT, NOT_EXEMPT_FOR, ROOT, check_code_deps, closure, load_dvc, stage_bodies, stage_script
+from dag_closure import (EXEMPT, NOT_EXEMPT_FOR, ROOT, check_code_deps, closure, data_dep_problems, load_dvc,
+                         stage_bodies, stage_script)
 
 DVC = load_dvc()
 
@@ -32,6 +33,20 @@ def test_the_check_finds_a_missing_and_a_needless_dep():
     body["deps"].append("src/motionhint/synthetic")
     assert any("synthetic/ holds modules the stage never imports: src/motionhint/synthetic/motion_stats.py" in p
                for p in check_code_deps("synthesize", body))
+
+
+def test_the_data_check_finds_an_undeclared_read_and_an_unread_dep():
+    produced = ["/p/data/synthetic", "/p/models/fill/a", "/p/models/finetune/a"]
+    own = ["/p/models/finetune/a"]
+    reads = {"/p/data/synthetic/sequences/09/image_2", "/p/models/fill/a/fill.json",
+             "/p/models/finetune/a/history.json",          # its own output (a resumed run reads it): not a dep
+             "/p/models/.resume/x/state.pt",               # no stage's output: not a DVC dep
+             "/usr/lib/python3.11/os.py"}
+    assert data_dep_problems("s", ["/p/data/synthetic", "/p/models/fill/a"], own, produced, reads) == []
+    assert data_dep_problems("s", ["/p/data/synthetic"], own, produced, reads) == [
+        "s: reads /p/models/fill/a/fill.json, which no dep covers"]
+    assert data_dep_problems("s", ["/p/data/synthetic", "/p/models/fill/a", "/p/metrics/x.json"], own, produced,
+                             reads) == ["s: dep /p/metrics/x.json is never read (needless reruns)"]
 
 
 def test_closure_follows_lazy_and_relative_imports():

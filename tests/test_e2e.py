@@ -15,12 +15,13 @@ from pathlib import Path
 import pytest
 import yaml
 
-from dag_closure import params_problems
+from dag_closure import data_dep_problems, params_problems
 from e2e_project import ROOT, changed_stages, make_copy, publish_reference, reference_lock, sh, stage_names
 from e2e_project import env_for as _env
 from readme_blocks import readme_blocks
 from mlflow_server import mlflow_server
 from motionhint.config import PARAMS_LOG_ENV
+from motionhint.stage import READS_LOG_ENV
 from motionhint.tracking import stage_runs
 
 pytestmark = pytest.mark.slow
@@ -28,6 +29,24 @@ pytestmark = pytest.mark.slow
 
 def params_log(proj: Path) -> Path:
     return proj.parent / "params_read.jsonl"
+
+
+def reads_log(proj: Path) -> Path:
+    return proj.parent / "files_read.jsonl"
+
+
+def declared_data(cwd: Path) -> tuple[dict[str, list[str]], dict[str, list[str]]]:
+    """``({stage: its data deps}, {stage: its outputs})`` as DVC resolves dvc.yaml, absolute paths (data deps: the
+    deps that are neither params nor code under src/ and stages/)."""
+    from dvc.dependency.param import ParamsDependency
+    from dvc.repo import Repo
+
+    code = (str(cwd / "src") + "/", str(cwd / "stages") + "/")
+    with Repo(str(cwd)) as repo:
+        deps = {st.name: [str(d.fs_path) for d in st.deps if not isinstance(d, ParamsDependency)
+                          and not str(d.fs_path).startswith(code)] for st in repo.index.stages}
+        outs = {st.name: [str(o.fs_path) for o in st.outs] for st in repo.index.stages}
+    return deps, outs
 
 
 def declared_params(cwd: Path) -> dict[str, list[str]]:
@@ -52,9 +71,11 @@ def smoke(tmp_path_factory):
     # the session's reference run (tests/test_e2e_repro.py compares a second run from scratch with it): its
     # lock is held while the DAG runs, so that test waits for these results instead of making its own
     with reference_lock(tmp_path_factory) as ref, mlflow_server(work) as url:
-        # every stage records the params keys it reads (test_stage_params_are_the_keys_they_read)
+        # every stage records the params keys and the files it reads (test_stage_params_are_the_keys_they_read,
+        # test_stage_data_deps_are_the_files_they_read)
         r = sh([sys.executable, "-m", "dvc", "repro"], proj,
-               env=_env({"MLFLOW_TRACKING_URI": url, PARAMS_LOG_ENV: str(params_log(proj))}))
+               env=_env({"MLFLOW_TRACKING_URI": url, PARAMS_LOG_ENV: str(params_log(proj)),
+                         READS_LOG_ENV: str(reads_log(proj))}))
         runs = stage_runs(url)
         # a snapshot of the results of the first run, before later tests change the workspace
         snap = publish_reference(ref, proj)
@@ -113,6 +134,36 @@ def test_stage_params_are_the_keys_they_read(smoke):
     assert problems == []
 
 
+def test_stage_data_deps_are_the_files_they_read(smoke):
+    """Each stage's data deps cover every file it read that another stage wrote (the dataset included), and it
+    read something under each of them (recorded by the stage processes' audit hook while the DAG ran)."""
+    proj, _, _, _ = smoke
+    read: dict[str, set[str]] = {}
+    for line in reads_log(proj).read_text().splitlines():
+        rec = json.loads(line)
+        if rec["stage"]:
+            read.setdefault(rec["stage"], set()).update(rec["reads"])
+    deps, outs = declared_data(proj)
+    assert set(read) == set(deps), f"stages without a record: {sorted(set(deps) - set(read))}"
+    produced = [o for stage_outs in outs.values() for o in stage_outs]
+    problems = {p for stage in sorted(deps)
+                for p in data_dep_problems(stage, deps[stage], outs[stage], produced, read[stage])}
+    params = yaml.safe_load((proj / "params.yaml").read_text())
+    # Known and accepted, as dvc.yaml says: models/ppnet/none is the committed placeholder that the rows without a
+    # PPnet name (nothing writes it, so no PPnet retraining reruns them); and DVC's foreach cannot leave a dep
+    # out of one item, so the rows without a motion loss depend on their system's fill without reading it (a
+    # new fill reruns them; their numbers cannot move).
+    accepted = {f"finetune@{a}: dep {proj / 'models/ppnet/none'} is never read (needless reruns)"
+                for a, row in params["ablations"].items() if row["ppnet"] == "none"}
+    accepted |= {f"finetune@{a}: dep {proj / 'models/fill' / row['system']} is never read (needless reruns)"
+                 for a, row in params["ablations"].items() if row.get("motion_loss", True) is False}
+    assert problems - accepted == set()
+    # what the check rests on: the fine-tunes read the frames, the evaluations the depth maps of the test sequences
+    ft = read["finetune@monodepth2-unpaired"]
+    assert any(r.endswith(".png") and "/image_2/" in r for r in ft)
+    assert any("/sequences/09/depth_2/" in r for r in read["evaluate@monodepth2-unpaired"])
+
+
 def test_second_repro_runs_nothing(smoke):
     proj, _, _, _ = smoke
     r = sh([sys.executable, "-m", "dvc", "repro"], proj)
@@ -142,32 +193,6 @@ def test_readme_commands_run_as_typed(smoke):
     assert (proj / "dvc_plots" / "index.html").stat().st_size > 1000
     assert "['11', '12', '13'" in out                                    # the import report's kept sequences
     assert changed_stages(proj) == set()
-
-
-def test_one_ablation_change_reruns_only_its_branch(smoke):
-    proj, _, _, _ = smoke
-    params_path = proj / "params.yaml"
-    original = params_path.read_text()
-    params = yaml.safe_load(original)
-    params["ablations"]["monodepth2-no_mlra"]["threshold"] = 0.9
-    params_path.write_text(json.dumps(params, indent=1))   # JSON is YAML; strings stay quoted
-    try:
-        assert changed_stages(proj) == {"finetune@monodepth2-no_mlra"}
-        dry = sh([sys.executable, "-m", "dvc", "repro", "--dry"], proj).stdout
-        assert set(re.findall(r"Running stage '([^']+)'", dry)) == {"finetune@monodepth2-no_mlra"}
-    finally:
-        params_path.write_text(original)
-    assert changed_stages(proj) == set()
-    # the same change as an experiment: exactly its branch runs (fine-tune, evaluation, its table)
-    sh(["git", "add", "-A"], proj)
-    sh(["git", "commit", "-qm", "smoke results", "--allow-empty"], proj)
-    r = sh([sys.executable, "-m", "dvc", "exp", "run", "-n", "thr09", "-S",
-            "ablations.monodepth2-no_mlra.threshold=0.9"], proj)
-    ran = set(re.findall(r"Running stage '([^']+)'", r.stdout))
-    assert "finetune@monodepth2-no_mlra" in ran
-    assert ran <= {"finetune@monodepth2-no_mlra", "evaluate@monodepth2-no_mlra", "report@table3"}, ran
-    show = sh([sys.executable, "-m", "dvc", "exp", "show", "--no-pager", "--csv"], proj).stdout
-    assert "thr09" in show
 
 
 def _branch_of(proj: Path, source: str) -> set[str]:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import re
 import struct
+import sys
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -302,6 +303,7 @@ class KittiSequence:
         import cv2
 
         p = self.image_path(i, side)
+        sys.audit("motionhint.read", str(p))     # OpenCV reads without Python's open (motionhint.stage)
         img = cv2.imread(str(p), cv2.IMREAD_COLOR)
         if img is None:
             raise DatasetError("cannot read image (missing, unreadable or corrupt)", p)
@@ -354,6 +356,7 @@ class KittiSequence:
         p = self.depth_path(i)
         if p is None:
             return None
+        sys.audit("motionhint.read", str(p))
         d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if d is None:
             raise DatasetError("cannot read depth image (unreadable or corrupt)", p)

@@ -31,8 +31,10 @@ This module imports the standard library only: a stage's start-up stays where be
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import gc
+import json
 import logging
 import os
 import sys
@@ -46,6 +48,13 @@ LOG_ARTIFACT_DIR = "logs"
 _FILE_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 
 _active = 0          # stage_main calls running in this process (evaluate runs its further seeds through main)
+
+# Set to a file path, every stage process appends one JSON line to it at exit: {"stage": $DVC_STAGE, "argv": [...],
+# "cwd": ..., "reads": [absolute paths of the files it opened for reading and the folders it listed]}.
+# tests/test_e2e.py compares them with the data deps each dvc.yaml stage declares. Readers that bypass Python's
+# open (OpenCV's imread) announce their files with the audit event ``motionhint.read`` (motionhint.kitti).
+READS_LOG_ENV = "MOTIONHINT_READS_LOG"
+READ_EVENT = "motionhint.read"
 
 
 class _StderrFormatter(logging.Formatter):
@@ -162,13 +171,53 @@ def stage_main(run: Callable[[argparse.Namespace], int | None], args: argparse.N
             _attach_log(log_file, since)
 
 
+def _record_reads(log: str) -> None:
+    """Install an audit hook that collects what this process reads (see ``READS_LOG_ENV``); written at exit."""
+    reads: set[str] = set()
+    write_flags = os.O_WRONLY | os.O_RDWR
+
+    def hook(event: str, args: tuple) -> None:
+        try:
+            if event == "open":
+                path, mode, flags = args
+                if mode is not None and any(c in mode for c in "wax+"):
+                    return
+                if mode is None and flags is not None and flags & write_flags:
+                    return
+            elif event in ("os.listdir", "os.scandir", READ_EVENT):
+                path = args[0] if args and args[0] is not None else "."
+            else:
+                return
+            if not isinstance(path, int):
+                reads.add(os.path.abspath(os.fsdecode(path)))
+        except Exception:           # an audit hook that raises would fail the operation it watches
+            pass
+
+    def write() -> None:
+        line = json.dumps({"stage": os.environ.get("DVC_STAGE"), "argv": sys.argv, "cwd": os.getcwd(),
+                           "reads": sorted(reads)}) + "\n"
+        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        try:
+            os.write(fd, line.encode())     # one write of an O_APPEND file: lines of processes do not mix
+        finally:
+            os.close(fd)
+
+    atexit.register(write)
+    sys.addaudithook(hook)
+
+
 def stage_process(main: Callable[[], int], short: bool = False) -> NoReturn:
     """``if __name__ == "__main__":`` of a stage script: run ``main()`` and exit with its code.
 
     ``short``: a stage that trains nothing runs without cyclic garbage collection and freezes the heap before the
     interpreter exits (MLflow's and SQLAlchemy's imports build ~10^6 objects that every full collection walks;
     bench/stage_startup.py: CPU of the MLflow part -45 %, interpreter exit 2 s -> 0.1 s on the loaded 2-core
-    machine)."""
+    machine).
+
+    With ``MOTIONHINT_READS_LOG`` set, the process records the files it reads (``READS_LOG_ENV``)."""
+    log = os.environ.get(READS_LOG_ENV)
+    if log:
+        _record_reads(log)
     if short:
         gc.disable()
     rc = main()

@@ -25,6 +25,7 @@ decodes every frame once, in the constructor, into one uint8 array that forked w
 from __future__ import annotations
 
 import os
+import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
@@ -53,6 +54,7 @@ P_JITTER = 0.5
 
 def load_image_resized(path: str | Path, height: int, width: int) -> np.ndarray:
     """Read an image file as ``[height, width, 3]`` uint8 RGB (``cv2.INTER_AREA`` when resizing)."""
+    sys.audit("motionhint.read", str(path))     # OpenCV reads without Python's open (motionhint.stage)
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         what = "image file is missing" if not Path(path).exists() else "cannot decode the image file"
