@@ -30,7 +30,7 @@ synthesize:
   extend_factor: 8.0       # 09/10 reach 850 m: every KITTI segment length 100-800 m is evaluated on them
   stereo: false            # also render image_3 (0.54 m to the right)
   depth: true              # depth_2/NNNNNN.png, uint16 millimetres
-  depth_sequences: ["09", "10"]   # written for these only (empty: all); the depth metrics use the test sequences
+  depth_sequences: ["09", "10"]   # written for these only (empty: all): the depth metrics of dataset.test_sequences
   png_compression: 1
   workers: 1               # processes rendering and PNG-encoding frames (1: the stage's own; 0: one per core; the frames are the same)
   vehicle: {}              # kinematic bicycle model, controller, driver errors, suspension, road surface (motionhint.synthetic.motion)
