@@ -104,9 +104,9 @@ def stage_graph(root: str | Path, targets: Sequence[str] = ()) -> tuple[dict[str
 def up_to_date_stages(root: str | Path, deps: Mapping[str, Sequence[str]], order: Sequence[str]) -> set[str]:
     """The stages of ``order`` that ``dvc repro`` would skip and that no stage upstream of them will run.
 
-    One DVC process asks DVC's own question (``Stage.changed``: the stage's definition, its deps' and outs'
-    hashes) stage by stage in ``order``, under the repository lock; a stage downstream of one that will run is
-    not asked (DVC decides once its inputs exist). Starting a ``dvc repro --single-item`` only to hear "didn't
+    The runner asks DVC's own question (``Stage.changed``: the stage's definition, its deps' and outs' hashes)
+    in its own process, stage by stage in ``order``, under the repository lock; a stage downstream of one that
+    will run is not asked (DVC decides once its inputs exist). Starting a ``dvc repro --single-item`` only to hear "didn't
     change" costs ~1.5 CPU-s a stage; this costs each stage the hashing its own process would have done. Empty
     when the repository is locked (another DVC command runs): every stage is then started and DVC decides.
     """
