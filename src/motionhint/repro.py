@@ -106,9 +106,10 @@ def up_to_date_stages(root: str | Path, deps: Mapping[str, Sequence[str]], order
 
     The runner asks DVC's own question (``Stage.changed``: the stage's definition, its deps' and outs' hashes)
     in its own process, stage by stage in ``order``, under the repository lock; a stage downstream of one that
-    will run is not asked (DVC decides once its inputs exist). Starting a ``dvc repro --single-item`` only to hear "didn't
-    change" costs ~1.5 CPU-s a stage; this costs each stage the hashing its own process would have done. Empty
-    when the repository is locked (another DVC command runs): every stage is then started and DVC decides.
+    will run is not asked (DVC decides once its inputs exist). It is the method ``dvc repro`` itself asks before
+    it skips a stage. Starting a ``dvc repro --single-item`` only to hear "didn't change" costs ~1.5 CPU-s a
+    stage; this costs each stage the hashing its own process would have done. Empty when the repository is
+    locked (another DVC command runs): every stage is then started and DVC decides.
     """
     from dvc.lock import LockError
     from dvc.repo import Repo
