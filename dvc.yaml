@@ -61,6 +61,7 @@ stages:
         - src/motionhint/stage.py
         - src/motionhint/shared_params.py
         - src/motionhint/ssmvo
+        - src/motionhint/splits.py
         - src/motionhint/kitti.py
         - src/motionhint/evaluation.py
         - src/motionhint/trajectory.py
@@ -164,6 +165,7 @@ stages:
         - src/motionhint/trajectory.py
         - src/motionhint/ssmvo/checkpoints.py
         - src/motionhint/ssmvo/data.py
+        - src/motionhint/splits.py
         - src/motionhint/ssmvo/inference.py
         - src/motionhint/ssmvo/layers.py
         - src/motionhint/ssmvo/losses.py
@@ -176,6 +178,8 @@ stages:
         - num_threads
         - dataset.root
         - dataset.train_sequences
+        - dataset.split_file              # issue 32: the split's samples and the camera matrices
+        - dataset.intrinsics
         - finetune.fill
         - finetune.predict_batch
       outs:
@@ -207,6 +211,7 @@ stages:
         - src/motionhint/ppnet/labels.py
         - src/motionhint/ppnet/checkpoints.py
         - src/motionhint/ssmvo
+        - src/motionhint/splits.py
         - src/motionhint/evaluation.py
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py

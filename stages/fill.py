@@ -1,7 +1,7 @@
 """DVC stage fill@<system>: the Pose Manager fill shared by the motion-loss fine-tunes of one system.
 
 Reads params.yaml (``device``, ``num_threads``, ``dataset.root``, ``dataset.train_sequences``,
-``finetune.fill``, ``finetune.predict_batch``) and the pre-trained system models/pretrain/<system>/, runs one
+``dataset.split_file``, ``dataset.intrinsics``, ``finetune.fill``, ``finetune.predict_batch``) and the pre-trained system models/pretrain/<system>/, runs one
 pass of it over the training sequences (``fill: pose``: the pose network over every consecutive pair;
 ``forward``: the full forward pass, each entry with its photometric loss) and writes models/fill/<system>/
 atomically:
@@ -52,13 +52,14 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.fileio import atomic_dir
     from motionhint.runtime import configure_threads, resolve_device, seed_everything
     from motionhint.shared_params import shared_params
-    from motionhint.ssmvo.data import TripletDataset
+    from motionhint.ssmvo.data import training_dataset
     from motionhint.ssmvo.systems import load_system
     from motionhint.tracking import stage_run
 
     params = load_params(args.params)
     cfg = FillConfig.from_finetune(params.get("finetune"), "finetune")
-    shared = shared_params(params, "device", "num_threads", "dataset.root", "dataset.train_sequences")
+    shared = shared_params(params, "device", "num_threads", "dataset.root", "dataset.train_sequences",
+                           "dataset.split_file", "dataset.intrinsics")
     root, train_seqs = shared.dataset.root, list(shared.dataset.train_sequences)
     configure_threads(shared.num_threads)
     device = resolve_device(shared.device)
@@ -66,10 +67,13 @@ def run(args: argparse.Namespace) -> int:
     pre_dir = Path(args.pretrain) / args.system
     system = load_system(pre_dir, args.system)
     # frames decoded once and kept while the pass runs (the pose fill reads the sequences directly)
-    dataset = TripletDataset(root, train_seqs, system.cfg.height, system.cfg.width, augment=False, cache=True)
+    dataset = training_dataset(shared.dataset, args.system, system.cfg.height, system.cfg.width, augment=False,
+                               cache=True)
     identity = fill_identity(args.system, dataset, cfg, device, folder_digest(pre_dir))
     out_dir = Path(args.out) / args.system
-    section = {"fill": to_dict(cfg), "dataset": {"root": root, "train_sequences": train_seqs}}
+    section = {"fill": to_dict(cfg), "dataset": {"root": root, "train_sequences": train_seqs,
+                                                 "split_file": shared.dataset.split_file,
+                                                 "intrinsics": shared.dataset.intrinsics}}
     with stage_run("fill", params=section, tags={"system": args.system}, all_params=params, dataset=root) as tracker:
         seed_everything(0)                   # deterministic kernels; the fill itself draws nothing
         pm = PoseManager.for_dataset(dataset)

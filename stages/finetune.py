@@ -136,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from motionhint.ssmvo.data import TripletDataset
+    from motionhint.ssmvo.data import training_dataset
     from motionhint.ssmvo.systems import load_system
     from motionhint.tracking import stage_run
 
@@ -170,10 +170,13 @@ def run(args: argparse.Namespace) -> int:
     def prepare(index: int, seed: int):
         """One seed's system, data, resolved settings, resume folder and expected fill identity."""
         model = system if index == 0 else load_system(pre_dir, row.system)
-        dataset = TripletDataset(root, train_seqs, height, width, augment=cfg.augment, cache=cfg.cache,
-                                 seed=seed)
+        dataset = training_dataset(shared.dataset, row.system, height, width, augment=cfg.augment,
+                                   cache=cfg.cache, seed=seed)
         settings = cfg.resolved(seed, baseline=not row.motion_loss)   # train resolved over the defaults
-        key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": [root, train_seqs],
+        samples = [root, train_seqs]
+        if dataset.split is not None or dataset.intrinsics_mode != "calib":   # the default keeps its key
+            samples += [None if dataset.split is None else dataset.split.digest, dataset.intrinsics_mode]
+        key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": samples,
                            "seed": seed, "pretrain": pre_digest, "device": device.type})
         resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
         fill_expect = fill_identity(row.system, dataset, FillConfig(cfg.fill, cfg.predict_batch), device,

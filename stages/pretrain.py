@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.runtime import configure_threads, resolve_device, seed_everything
     from motionhint.shared_params import shared_params
     from motionhint.ssmvo import inference
-    from motionhint.ssmvo.data import TripletDataset
+    from motionhint.ssmvo.data import training_dataset
     from motionhint.ssmvo.systems import SYSTEMS, build_system
     from motionhint.ssmvo.trainer import dist_info, load_pretrain_settings, train
     from motionhint.tracking import stage_run
@@ -80,8 +80,8 @@ def run(args: argparse.Namespace) -> int:
         system = SYSTEMS[name].load(st.init_from, st.model)
     else:
         system = build_system(name, st.model)
-    dataset = TripletDataset(root, train_seqs, st.height, st.width, augment=st.augment, cache=st.cache,
-                             seed=st.train.seed)
+    dataset = training_dataset(shared.dataset, name, st.height, st.width, augment=st.augment, cache=st.cache,
+                               seed=st.train.seed)
     kitti = KittiOdometry(root)
     section = {"common": get_section(params, "pretrain.common"), name: get_section(params, f"pretrain.{name}")}
 

@@ -44,7 +44,7 @@ def _project(tmp_path: Path, edit=None, profile: dict[str, str] | None = None) -
 
 @pytest.mark.parametrize("edit,message", [
     (lambda p: p["dataset"].update(rooot="x"),
-     "dataset: unknown key 'rooot' (known: root, test_sequences, train_sequences)"),
+     "dataset: unknown key 'rooot' (known: intrinsics, root, split_file, test_sequences, train_sequences)"),
     (lambda p: p["report"].update(tabels={}),
      "report: unknown key 'tabels' (known: finetune_metrics_dir, metrics_dir, out, profile, tables)"),
     (lambda p: p.update(seed=-1), "seed: expected a non-negative integer, got -1"),

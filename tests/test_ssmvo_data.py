@@ -147,7 +147,7 @@ def test_batches_do_not_depend_on_worker_count(root):
 
     a, b = run(0), run(2)
     for x, y in zip(a, b):
-        assert set(x) == {"images", "images_aug", "K", "K_inv", "sequence", "frame", "flip"}
+        assert set(x) == {"images", "images_aug", "K", "K_inv", "sequence", "side", "frame", "flip"}
         for k in x:
             assert torch.equal(x[k], y[k])
     assert a[0]["images"].shape == (2, 3, 3, H, W) and a[0]["flip"].dtype == torch.bool

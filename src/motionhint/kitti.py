@@ -292,6 +292,10 @@ class KittiSequence:
         """Number of frames (images of camera 2)."""
         return len(self._index(2))
 
+    def num_frames_of(self, side: int) -> int:
+        """Number of frames of camera ``side`` (its folder gap-free, like camera 2's)."""
+        return len(self._index(int(side)))
+
     def image_path(self, i: int, side: int = 2) -> Path:
         files = self._index(int(side))
         if not 0 <= int(i) < len(files):
@@ -339,9 +343,12 @@ class KittiSequence:
             self._times = t
         return self._times.copy()
 
-    def intrinsics(self, height: int | None = None, width: int | None = None) -> np.ndarray:
-        """3x3 K of camera 2 (from P2), scaled from the native image size to ``(height, width)``."""
-        K = self.calib["P2"][:, :3]
+    def intrinsics(self, height: int | None = None, width: int | None = None, side: int = 2) -> np.ndarray:
+        """3x3 K of camera ``side`` (from P2, or P0, P1, P3), scaled from the native image size to
+        ``(height, width)``."""
+        if int(side) not in (0, 1, 2, 3):
+            raise ValueError(f"camera side must be 0, 1, 2 or 3, got {side}")
+        K = self.calib[f"P{int(side)}"][:, :3]
         return scale_intrinsics(K, self.image_size, height, width)
 
     # --- depth ------------------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ from motionhint.config import DEFAULT_PARAMS, _convert, from_dict, require
 from motionhint.errors import ParamsError
 
 SECTIONS = ("seed", "device", "num_threads", "dataset", "report")
+INTRINSICS_MODES = ("calib", "monodepth2")      # dataset.intrinsics (motionhint.splits.INTRINSICS, the same)
 _DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?|mps")
 
 
@@ -41,12 +42,29 @@ class DatasetParams:
     root: str | None = None                   # the dataset folder
     train_sequences: list[str] | None = None  # phase 1 and phase 3 train on these
     test_sequences: list[str] | None = None   # the evaluation's (and PPnet's test) sequences
+    # MonoDepth2's sample list (``<folder> <frame> <side>`` lines, l = image_2, r = image_3): phases 1 and 3
+    # train on its samples only, both cameras; null: every frame of camera 2 (motionhint.splits)
+    split_file: str | None = None
+    # the camera matrices: calib (each sequence's calib.txt) | monodepth2 (MonoDepth2's fixed K), one mode for
+    # every system or a mapping {system: mode} (a system it does not name: calib); null: calib
+    intrinsics: str | dict[str, str] | None = None
 
     def validate(self, where: str) -> None:
         if self.root is not None:
             require(bool(self.root), f"{where}.root", "expected a folder path, got ''")
         _check_sequences(self.train_sequences, f"{where}.train_sequences")
         _check_sequences(self.test_sequences, f"{where}.test_sequences")
+        if self.split_file is not None:
+            require(bool(self.split_file), f"{where}.split_file", "expected a file path or null, got ''")
+        modes = ({"": self.intrinsics} if isinstance(self.intrinsics, str)
+                 else dict(self.intrinsics or {}))
+        for system, mode in modes.items():
+            key = f"{where}.intrinsics" + (f".{system}" if system else "")
+            require(mode in INTRINSICS_MODES, key, f"must be one of {', '.join(INTRINSICS_MODES)}, got {mode!r}")
+        if isinstance(self.intrinsics, dict):
+            systems = ("monodepth2", "scdepth")
+            unknown = sorted(set(self.intrinsics) - set(systems))
+            require(not unknown, f"{where}.intrinsics", f"unknown system(s) {unknown} (known: {', '.join(systems)})")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -57,15 +57,28 @@ def fill_pose_manager(pm: PoseManager, system: Any, dataset: Any, batch_size: in
 
     t0 = time.perf_counter()
     kitti = KittiOdometry(dataset.root)
-    side = int(getattr(dataset, "side", 2))
     written = 0
-    for name, number in zip(dataset.sequences, dataset.sequence_numbers):
-        seq = kitti.sequence(name, validate=False)
-        n = pm.num_frames(number, side)
-        rel = predict_relative_pairs(system, seq, range(n - 1), dataset.height, dataset.width, batch_size,
-                                     device, side=side)
-        pm.set_motions(number, rel, side=side)
-        written += n - 1
+    if getattr(dataset, "split", None) is not None:
+        # only the entries the training samples write (each target t: entries t and t + 1): the frames the
+        # split does not list stay holes, as in a forward fill and in the authors' Pose Manager
+        for (number, side), targets in dataset.store_targets().items():
+            seq = kitti.sequence(f"{number:02d}", validate=False)
+            n = pm.num_frames(number, side)
+            entries = np.unique(np.concatenate([targets, targets + 1]))
+            entries = entries[(entries >= 1) & (entries < n)]
+            rel = predict_relative_pairs(system, seq, (entries - 1).tolist(), dataset.height, dataset.width,
+                                         batch_size, device, side=side)
+            pm.set_entries(number, entries, rel, side=side)
+            written += int(entries.size)
+    else:
+        side = int(getattr(dataset, "side", 2))
+        for name, number in zip(dataset.sequences, dataset.sequence_numbers):
+            seq = kitti.sequence(name, validate=False)
+            n = pm.num_frames(number, side)
+            rel = predict_relative_pairs(system, seq, range(n - 1), dataset.height, dataset.width, batch_size,
+                                         device, side=side)
+            pm.set_motions(number, rel, side=side)
+            written += n - 1
     return {"mode": mode, "entries_written": written, "filled_fraction": pm.filled_fraction(),
             "seconds": time.perf_counter() - t0}
 
@@ -119,14 +132,24 @@ def make_fill(pm: PoseManager, system: Any, dataset: Any, cfg: FillConfig, devic
 
 def fill_identity(system: str, dataset: Any, cfg: FillConfig, device: Any, pretrain_digest: str) -> dict[str, Any]:
     """What a fill depends on, as recorded in ``fill.json`` and checked by :func:`read_fill`: the system and
-    its pre-trained files (:func:`folder_digest`), the training sequences and image size, the fill settings and
+    its pre-trained files (:func:`folder_digest`), the training sequences and image size, the split file's digest
+    and the intrinsics where they are set (``dataset.split_file``, ``dataset.intrinsics``), the fill settings and
     the device type (a CUDA fill differs from a CPU one in the last bits). The seed is not part of it (see
     :func:`make_fill`)."""
     dev = getattr(device, "type", None) or str(device).split(":")[0]
-    return {"system": str(system), "dataset_root": str(dataset.root), "sequences": list(dataset.sequences),
-            "side": int(getattr(dataset, "side", 2)), "height": int(dataset.height), "width": int(dataset.width),
-            "fill": cfg.fill, "predict_batch": int(cfg.predict_batch), "device": dev,
-            "pretrain_digest": str(pretrain_digest)}
+    out = {"system": str(system), "dataset_root": str(dataset.root), "sequences": list(dataset.sequences),
+           "side": int(getattr(dataset, "side", 2)), "height": int(dataset.height), "width": int(dataset.width),
+           "fill": cfg.fill, "predict_batch": int(cfg.predict_batch), "device": dev,
+           "pretrain_digest": str(pretrain_digest)}
+    # a split file's samples (its bytes' digest) and MonoDepth2's intrinsics change what the fill holds; the
+    # default (every frame of camera 2, calib.txt) keeps the identity it always had
+    split = getattr(dataset, "split", None)
+    if split is not None:
+        out["split_digest"] = split.digest
+    mode = getattr(dataset, "intrinsics_mode", "calib")
+    if mode != "calib":
+        out["intrinsics"] = mode
+    return out
 
 
 def write_fill(out_dir: str | Path, pm: PoseManager, stats: Mapping[str, Any], identity: Mapping[str, Any]) -> None:

@@ -91,20 +91,23 @@ class MotionHint:
         self._keep: collections.deque = collections.deque(maxlen=16)
 
     # -- labels ----------------------------------------------------------------------------------------------------
-    def labels(self, seqs: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def labels(self, seqs: np.ndarray, targets: np.ndarray,
+               sides: Any = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(label[B, 6], confidence[B], valid[B])`` for the motions ``target-1 -> target`` (unflipped frame).
 
+        ``sides``: each row's camera (its Pose Manager store is ``(sequence, side)``); None: ``self.side``.
         Invalid rows have a zero label and confidence 0.
         """
         import torch
 
         assert self.pm is not None
-        rel, valid = self.pm.windows(seqs, targets, side=self.side)
+        sides = self.side if sides is None else sides
+        rel, valid = self.pm.windows(seqs, targets, side=sides)
         origin = None
         if self.ablation.label_source == "ppnet" and self.centralize == "start":
             # "w/o pose centralization": the window's poses measured from the sequence start, chained by the
             # Pose Manager from frame 1 on (the window's first frame is T - 20)
-            origin, known = self.pm.start_poses(seqs, np.asarray(targets) - WINDOW, side=self.side)
+            origin, known = self.pm.start_poses(seqs, np.asarray(targets) - WINDOW, side=sides)
             valid = valid & known
         b = len(targets)
         label = np.zeros((b, 6), dtype=np.float32)
@@ -152,8 +155,11 @@ class MotionHint:
         seqs = as_numpy(batch["sequence"], np.int64).reshape(-1)
         frames = as_numpy(batch["frame"], np.int64).reshape(-1)
         flips = as_numpy(batch["flip"], bool).reshape(-1) if "flip" in batch else np.zeros(b, bool)
+        sides = (as_numpy(batch["side"], np.int64).reshape(-1) if "side" in batch
+                 else np.full(b, self.side, dtype=np.int64))
         # both pairs of every sample in one PPnet call: targets f (pair f-1 -> f) and f + 1 (pair f -> f+1)
-        label, conf, valid = self.labels(np.concatenate([seqs, seqs]), np.concatenate([frames, frames + 1]))
+        label, conf, valid = self.labels(np.concatenate([seqs, seqs]), np.concatenate([frames, frames + 1]),
+                                         np.concatenate([sides, sides]))
         label = np.where(np.concatenate([flips, flips])[:, None], label * MIRROR, label)
         # the gate is decided on the CPU; one transfer carries labels, confidences and gates to the device
         gate = label_gate(torch.from_numpy(conf), torch.from_numpy(valid), self.ablation.threshold,
@@ -278,10 +284,14 @@ class MotionHint:
         b = output.rel_prev.shape[0]
         flips = batch.get("flip")
         flips = torch.zeros(b) if flips is None else flips.detach().reshape(b).to(torch.float64).cpu()
+        sides = batch.get("side")
+        sides = (torch.full((b,), float(self.side), dtype=torch.float64) if sides is None
+                 else torch.as_tensor(sides).detach().reshape(b).to(torch.float64).cpu())
         both = torch.cat([output.rel_prev.detach().double().cpu(), output.rel_next.detach().double().cpu(),
                           output.sample_loss.detach().reshape(b, 1).double().cpu(),
                           batch["sequence"].detach().reshape(b, 1).double().cpu(),
-                          batch["frame"].detach().reshape(b, 1).double().cpu(), flips.reshape(b, 1)], 1)
+                          batch["frame"].detach().reshape(b, 1).double().cpu(), flips.reshape(b, 1),
+                          sides.reshape(b, 1)], 1)
         local = both.numpy()[:, :12]        # this rank's predictions, for its label diagnostics
         world = _world_size()
         if world > 1:
@@ -296,7 +306,7 @@ class MotionHint:
             both = torch.cat(parts, 0)
         a = both.numpy()
         self.pm.update(a[:, 13].astype(np.int64), a[:, 14].astype(np.int64), a[:, :6], a[:, 6:12], a[:, 12],
-                       a[:, 15] > 0.5, side=self.side)
+                       a[:, 15] > 0.5, side=a[:, 16].astype(np.int64))
         self._diagnose(local)
 
     def _diagnose(self, pred: np.ndarray) -> None:

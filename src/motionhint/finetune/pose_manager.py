@@ -37,7 +37,11 @@ class PoseManager:
 
     @classmethod
     def for_dataset(cls, dataset: Any) -> "PoseManager":
-        """One store for each sequence of a :class:`motionhint.ssmvo.data.TripletDataset` (its camera side)."""
+        """One store for each (sequence, camera side) of a :class:`motionhint.ssmvo.data.TripletDataset`
+        (:meth:`~motionhint.ssmvo.data.TripletDataset.store_frames`), each as long as its sequence; with a split
+        file the frames it does not list leave entries that no training sample writes."""
+        if hasattr(dataset, "store_frames"):
+            return cls(dataset.store_frames())
         from motionhint.kitti import KittiOdometry
 
         kitti = KittiOdometry(dataset.root)
@@ -50,6 +54,16 @@ class PoseManager:
     # -- inspection ------------------------------------------------------------------------------------------------
     def keys(self) -> list[tuple[int, int]]:
         return list(self._rel)
+
+    @staticmethod
+    def _sides(side: Any, b: int) -> np.ndarray:
+        """``side`` (one camera for every row, or one per row) as ``[b]`` int64."""
+        sides = as_numpy(side, np.int64).reshape(-1)
+        if sides.size == 1:
+            return np.full(b, int(sides[0]), dtype=np.int64)
+        if sides.size != b:
+            raise ValueError(f"PoseManager: {sides.size} camera sides for {b} rows")
+        return sides
 
     def _key(self, seq: int, side: int) -> tuple[int, int]:
         key = (int(seq), int(side))
@@ -96,14 +110,31 @@ class PoseManager:
         self._loss[key][1:] = np.inf if losses is None else as_numpy(losses, np.float32)
         self._filled[key][1:] = True
 
+    def set_entries(self, seq: int, entries: Any, motions: Any, side: int = 2) -> None:
+        """Overwrite the listed entries (each in ``1..N-1``) with ``motions[len(entries), 6]``, loss +inf."""
+        key = self._key(seq, side)
+        n = self._rel[key].shape[0]
+        e = as_numpy(entries, np.int64).reshape(-1)
+        m = as_numpy(motions, np.float32).reshape(-1, 6)
+        if len(m) != len(e):
+            raise ValueError(f"PoseManager.set_entries: {len(m)} motions for {len(e)} entries")
+        if e.size and (e.min() < 1 or e.max() >= n):
+            raise ValueError(f"PoseManager.set_entries: entries must be in 1..{n - 1} for sequence {seq:02d}")
+        if not np.all(np.isfinite(m)):
+            raise ValueError(f"PoseManager.set_entries: non-finite motions for sequence {seq:02d}")
+        self._rel[key][e] = m
+        self._loss[key][e] = np.inf
+        self._filled[key][e] = True
+
     def update(self, seqs: Any, frames: Any, rel_prev: Any, rel_next: Any, sample_loss: Any,
-               flips: Any = None, side: int = 2) -> int:
+               flips: Any = None, side: Any = 2) -> int:
         """Store a batch's predictions where they beat the stored ones; returns the number of entries written.
 
         Sample ``i`` at frame ``f`` predicted ``rel_prev[i]`` (f-1 -> f, entry f) and ``rel_next[i]`` (f -> f+1,
         entry f+1) with loss ``sample_loss[i]``; each is written only where that loss is strictly lower than the
         entry's. Samples are taken in batch order (an exact tie keeps the earlier one). Flipped samples' motions
-        are mirrored back first. Non-finite predictions or losses are never stored.
+        are mirrored back first. Non-finite predictions or losses are never stored. ``side``: the camera of
+        every sample, or one per sample (its store is ``(seqs[i], side[i])``).
         """
         seqs = as_numpy(seqs, np.int64).reshape(-1)
         frames = as_numpy(frames, np.int64).reshape(-1)
@@ -121,9 +152,10 @@ class PoseManager:
             if fl.any():
                 prev = np.where(fl[:, None], prev * MIRROR, prev)
                 nxt = np.where(fl[:, None], nxt * MIRROR, nxt)
+        sides = self._sides(side, b)
         written = 0
         for i in range(b):
-            key = self._key(seqs[i], side)
+            key = self._key(seqs[i], sides[i])
             rel, stored, filled = self._rel[key], self._loss[key], self._filled[key]
             n = rel.shape[0]
             li = loss[i]
@@ -139,9 +171,11 @@ class PoseManager:
         return written
 
     # -- reading ---------------------------------------------------------------------------------------------------
-    def windows(self, seqs: Any, targets: Any, side: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    def windows(self, seqs: Any, targets: Any, side: Any = 2) -> tuple[np.ndarray, np.ndarray]:
         """The 19 motions before each target, ``rel[B, 19, 6]`` float32 (entries ``T-19 .. T-1``), and a mask
-        ``valid[B]``: the target exists, ``T >= 20`` and all 19 entries are filled (invalid rows are zeros)."""
+        ``valid[B]``: the target exists, ``T >= 20`` and all 19 entries are filled (invalid rows are zeros; an
+        entry no sample has written, such as a hole left by frames a split file does not list, invalidates every
+        window over it). ``side``: one camera for every row, or one per row."""
         seqs = as_numpy(seqs, np.int64).reshape(-1)
         targets = as_numpy(targets, np.int64).reshape(-1)
         if len(seqs) != len(targets):
@@ -150,8 +184,9 @@ class PoseManager:
         out = np.zeros((b, WINDOW - 1, 6), dtype=np.float32)
         valid = np.zeros(b, dtype=bool)
         offs = np.arange(-(WINDOW - 1), 0)
+        sides = self._sides(side, b)
         for i in range(b):
-            key = self._key(seqs[i], side)
+            key = self._key(seqs[i], sides[i])
             t = int(targets[i])
             if t < WINDOW or t >= self._rel[key].shape[0]:
                 continue
@@ -161,19 +196,22 @@ class PoseManager:
                 valid[i] = True
         return out, valid
 
-    def start_poses(self, seqs: Any, frames: Any, side: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    def start_poses(self, seqs: Any, frames: Any, side: Any = 2) -> tuple[np.ndarray, np.ndarray]:
         """The pose of each frame ``f`` relative to its sequence's frame 0, chained from the stored motions
         ``rel_1 @ ... @ rel_f`` (``[B, 4, 4]`` float64), and whether entries ``1..f`` are all filled (else the
-        identity). The "w/o pose centralization" inputs: PPnet sees the poses measured from the start."""
+        identity). The "w/o pose centralization" inputs: PPnet sees the poses measured from the start.
+        ``side``: one camera for every row, or one per row."""
         from motionhint import geometry
 
         seqs = as_numpy(seqs, np.int64).reshape(-1)
         frames = as_numpy(frames, np.int64).reshape(-1)
+        sides = self._sides(side, len(frames))
         out = np.broadcast_to(np.eye(4), (len(frames), 4, 4)).copy()
         valid = np.zeros(len(frames), dtype=bool)
-        for seq in np.unique(seqs):
-            key = self._key(seq, side)
-            rows = np.flatnonzero(seqs == seq)
+        pairs = np.stack([seqs, sides], 1) if len(frames) else np.zeros((0, 2), np.int64)
+        for seq, cam in np.unique(pairs, axis=0):
+            key = self._key(seq, cam)
+            rows = np.flatnonzero((seqs == seq) & (sides == cam))
             n = self._rel[key].shape[0]
             f = frames[rows]
             inside = (f >= 0) & (f < n)
@@ -215,7 +253,7 @@ class PoseManager:
                     batch = _to_device(batch, device)
                     out = system(batch)
                     written += self.update(batch["sequence"], batch["frame"], out.rel_prev, out.rel_next,
-                                           out.sample_loss, batch.get("flip"), side=side)
+                                           out.sample_loss, batch.get("flip"), side=batch.get("side", side))
         finally:
             system.train(was_training)
         return {"mode": "forward", "entries_written": int(written), "filled_fraction": self.filled_fraction(),

@@ -7,7 +7,8 @@ A sample is the target frame ``t`` of one sequence with its neighbours (``frame_
 ``images_aug``  the same frames colour-jittered (what the networks see); identical to ``images`` when the
                 sample draws no jitter
 ``K``, ``K_inv`` float32 ``[3, 3]``: the camera matrix at ``(H, W)`` (cx mirrored when flipped)
-``sequence``    the sequence number (``int("09") == 9``), ``frame`` the target frame index, ``flip`` a bool
+``sequence``    the sequence number (``int("09") == 9``), ``side`` the camera (2 or 3), ``frame`` the target
+                frame index, ``flip`` a bool
 
 Augmentation (MonoDepth2's): a horizontal flip with p = 0.5, and with p = 0.5 a colour jitter (brightness,
 contrast and saturation factors in [0.8, 1.2], hue shift in [-0.1, 0.1], applied in a random order); the same
@@ -37,7 +38,7 @@ from torch.utils.data import Dataset
 
 from motionhint.errors import DatasetError
 
-__all__ = ["TripletDataset", "load_image_resized", "color_jitter", "JitterParams", "draw_augmentation",
+__all__ = ["TripletDataset", "training_dataset", "load_image_resized", "color_jitter", "JitterParams", "draw_augmentation",
            "flip_intrinsics", "worker_init", "prepare_fork", "sample_generator"]
 
 BRIGHTNESS = 0.2
@@ -210,12 +211,30 @@ def flip_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------------------
 
 class TripletDataset(Dataset):
-    """Every frame of the listed sequences that has all its neighbours ``frame_ids`` (see the module doc)."""
+    """Every frame of the listed sequences that has all its neighbours ``frame_ids`` (see the module doc), or
+    the samples of a split file.
+
+    ``split_file`` (MonoDepth2's ``<folder> <frame> <side>`` lines, :mod:`motionhint.splits`): the samples are
+    the file's lines in file order, on the camera each names (``l``: image_2, ``r``: image_3); frames it does
+    not list are not trained on. Every sequence it names must be in ``sequences`` and every one of
+    ``sequences`` must have a sample, and each sample needs its neighbours, else a DatasetError names the file
+    and the line. Without it: camera ``side``, every frame with its neighbours (the frames of one sequence in
+    order, the sequences in the order given).
+
+    The samples fall into stores, one per (sequence, camera side) (:attr:`stores`, in sorted order with a split
+    file, else the order of ``sequences``): each store has its frames, its camera matrix and its own
+    Pose Manager store (:meth:`motionhint.finetune.pose_manager.PoseManager.for_dataset`). Items carry their
+    ``side``.
+
+    ``intrinsics``: ``calib`` (the sequence's calib.txt, P2 or P3) or ``monodepth2`` (MonoDepth2's fixed
+    normalised K for every sequence and side, :func:`motionhint.splits.monodepth2_intrinsics`).
+    """
 
     def __init__(self, root: str | Path, sequences: Sequence[str], height: int, width: int, augment: bool,
                  cache: bool | str = False, side: int = 2, frame_ids: Sequence[int] = (-1, 0, 1),
-                 seed: int = 0):
+                 seed: int = 0, split_file: str | Path | None = None, intrinsics: str = "calib"):
         from motionhint.kitti import KittiOdometry
+        from motionhint.splits import INTRINSICS, SIDE_LETTERS, monodepth2_intrinsics, read_split_file
 
         if cache not in (False, True, "memory"):
             raise DatasetError(f"cache must be false, true or 'memory', got {cache!r}", root)
@@ -226,6 +245,8 @@ class TripletDataset(Dataset):
             raise DatasetError(f"image size must be positive, got {height}x{width}", root)
         if not sequences:
             raise DatasetError("no sequences listed", root)
+        if intrinsics not in INTRINSICS:
+            raise DatasetError(f"intrinsics must be one of {', '.join(INTRINSICS)}, got {intrinsics!r}", root)
         self.root = Path(root)
         self.height = int(height)
         self.width = int(width)
@@ -235,47 +256,100 @@ class TripletDataset(Dataset):
         self.frame_ids = ids
         self.seed = int(seed)
         self.epoch = 0
+        self.intrinsics_mode = intrinsics
+        self.split = read_split_file(split_file) if split_file is not None else None
 
         kitti = KittiOdometry(self.root)
         self.sequences: list[str] = []
         self.sequence_numbers: list[int] = []
-        self._paths: list[list[str]] = []          # per sequence, one path per frame
-        self._offsets: list[int] = []              # first global frame id of each sequence
-        Ks, samples = [], []
-        total = 0
-        lo, hi = -min(ids), max(ids)
-        for si, name in enumerate(sequences):
+        seqs: dict[int, Any] = {}
+        for name in sequences:
             name = str(name)
             try:
                 number = int(name)
             except ValueError:
                 raise DatasetError(f"sequence name '{name}' is not a number", self.root / "sequences") from None
-            seq = kitti.sequence(name)
-            n = int(seq.num_frames)
-            paths = [str(seq.image_path(i, side=self.side)) for i in range(n)]
+            seqs[number] = kitti.sequence(name)
+            self.sequences.append(name)
+            self.sequence_numbers.append(number)
+        lo, hi = -min(ids), max(ids)
+        if self.split is None:
+            store_keys = [(number, self.side) for number in self.sequence_numbers]
+        else:
+            sp = self.split
+            unknown = np.flatnonzero(~np.isin(sp.sequence, self.sequence_numbers))
+            if unknown.size:
+                i = int(unknown[0])
+                raise DatasetError(f"the split lists sequence {int(sp.sequence[i]):02d}, which is not one of the "
+                                   f"training sequences {self.sequences}", sp.path, int(sp.line[i]))
+            empty = [n for n in self.sequences if int(n) not in set(sp.sequence.tolist())]
+            if empty:
+                raise DatasetError(f"the split has no sample of training sequence(s) {', '.join(empty)}", sp.path)
+            store_keys = sp.stores()
+        self.stores: list[tuple[int, int]] = list(store_keys)
+        self._paths: list[list[str]] = []          # per store, one path per frame
+        self._offsets: list[int] = []              # first global frame id of each store
+        Ks, samples = [], []
+        total = 0
+        for key in self.stores:
+            number, cam = key
+            seq = seqs[number]
+            n = int(seq.num_frames_of(cam))
+            paths = [str(seq.image_path(i, side=cam)) for i in range(n)]
             missing = next((p for p in paths if not os.path.exists(p)), None)
             if missing is not None:
                 raise DatasetError("image file is missing", missing)
-            K = np.asarray(seq.intrinsics(self.height, self.width), dtype=np.float64)
+            if intrinsics == "monodepth2":
+                K = monodepth2_intrinsics(self.height, self.width)
+            else:
+                K = np.asarray(seq.intrinsics(self.height, self.width, side=cam), dtype=np.float64)
             if K.shape != (3, 3) or not np.all(np.isfinite(K)) or abs(np.linalg.det(K)) < 1e-12:
-                raise DatasetError(f"bad camera matrix for sequence {name}: {K.tolist()}", self.root / "sequences" / name)
-            self.sequences.append(name)
-            self.sequence_numbers.append(number)
+                raise DatasetError(f"bad camera matrix for sequence {seq.name}, camera {cam}: {K.tolist()}",
+                                   seq.path)
             self._paths.append(paths)
             self._offsets.append(total)
             Ks.append(K)
-            for t in range(lo, n - hi):
-                samples.append((si, t))
+            if self.split is None:
+                for t in range(lo, n - hi):
+                    samples.append((len(self._paths) - 1, t))
             total += n
+        if self.split is not None:
+            sp = self.split
+            index = {key: i for i, key in enumerate(self.stores)}
+            for seq_no, t, cam, line in zip(sp.sequence.tolist(), sp.frame.tolist(), sp.side.tolist(),
+                                            sp.line.tolist()):
+                si = index[(seq_no, cam)]
+                n = len(self._paths[si])
+                if t - lo < 0 or t + hi >= n:
+                    raise DatasetError(f"frame {t} of sequence {seq_no:02d} ({SIDE_LETTERS[cam]}, image_{cam}) lacks "
+                                       f"its neighbours {[t + o for o in ids]}: the sequence has frames 0..{n - 1}",
+                                       sp.path, line)
+                samples.append((si, t))
         if not samples:
             raise DatasetError(f"no frame of {list(sequences)} has all neighbours {list(ids)}", self.root)
-        self.samples = np.asarray(samples, dtype=np.int64)   # [M, 2]: sequence index, target frame
-        self._K = np.stack(Ks)                                 # [S, 3, 3] float64
+        self.samples = np.asarray(samples, dtype=np.int64)   # [M, 2]: store index, target frame
+        self._K = np.stack(Ks)                                 # [S, 3, 3] float64, per store
         self._num_frames_total = total
         self._lazy: dict[tuple[int, int], np.ndarray] = {}
         self._store: np.ndarray | None = None
         if cache == "memory":
             self._store = self._build_store()
+
+    @property
+    def sides(self) -> list[int]:
+        """The camera sides the samples use, sorted."""
+        return sorted({cam for _, cam in self.stores})
+
+    def store_frames(self) -> dict[tuple[int, int], int]:
+        """``{(sequence, side): number of frames}`` of every store (the Pose Manager's sizes)."""
+        return {key: len(paths) for key, paths in zip(self.stores, self._paths)}
+
+    def store_targets(self) -> dict[tuple[int, int], np.ndarray]:
+        """``{(sequence, side): sorted target frames}``: which frames of each store are samples."""
+        out = {}
+        for si, key in enumerate(self.stores):
+            out[key] = np.sort(self.samples[self.samples[:, 0] == si, 1])
+        return out
 
     # -- frames -------------------------------------------------------------------------------------------------
     def _build_store(self) -> np.ndarray:
@@ -292,7 +366,7 @@ class TripletDataset(Dataset):
         return store
 
     def frame(self, si: int, f: int) -> np.ndarray:
-        """The resized uint8 RGB frame ``f`` of the ``si``-th listed sequence."""
+        """The resized uint8 RGB frame ``f`` of store ``si`` (the ``si``-th listed sequence without a split)."""
         if self._store is not None:
             return self._store[self._offsets[si] + f]
         if self.cache_mode is True:
@@ -339,12 +413,30 @@ class TripletDataset(Dataset):
             "images_aug": images_aug,
             "K": K32,
             "K_inv": K_inv,
-            "sequence": self.sequence_numbers[si],
+            "sequence": self.stores[si][0],
+            "side": self.stores[si][1],
             "frame": t,
             "flip": flip,
         }
 
     def describe(self) -> dict[str, Any]:
-        return {"root": str(self.root), "sequences": list(self.sequences), "samples": len(self),
-                "height": self.height, "width": self.width, "augment": self.augment,
-                "cache": self.cache_mode, "side": self.side, "frame_ids": list(self.frame_ids)}
+        out = {"root": str(self.root), "sequences": list(self.sequences), "samples": len(self),
+               "height": self.height, "width": self.width, "augment": self.augment,
+               "cache": self.cache_mode, "side": self.side, "frame_ids": list(self.frame_ids)}
+        if self.split is not None or self.intrinsics_mode != "calib":
+            out.update(split_file=None if self.split is None else str(self.split.path),
+                       split_digest=None if self.split is None else self.split.digest, sides=self.sides,
+                       intrinsics=self.intrinsics_mode)
+        return out
+
+
+def training_dataset(dataset: Any, system: str, height: int, width: int, *, augment: bool,
+                     cache: bool | str = False, seed: int = 0) -> TripletDataset:
+    """The training set of phases 1 and 3 from the ``dataset`` params section
+    (:class:`motionhint.shared_params.DatasetParams`): ``root``, ``train_sequences``, ``split_file`` and the
+    intrinsics of ``system`` (``dataset.intrinsics``, :func:`motionhint.splits.intrinsics_mode`)."""
+    from motionhint.splits import intrinsics_mode
+
+    return TripletDataset(dataset.root, list(dataset.train_sequences), height, width, augment=augment, cache=cache,
+                          seed=seed, split_file=dataset.split_file,
+                          intrinsics=intrinsics_mode(dataset.intrinsics, system))
