@@ -178,7 +178,7 @@ stages:
         - num_threads
         - dataset.root
         - dataset.train_sequences
-        - dataset.split_file              # issue 32: the split's samples and the camera matrices
+        - dataset.split_file              # the split's samples and the camera matrices
         - dataset.intrinsics
         - finetune.fill
         - finetune.predict_batch

@@ -13,10 +13,10 @@ dataset:
   root: data/synthetic
   train_sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08"]
   test_sequences: ["09", "10"]
-  # -- issue 32: the samples and the camera matrices (the paper profile sets both; docs/paper-profile.md) --
+  # -- the training samples and the camera matrices (the paper profile sets both; docs/paper-profile.md) --
   split_file: null        # MonoDepth2's <folder> <frame> <side> list (both cameras); null: every frame of camera 2
   intrinsics: null        # calib | monodepth2 | {monodepth2: ..., scdepth: ...}; null: each sequence's calib.txt
-  # -- end issue 32 --
+  # -- end of the training samples and camera matrices --
 
 # ---- synthesize: the embedded synthetic KITTI benchmark --------------------------------------------------------
 synthesize:

@@ -84,8 +84,9 @@ def tiny_image(frame: int, height: int, width: int, seed: int = 0) -> np.ndarray
 
 def build_kitti(base: Path, sequences: dict[str, int] | None = None, size: tuple[int, int] = (8, 24),
                 gt: tuple[str, ...] | None = None, depth: bool = False, ext: str = ".png",
-                root: Path | None = None) -> Path:
-    """A tiny dataset in KITTI odometry layout under ``base / "kitti"`` (or ``root``); see ``tmp_kitti``."""
+                root: Path | None = None, stereo: bool = False) -> Path:
+    """A tiny dataset in KITTI odometry layout under ``base / "kitti"`` (or ``root``); see ``tmp_kitti``.
+    ``stereo``: also camera 3 (``image_3``, other images than camera 2's)."""
     from motionhint import kitti
     from motionhint.trajectory import Trajectory, write_trajectory
 
@@ -97,6 +98,8 @@ def build_kitti(base: Path, sequences: dict[str, int] | None = None, size: tuple
         seq = root / "sequences" / name
         for i in range(n):
             kitti.write_image(seq / "image_2" / f"{i:06d}{ext}", tiny_image(i, h, w, seed=k))
+            if stereo:
+                kitti.write_image(seq / "image_3" / f"{i:06d}{ext}", tiny_image(i, h, w, seed=100 + k))
             if depth:
                 d = 1.0 + 0.01 * np.arange(h * w, dtype=np.float64).reshape(h, w) + 0.1 * i
                 d[0, 0] = 0.0
@@ -111,7 +114,8 @@ def build_kitti(base: Path, sequences: dict[str, int] | None = None, size: tuple
 
 @pytest.fixture
 def tmp_kitti(tmp_path: Path) -> Callable[..., Path]:
-    """Builder: ``tmp_kitti(sequences={"00": 5, "11": 3}, size=(8, 24), gt=("00",), depth=False, ext=".png")``
+    """Builder: ``tmp_kitti(sequences={"00": 5, "11": 3}, size=(8, 24), gt=("00",), depth=False, ext=".png",
+    stereo=False)``
     writes a dataset root (images, calib.txt, times.txt, poses/NN.txt for ``gt``) and returns it. A module- or
     session-scoped fixture that only reads its dataset calls ``build_kitti(tmp_path_factory.mktemp(...), ...)``."""
 

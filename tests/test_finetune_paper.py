@@ -436,9 +436,16 @@ def resolved_paper_values(params: dict) -> dict:
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.trainer import PretrainCommon, load_pretrain_settings
 
+    from motionhint.shared_params import shared_params
+    from motionhint.splits import intrinsics_mode
+
+    ds = shared_params(params, "dataset").dataset
     out = {"dataset.train_sequences": params["dataset"]["train_sequences"],
            "dataset.test_sequences": params["dataset"]["test_sequences"],
-           "dataset.frame_ids": list(inspect.signature(TripletDataset).parameters["frame_ids"].default)}
+           "dataset.frame_ids": list(inspect.signature(TripletDataset).parameters["frame_ids"].default),
+           "dataset.split_file": ds.split_file}
+    for name in ("monodepth2", "scdepth"):
+        out[f"dataset.intrinsics.{name}"] = intrinsics_mode(ds.intrinsics, name)
     for name in ("monodepth2", "scdepth"):
         st = load_pretrain_settings(params, name)
         out[f"pretrain.{name}.height"], out[f"pretrain.{name}.width"] = st.height, st.width
@@ -491,7 +498,8 @@ def test_paper_profile_resolves_to_the_documented_numbers(tmp_path):
                 "finetune.mlra_normalise", "finetune.fill", "finetune.unlabelled", "dataset.frame_ids",
                 "pretrain.monodepth2.model.ssim_weight", "pretrain.monodepth2.model.smoothness_weight",
                 "pretrain.monodepth2.model.scales", "ppnet.model.seq_len", "ppnet.centre_index",
-                "pretrain.common.init_epochs", "ablations.monodepth2-no_centralization.centralize"}
+                "pretrain.common.init_epochs", "ablations.monodepth2-no_centralization.centralize",
+                "dataset.split_file", "dataset.intrinsics.monodepth2", "dataset.intrinsics.scdepth"}
     assert not required - set(table), f"missing from docs/paper-profile.md: {sorted(required - set(table))}"
     unknown = sorted(set(table) - set(resolved))
     assert not unknown, f"docs/paper-profile.md lists keys nothing resolves: {unknown}"
@@ -501,6 +509,8 @@ def test_paper_profile_resolves_to_the_documented_numbers(tmp_path):
     # and the profile is not the default: the same check on params.yaml as committed fails
     default = resolved_paper_values(load_params(ROOT / "params.yaml"))
     assert default["finetune.train.lr"] != table["finetune.train.lr"]
+    # the default trains on every frame of camera 2 with each sequence's calib.txt
+    assert default["dataset.split_file"] is None and default["dataset.intrinsics.monodepth2"] == "calib"
 
 
 # --------------------------------------------------------------------------------------------------------------
