@@ -110,6 +110,90 @@ def test_skip_mode_drops_a_batch_without_labels(tmp_kitti):
     torch.testing.assert_close(total, 0.5 * out.loss)
 
 
+def test_skip_mode_uses_the_mean_of_the_labelled_samples_own_losses_in_every_batch(tmp_kitti):
+    """One definition of L_origin with ``unlabelled: skip``: the mean of the labelled samples' own losses (the
+    authors' get_total_loss), for a fully labelled batch as for a partly labelled one. SC-Depth's batch-pooled
+    masked means differ from it; MonoDepth2's pooled loss is the same mean."""
+    from test_finetune import confident_ppnet, random_motions, tiny_batch
+
+    root = tmp_kitti({"00": 30}, size=(S, S))
+    pm = PoseManager({(0, 2): 30})
+    pm.set_motions(0, random_motions(29, seed=7), np.full(29, 1.0))
+    row = AblationConfig(system="scdepth", ppnet="unpaired")
+    full = tiny_batch(root, [22, 23, 25])                 # every sample has a label
+    part = tiny_batch(root, [5, 22, 25])                  # the first has none
+    for batch in (full, part):            # a standing camera in the last sample: SC-Depth's auto-mask keeps few
+        for key in ("images", "images_aug"):                # of its pixels, so its valid-pixel count differs
+            batch[key][2] = batch[key][2, 1:2].expand(3, -1, -1, -1).clone()
+    for name in ("scdepth", "monodepth2"):
+        system = _system(name, size=(S, S))
+        for batch, labelled in ((full, [0, 1, 2]), (part, [1, 2])):
+            mh = MotionHint(row, pm, MLRA(samples=1000), ppnet=confident_ppnet(), unlabelled="skip")
+            out = system(batch)
+            total, logs = mh.loss_hook(batch, out, 0)
+            own = float(out.sample_losses[labelled].detach().mean())
+            assert logs["loss_origin"] == pytest.approx(own, rel=1e-6), name
+            assert float(total.detach()) == pytest.approx(0.5 * own + 0.5 * logs["loss_motion"], rel=1e-6)
+            if name == "scdepth" and len(labelled) == 3:     # the pooled loss is another number there
+                pooled = float(out.loss.detach())
+                assert abs(pooled - own) > 1e-3 * own, (pooled, own)
+
+
+def test_authors_convention_compares_the_next_pair_as_matrices():
+    from motionhint import geometry as geo
+    from motionhint.finetune.pseudo_labels import invert_motions, pair_errors, pair_errors_authors
+
+    rng = np.random.default_rng(3)
+    L = np.zeros((5, 6))
+    L[:, 2] = 1.0 + 0.1 * rng.standard_normal(5)
+    L[:, :2] = 0.05 * rng.standard_normal((5, 2))
+    L[:, 3:] = 0.03 * rng.standard_normal((5, 3))
+    P = L + 0.01 * rng.standard_normal((5, 6))
+    inv = lambda v: geo.se3_to_vec(geo.invert_se3(geo.vec_to_se3(v)))          # noqa: E731
+    Lt, Pt = torch.tensor(L), torch.tensor(P, requires_grad=True)
+    np.testing.assert_allclose(invert_motions(Pt).detach().numpy(), inv(P), atol=1e-12)
+    c, gate = torch.full((5,), 0.9, dtype=torch.float64), torch.tensor([True, True, False, True, True])
+    theirs = pair_errors_authors(Lt, Pt, c, gate)
+    expect = np.where(gate.numpy(), 0.9 * np.linalg.norm(inv(L) - inv(P), axis=1), 0.0)
+    np.testing.assert_allclose(theirs.detach().numpy(), expect, rtol=1e-10)
+    ours = pair_errors(Lt, Pt, c, gate).detach().numpy()
+    assert not np.allclose(ours, expect, rtol=1e-6)                 # the translations differ (second order)
+    # the rotation parts are the same in both conventions
+    np.testing.assert_allclose(np.linalg.norm(inv(L)[:, 3:] - inv(P)[:, 3:], axis=1),
+                               np.linalg.norm(L[:, 3:] - P[:, 3:], axis=1), rtol=1e-10)
+    theirs.sum().backward()
+    assert torch.isfinite(Pt.grad).all() and Pt.grad[2].abs().sum() == 0
+
+
+def test_motion_hint_uses_the_authors_convention_for_the_next_pair_only(tmp_kitti):
+    from test_finetune import confident_ppnet, random_motions, tiny_batch
+
+    from motionhint.finetune.pseudo_labels import invert_motions
+
+    root = tmp_kitti({"00": 30}, size=(S, S))
+    system = _system(size=(S, S))
+    pm = PoseManager({(0, 2): 30})
+    pm.set_motions(0, random_motions(29, seed=7), np.full(29, 1.0))
+    row = AblationConfig(system="monodepth2", ppnet="unpaired")
+    batch = tiny_batch(root, [22, 25])
+    out = system(batch)
+    res = {}
+    for conv in ("project", "authors"):
+        mh = MotionHint(row, pm, MLRA(samples=1000), ppnet=confident_ppnet(), motion_convention=conv)
+        res[conv] = mh.loss_hook(batch, out, 0)[1]["loss_motion"]
+        label, conf, valid = mh.labels(np.array([0, 0, 0, 0]), np.array([22, 25, 23, 26]))
+    assert valid.all()
+    lab = torch.tensor(label, dtype=out.rel_prev.dtype)
+    c = torch.tensor(conf, dtype=out.rel_prev.dtype)
+    prev = c[:2] * torch.linalg.vector_norm(lab[:2] - out.rel_prev, dim=1)
+    nxt = c[2:] * torch.linalg.vector_norm(invert_motions(lab[2:]) - invert_motions(out.rel_next), dim=1)
+    sw = out.source_weights
+    expect = float((sw[:, 0] * prev + sw[:, 1] * nxt).mean())
+    assert res["authors"] == pytest.approx(expect, rel=1e-5) and res["authors"] != res["project"]
+    with pytest.raises(ValueError, match="motion_convention"):
+        MotionHint(row, pm, MLRA(), ppnet=confident_ppnet(), motion_convention="inverse")
+
+
 # --------------------------------------------------------------------------------------------------------------
 # item 4: MLRA as the authors' scripts run it
 # --------------------------------------------------------------------------------------------------------------
@@ -499,7 +583,8 @@ def test_paper_profile_resolves_to_the_documented_numbers(tmp_path):
                 "pretrain.monodepth2.model.ssim_weight", "pretrain.monodepth2.model.smoothness_weight",
                 "pretrain.monodepth2.model.scales", "ppnet.model.seq_len", "ppnet.centre_index",
                 "pretrain.common.init_epochs", "ablations.monodepth2-no_centralization.centralize",
-                "dataset.split_file", "dataset.intrinsics.monodepth2", "dataset.intrinsics.scdepth"}
+                "dataset.split_file", "dataset.intrinsics.monodepth2", "dataset.intrinsics.scdepth",
+                "finetune.motion_convention"}
     assert not required - set(table), f"missing from docs/paper-profile.md: {sorted(required - set(table))}"
     unknown = sorted(set(table) - set(resolved))
     assert not unknown, f"docs/paper-profile.md lists keys nothing resolves: {unknown}"

@@ -21,6 +21,7 @@ finetune:
   cache: true
   fill: forward
   unlabelled: skip
+  motion_convention: authors    # the pair t -> t+1 compared as the pose network's matrices (get_weak_supervision)
   predict_batch: 16
   depth_stride: 1
   mlra_samples: 1250

@@ -29,7 +29,10 @@ Conventions
   rotation part of the error is the same in both conventions (the axis-angle of an inverse is the negated
   vector); the translation parts differ only by the rotation of the translation (``-R^T t``), a second-order
   difference for the few-degree rotations between consecutive frames. One convention for both sources keeps
-  the two errors comparable and the code free of per-system special cases.
+  the two errors comparable and the code free of per-system special cases. ``finetune.motion_convention:
+  authors`` (the paper profile) compares the +1 pair as the authors do, ``|| se(L^-1) - se(P^-1) ||``
+  (:func:`~motionhint.finetune.pseudo_labels.pair_errors_authors`); ``bench/motion_convention.py`` measures the
+  gap (docs/paper-profile.md).
 * **Flipped samples** (``batch["flip"]``): a horizontally mirrored image pair sees the mirrored motion
   ``S rel S`` with ``S = diag(-1, 1, 1)``, whose 6-vector is ``[-tx, ty, tz, rx, -ry, -rz]``
   (:func:`~motionhint.finetune.vectors.mirror`). There is one store per (sequence, camera side); a flipped sample's

@@ -13,7 +13,7 @@ from motionhint.finetune.options import AblationConfig
 from motionhint.finetune.pose_manager import PoseManager
 from motionhint.finetune.pseudo_labels import (CV_CONFIDENCE, combine_sources, confidence_from_uncertainty,
                                               constant_velocity_labels, ground_truth_labels, gt_target_in_centre,
-                                              label_gate, pair_errors)
+                                              label_gate, pair_errors, pair_errors_authors)
 from motionhint.finetune.vectors import MIRROR, WINDOW, as_numpy
 
 __all__ = ["MotionHint", "LOG_KEYS"]
@@ -43,10 +43,17 @@ class MotionHint:
     ``steps_per_epoch``: the trainer's steps per epoch, so that MLRA knows the epoch of a step (its lambda
     schedule); None = every step is in epoch 0.
 
+    ``motion_convention``: ``project`` compares both pairs' labels and predictions as motions ``rel``;
+    ``authors`` compares the pair t -> t+1 as the inverse motions (the pose network's matrices, as the authors'
+    trainer does; the pair t-1 -> t is the same in both).
+
     ``unlabelled="keep"``: ``L_origin = output.loss`` over the whole batch and ``L_motion`` the batch mean of
     the per-sample motion losses (0 for unlabelled samples); MLRA counts every sample. ``"skip"``: both terms
     are means over the labelled samples only (``output.sample_losses``, the differentiable per-sample original
-    loss; a fully labelled batch uses ``output.loss`` itself) and MLRA counts only those; for a batch without
+    loss, for a fully labelled batch as for a partly labelled one: the authors' ``get_total_loss`` averages the
+    labelled samples' own losses, and MLRA's statistics then hold one kind of value; for MonoDepth2 the
+    batch-pooled ``output.loss`` is the same mean, for SC-Depth's pooled masked means it is not) and MLRA counts
+    only those; for a batch without
     any label the hook returns ``None``, so the shared trainer skips it altogether (no ``zero_grad``, no
     backward, no optimizer step: Adam's moments stay where they are), as the authors' script does; the Pose
     Manager still takes its predictions, and ``history["skipped"]`` / ``summary()["skipped_batches"]`` count it.
@@ -54,10 +61,14 @@ class MotionHint:
 
     def __init__(self, ablation: AblationConfig, pose_manager: PoseManager | None, mlra: MLRA,
                  ppnet: Any = None, centralize: Any = True, gt_poses: Mapping[int, np.ndarray] | None = None,
-                 side: int = 2, unlabelled: str = "keep", steps_per_epoch: int | None = None):
+                 side: int = 2, unlabelled: str = "keep", steps_per_epoch: int | None = None,
+                 motion_convention: str = "project"):
         if unlabelled not in ("keep", "skip"):
             raise ValueError(f"MotionHint: unlabelled must be 'keep' or 'skip', got {unlabelled!r}")
+        if motion_convention not in ("project", "authors"):
+            raise ValueError(f"MotionHint: motion_convention must be 'project' or 'authors', got {motion_convention!r}")
         self.unlabelled = unlabelled
+        self.motion_convention = motion_convention
         self.steps_per_epoch = None if steps_per_epoch is None else max(1, int(steps_per_epoch))
         self.ablation = ablation
         self.pm = pose_manager
@@ -170,7 +181,9 @@ class MotionHint:
         packed = packed.to(device=pred.device, dtype=pred.dtype)
         label_t, conf_t, gate_t = packed[:, :6], packed[:, 6], packed[:, 7] > 0.5
         err_prev = pair_errors(label_t[:b], output.rel_prev, conf_t[:b], gate_t[:b])
-        err_next = pair_errors(label_t[b:], output.rel_next, conf_t[b:], gate_t[b:])
+        # the pair t -> t+1: as motions (project) or as the pose network's matrices rel^-1 (the authors')
+        next_errors = pair_errors_authors if self.motion_convention == "authors" else pair_errors
+        err_next = next_errors(label_t[b:], output.rel_next, conf_t[b:], gate_t[b:])
         per_sample = combine_sources(err_prev, err_next, output.source_weights)
         has_label = gate[:b] | gate[b:]
         n_lab = int(has_label.sum())
@@ -188,7 +201,7 @@ class MotionHint:
                     "mean_confidence": float(conf[valid].mean()) if valid.any() else nan, "motion_loss_share": 0.0}
             self._record(step, logs, skipped=True)
             return None, logs
-        if self.unlabelled == "keep" or n_lab == b:
+        if self.unlabelled == "keep":
             motion = per_sample.mean()
             counted = [b, n_lab]
         else:

@@ -96,7 +96,10 @@ class FinetuneConfig:
     loss +inf (cheaper; any training sample then overwrites them). ``unlabelled``: what happens to a sample
     without a motion label: ``keep`` its original loss (rows then differ from the baseline only by the motion
     term) or ``skip`` it altogether (the paper: "If not, we skip this training sample"; the authors' script),
-    see :class:`~motionhint.finetune.objective.MotionHint`. The fill itself is the DVC stage ``fill@<system>``
+    see :class:`~motionhint.finetune.objective.MotionHint`. ``motion_convention``: how the pair t -> t+1's label
+    and prediction are compared, ``project`` (as motions ``rel``, like the pair t-1 -> t) or ``authors`` (as the
+    pose network's matrices ``rel^-1``, the authors' ``get_weak_supervision``;
+    :func:`~motionhint.finetune.pseudo_labels.pair_errors_authors`). The fill itself is the DVC stage ``fill@<system>``
     (:class:`~motionhint.finetune.fill.FillConfig` reads ``fill`` and ``predict_batch``), shared by the rows of a
     system. ``predict_batch``: batch size of the fill pass and of the test-sequence inference; ``depth_stride``: the
     test-sequence depth maps are written for every ``depth_stride``-th frame (``frames`` in the archive says
@@ -117,6 +120,7 @@ class FinetuneConfig:
     cache: Any = "memory"
     fill: Literal["forward", "pose"] = "forward"
     unlabelled: Literal["keep", "skip"] = "keep"
+    motion_convention: Literal["project", "authors"] = "project"
     predict_batch: int = 8
     depth_stride: int = 1
     mlra_samples: int = 1250

@@ -10,7 +10,8 @@ import numpy as np
 from motionhint.finetune.vectors import CENTRE, WINDOW, as_numpy
 
 __all__ = ["centred_last_pose", "gt_target_in_centre", "ground_truth_labels", "constant_velocity_labels",
-           "CV_CONFIDENCE", "confidence_from_uncertainty", "label_gate", "pair_errors", "combine_sources"]
+           "CV_CONFIDENCE", "confidence_from_uncertainty", "label_gate", "pair_errors", "pair_errors_authors",
+           "invert_motions", "combine_sources"]
 
 CV_CONFIDENCE = 1.0  # the constant-velocity hint's fixed confidence: every full-window pair passes any threshold < 1
 
@@ -114,6 +115,27 @@ def pair_errors(label: Any, pred: Any, confidence: Any, gate: Any) -> Any:
     c = torch.as_tensor(confidence, dtype=pred.dtype, device=pred.device)
     diff = torch.where(gate[:, None], label - pred, torch.zeros_like(pred))
     return torch.where(gate, c * torch.linalg.vector_norm(diff, dim=-1), torch.zeros_like(c))
+
+
+def invert_motions(v: Any) -> Any:
+    """The inverse motions of 6-vectors ``[..., 6]`` (``[t, r] -> [-R(r)^T t, -r]``), differentiable."""
+    import torch
+
+    from motionhint.geometry import axis_angle_to_matrix_torch
+
+    R = axis_angle_to_matrix_torch(v[..., 3:])
+    t = -(R.transpose(-1, -2) @ v[..., :3, None])[..., 0]
+    return torch.cat([t, -v[..., 3:]], -1)
+
+
+def pair_errors_authors(label: Any, pred: Any, confidence: Any, gate: Any) -> Any:
+    """:func:`pair_errors` of the inverse motions, ``c * || se(L^-1) - se(P^-1) ||``: the authors' error of the
+    pair t -> t+1, which they compare as the pose network's matrices ``M = rel^-1`` (trainer
+    ``get_weak_supervision``); measured against the project's form by ``bench/motion_convention.py``."""
+    import torch
+
+    label = torch.as_tensor(label, dtype=pred.dtype, device=pred.device)
+    return pair_errors(invert_motions(label), invert_motions(pred), confidence, gate)
 
 
 def combine_sources(err_prev: Any, err_next: Any, source_weights: Any) -> Any:

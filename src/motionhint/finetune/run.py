@@ -67,7 +67,8 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
                                         train_cfg.max_steps_per_epoch).steps_per_epoch
     mh = MotionHint(ablation, pm, cfg.make_mlra(ablation),
                     ppnet=ppnet if ablation.label_source == "ppnet" else None, centralize=centralize,
-                    gt_poses=gt_poses, side=side, unlabelled=cfg.unlabelled, steps_per_epoch=steps_per_epoch)
+                    gt_poses=gt_poses, side=side, unlabelled=cfg.unlabelled, steps_per_epoch=steps_per_epoch,
+                    motion_convention=cfg.motion_convention)
     t1 = time.perf_counter()
     train_history = train(system, dataset, train_cfg, out_dir=out_dir, resume_dir=resume_dir,
                           device=device, tracker=tracker, loss_hook=mh.loss_hook, step_callback=mh.step_callback,
