@@ -125,7 +125,7 @@ def test_skip_mode_uses_the_mean_of_the_labelled_samples_own_losses_in_every_bat
     for batch in (full, part):            # a standing camera in the last sample: SC-Depth's auto-mask keeps few
         for key in ("images", "images_aug"):                # of its pixels, so its valid-pixel count differs
             batch[key][2] = batch[key][2, 1:2].expand(3, -1, -1, -1).clone()
-    for name in ("scdepth", "monodepth2"):
+    for name in ("scdepth", "monodepth2"):      # MonoDepth2's pooled loss is the same mean, SC-Depth's is not
         system = _system(name, size=(S, S))
         for batch, labelled in ((full, [0, 1, 2]), (part, [1, 2])):
             mh = MotionHint(row, pm, MLRA(samples=1000), ppnet=confident_ppnet(), unlabelled="skip")

@@ -177,21 +177,16 @@ def test_paper_training_set_has_the_split_samples_both_sides_and_its_holes(fixtu
     pm = PoseManager.for_dataset(ds)
     assert pm.keys() == sorted(TRAIN)
     assert [pm.num_frames(s, c) for s, c in pm.keys()] == [34, 34, 8, 8]
-    # the authors' fill: a forward pass over the training samples; the unlisted frames leave holes
+    # a fill (the pose network over the entries the samples write; test_forward_fill_leaves_the_same_holes runs
+    # the paper profile's full forward pass): the unlisted frames leave holes
     torch.manual_seed(0)
     system = build_system("monodepth2", SystemConfig(height=S, width=S))
-    stats = make_fill(pm, system, ds, FillConfig("forward", 16), "cpu")
-    assert stats["entries_written"] > 0
+    stats = make_fill(pm, system, ds, FillConfig("pose", 16), "cpu")
+    assert stats["entries_written"] == sum(int(_expected_filled(k).sum()) for k in TRAIN)
     for key in TRAIN:
         np.testing.assert_array_equal(pm.filled(*key), _expected_filled(key), err_msg=str(key))
         holes = np.flatnonzero(~pm.filled(*key)[1:]) + 1
         assert holes.tolist() == HOLES[key], key
-        assert np.isfinite(pm.losses(*key)[pm.filled(*key)]).all()
-    # the cheaper pose fill writes the same entries
-    pose_pm = PoseManager.for_dataset(ds)
-    make_fill(pose_pm, system, ds, FillConfig("pose", 16), "cpu")
-    for key in TRAIN:
-        np.testing.assert_array_equal(pose_pm.filled(*key), pm.filled(*key), err_msg=str(key))
     # a window crossing the hole at entry 9 of (00, l) gets no label; the same frames on the right camera do
     from test_finetune import confident_ppnet
 
@@ -225,6 +220,28 @@ def test_paper_training_set_has_the_split_samples_both_sides_and_its_holes(fixtu
     mh.step_callback(batch, out, 0)
     changed = {k: np.flatnonzero(pm.losses(*k) != before[k]).tolist() for k in TRAIN}
     assert changed == {(0, 2): [24, 25, 30, 31], (0, 3): [24, 25], (1, 2): [], (1, 3): []}
+
+
+@pytest.mark.slow
+def test_forward_fill_leaves_the_same_holes(fixture_kitti, tmp_path):
+    """The authors' fill, a forward pass of the model over the training samples (both cameras, each written into
+    its side's store with its loss), writes exactly the entries the samples cover."""
+    from motionhint.finetune.fill import FillConfig, make_fill
+    from motionhint.ssmvo.data import training_dataset
+    from motionhint.ssmvo.systems import SystemConfig, build_system
+
+    root, train, _ = fixture_kitti
+    ds = training_dataset(paper_dataset_section(tmp_path, root, train), "monodepth2", S, S, augment=True,
+                          cache=True)
+    torch.manual_seed(0)
+    system = build_system("monodepth2", SystemConfig(height=S, width=S))
+    pm = PoseManager.for_dataset(ds)
+    stats = make_fill(pm, system, ds, FillConfig("forward", 16), "cpu")
+    assert stats["entries_written"] >= sum(int(_expected_filled(k).sum()) for k in TRAIN)
+    for key in TRAIN:
+        np.testing.assert_array_equal(pm.filled(*key), _expected_filled(key), err_msg=str(key))
+        assert (np.flatnonzero(~pm.filled(*key)[1:]) + 1).tolist() == HOLES[key], key
+        assert np.isfinite(pm.losses(*key)[pm.filled(*key)]).all()
 
 
 def test_intrinsics_monodepth2_for_monodepth2_and_calib_for_scdepth(fixture_kitti, tmp_path):
