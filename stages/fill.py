@@ -1,10 +1,10 @@
 """DVC stage fill@<system>: the Pose Manager fill shared by the motion-loss fine-tunes of one system.
 
 Reads params.yaml (``device``, ``num_threads``, ``dataset.root``, ``dataset.train_sequences``,
-``dataset.split_file``, ``dataset.intrinsics``, ``finetune.fill``, ``finetune.predict_batch``) and the pre-trained system models/pretrain/<system>/, runs one
-pass of it over the training sequences (``fill: pose``: the pose network over every consecutive pair;
-``forward``: the full forward pass, each entry with its photometric loss) and writes models/fill/<system>/
-atomically:
+``dataset.split_file``, ``dataset.intrinsics``, ``finetune.fill``, ``finetune.predict_batch``) and the pre-trained
+system models/pretrain/<system>/, runs one pass of it over the training samples (``fill: pose``: the pose network
+over every consecutive pair the samples cover; ``forward``: the full forward pass, each entry with its photometric
+loss) and writes models/fill/<system>/ atomically:
 
 - ``pose_manager.npz``: the Pose Manager's arrays (``<seq>_<side>_rel|loss|filled``) and the fill's statistics;
 - ``fill.json``: what the fill was made from (system, pre-trained files' digest, sequences, image size, fill

@@ -38,8 +38,8 @@ from torch.utils.data import Dataset
 
 from motionhint.errors import DatasetError
 
-__all__ = ["TripletDataset", "training_dataset", "load_image_resized", "color_jitter", "JitterParams", "draw_augmentation",
-           "flip_intrinsics", "worker_init", "prepare_fork", "sample_generator"]
+__all__ = ["TripletDataset", "training_dataset", "load_image_resized", "color_jitter", "JitterParams",
+           "draw_augmentation", "flip_intrinsics", "worker_init", "prepare_fork", "sample_generator"]
 
 BRIGHTNESS = 0.2
 CONTRAST = 0.2
