@@ -317,6 +317,7 @@ stages:
         - src/motionhint/shared_params.py
         - src/motionhint/reporting.py
         - src/motionhint/seeds.py
+        - src/motionhint/verdict.py
         - src/motionhint/paper_numbers.yaml
         - src/motionhint/config.py
         - src/motionhint/fileio.py
@@ -340,6 +341,7 @@ stages:
         - metrics/finetune/${item.v9}.json
       params:
         - report
+        - ablations                      # which row is a baseline, a PPnet or a constant-velocity hint row
         - dataset.root                   # the tables' caption names the data, the sequences and the alignment
         - dataset.test_sequences
         - evaluate.align
@@ -358,6 +360,7 @@ stages:
       - src/motionhint/plots.py
       - src/motionhint/seeds.py
       - src/motionhint/reporting.py
+      - src/motionhint/verdict.py
       - src/motionhint/evaluation.py
       - src/motionhint/geometry.py
       - src/motionhint/kitti.py
@@ -370,10 +373,46 @@ stages:
       - models/finetune/scdepth-baseline
       - models/finetune/scdepth-unpaired
       - ${dataset.root}
+      # the verdict over seeds (reports/verdict.md, the forest plot, the gain scatter): every row of report.tables
+      - metrics/eval/monodepth2-baseline.json
+      - metrics/eval/monodepth2-ground_truth.json
+      - metrics/eval/monodepth2-paired.json
+      - metrics/eval/monodepth2-unpaired.json
+      - metrics/eval/scdepth-baseline.json
+      - metrics/eval/scdepth-ground_truth.json
+      - metrics/eval/scdepth-paired.json
+      - metrics/eval/scdepth-unpaired.json
+      - metrics/eval/scdepth-cv_hint.json
+      - metrics/eval/monodepth2-no_centralization.json
+      - metrics/eval/monodepth2-no_scale_aug.json
+      - metrics/eval/monodepth2-no_uncertainty.json
+      - metrics/eval/monodepth2-no_threshold.json
+      - metrics/eval/monodepth2-no_ppnet.json
+      - metrics/eval/monodepth2-no_mlra.json
+      - metrics/eval/monodepth2-cv_hint.json
+      - metrics/finetune/monodepth2-baseline.json
+      - metrics/finetune/monodepth2-ground_truth.json
+      - metrics/finetune/monodepth2-paired.json
+      - metrics/finetune/monodepth2-unpaired.json
+      - metrics/finetune/scdepth-baseline.json
+      - metrics/finetune/scdepth-ground_truth.json
+      - metrics/finetune/scdepth-paired.json
+      - metrics/finetune/scdepth-unpaired.json
+      - metrics/finetune/scdepth-cv_hint.json
+      - metrics/finetune/monodepth2-no_centralization.json
+      - metrics/finetune/monodepth2-no_scale_aug.json
+      - metrics/finetune/monodepth2-no_uncertainty.json
+      - metrics/finetune/monodepth2-no_threshold.json
+      - metrics/finetune/monodepth2-no_ppnet.json
+      - metrics/finetune/monodepth2-no_mlra.json
+      - metrics/finetune/monodepth2-cv_hint.json
     params:
       - report.out
       - report.tables
       - report.profile
+      - report.metrics_dir
+      - report.finetune_metrics_dir
+      - ablations                    # which row is a baseline, a PPnet or a constant-velocity hint row
       - dataset.root
       - dataset.test_sequences
       - evaluate.align
@@ -381,6 +420,14 @@ stages:
       - reports/figures/fig1_trajectories.png:
           cache: false
       - reports/figures/training_curves.png:
+          cache: false
+      - reports/figures/forest_paired_changes.png:
+          cache: false
+      - reports/figures/gain_vs_labels.png:
+          cache: false
+      - reports/verdict.md:
+          cache: false
+      - reports/verdict.json:
           cache: false
       - reports/README.md:
           cache: false

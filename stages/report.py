@@ -2,6 +2,10 @@
 
 The Markdown table also shows, under the paper's numbers, what each row's fine-tune recorded about its labels
 (``report.finetune_metrics_dir``/<row>.json: labelled share, label / prediction error, MLRA's motion weight).
+With several fine-tuning seeds it also shows each row's paired change of the ATE against the same seed's baseline
+(and each PPnet row's against the constant-velocity hint row, where the table has one), its 95 % Student-t
+interval over seeds and the verdict (motionhint.verdict); which row is which comes from params
+``ablations``. The stage's MLflow run logs the paired changes as metrics.
 """
 
 from __future__ import annotations
@@ -30,9 +34,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> int:
     from motionhint.fileio import atomic_open
-    from motionhint.reporting import (build_table, diagnostics_markdown, load_finetune_records, load_table_inputs,
-                                      to_latex, to_markdown)
+    from motionhint.reporting import (build_table, diagnostics_markdown, load_finetune_records, load_seed_ates,
+                                      load_table_inputs, several_seeds, to_latex, to_markdown, verdict_latex,
+                                      verdict_markdown)
     from motionhint.tracking import stage_run
+    from motionhint.verdict import SUM, comparisons, row_roles
 
     params = load_params(args.params)
     shared = shared_params(params, "report", "dataset.root", "dataset.test_sequences")
@@ -41,6 +47,11 @@ def run(args: argparse.Namespace) -> int:
         raise MotionHintError(f"unknown table '{args.table}' (params report.tables has "
                               f"{', '.join(sorted(cfg.tables))})", args.params)
     rows = cfg.tables[args.table]
+    ablations = params.get("ablations") or {}
+    unknown = [r for r in rows if r not in ablations]
+    if unknown:
+        raise MotionHintError(f"report.tables.{args.table}: no ablations block for {', '.join(unknown)}", args.params)
+    roles = row_roles({r: {**block} for r, block in ablations.items()})   # every row's block (params: ablations)
     seqs, root = list(shared.dataset.test_sequences), shared.dataset.root
     kind = "the embedded synthetic benchmark" if "synthetic" in str(root) else "KITTI odometry"
     note = (f"Data: {kind} ({root}), test sequences {', '.join(seqs)}; profile '{cfg.profile}'; "
@@ -50,9 +61,14 @@ def run(args: argparse.Namespace) -> int:
         measured = load_table_inputs(Path(cfg.metrics_dir), rows)
         table = build_table(args.table, rows, measured, seqs)
         diag = diagnostics_markdown(table, load_finetune_records(Path(cfg.finetune_metrics_dir), rows))
+        seed_ates = load_seed_ates(Path(cfg.metrics_dir), rows)
+        comps = comparisons(rows, roles, seed_ates, seqs) if several_seeds(seed_ates) else []
+        labels = {r.key: r.label for r in table.rows}
+        paired = verdict_markdown(comps, seqs, labels)
         out = Path(cfg.out)
-        md = to_markdown(table, note) + ("\n" + diag if diag else "")
-        for suffix, text in ((".md", md), (".tex", to_latex(table, note))):
+        md = to_markdown(table, note) + ("\n" + paired if paired else "") + ("\n" + diag if diag else "")
+        tex = to_latex(table, note) + ("\n" + verdict_latex(comps, seqs, args.table, labels) if comps else "")
+        for suffix, text in ((".md", md), (".tex", tex)):
             with atomic_open(out / f"{args.table}{suffix}", "w", encoding="utf-8") as fh:
                 fh.write(text)
             tracker.log_artifact(out / f"{args.table}{suffix}", "reports")
@@ -62,7 +78,13 @@ def run(args: argparse.Namespace) -> int:
         tracker.log_metrics({**{f"{r.key}.{s}.{m}": v for r in table.rows for s in seqs
                             for m, v in zip(names, r.values.get(s) or []) if v is not None},
                          **{f"{r.key}.{s}.{m}_std": v for r in table.rows for s in seqs
-                            for m, v in zip(names, r.std.get(s) or []) if v is not None}})
+                            for m, v in zip(names, r.std.get(s) or []) if v is not None},
+                         **{f"paired.{c[SUM].row}.vs.{c[SUM].reference}.{q}.{k}": v for c in comps
+                            for q in (SUM, *seqs) for k, v in (("mean_pct", c[q].interval.mean),
+                                                               ("lo_pct", c[q].interval.lo),
+                                                               ("hi_pct", c[q].interval.hi))
+                            if v is not None}})
+
         print(md)
     return 0
 

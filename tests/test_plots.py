@@ -53,3 +53,32 @@ def test_figures_leave_global_matplotlib_state_alone(tmp_path):
     plots.save_figure(plots.trajectory_figure(np.zeros((3, 3)), np.ones((3, 3))), tmp_path / "t.png")
     after = dict(mpl.rcParams)
     assert {k for k in before if before[k] != after[k]} <= {"backend"}
+
+
+def test_forest_figure_draws_each_interval_and_zero(tmp_path):
+    entries = [{"label": "A", "system": "MonoDepth2", "mean": -10.0, "lo": -15.0, "hi": -5.0, "n": 5,
+                "verdict": "lower"},
+               {"label": "cv", "system": "MonoDepth2", "mean": 2.0, "lo": -3.0, "hi": 7.0, "n": 5, "cv": True},
+               {"label": "B", "system": "SC-Depth", "mean": 4.0, "lo": None, "hi": None, "n": 1}]
+    fig = plots.forest_figure([("against the baseline", entries), ("against cv", entries[:1])], "t")
+    ax = fig.axes[0]
+    assert [t.get_text() for t in ax.get_yticklabels()] == ["A", "cv", "B"]
+    # the error bars span [lo, hi]; zero is marked by a vertical line
+    segs = [c.get_segments()[0] for c in ax.collections if hasattr(c, "get_segments") and c.get_segments()]
+    spans = sorted((float(s[0][0]), float(s[1][0])) for s in segs)
+    assert spans == [(-15.0, -5.0), (-3.0, 7.0)]
+    assert any(np.allclose(ln.get_xdata(), 0.0) for ln in ax.get_lines())
+    texts = [t.get_text() for t in ax.texts]
+    assert "-10.0 [-15.0, -5.0]  n=5  lower" in texts and "+4.0  n=1" in texts
+    assert {t.get_text() for t in fig.legends[0].get_texts()} == {"MonoDepth2", "SC-Depth", "constant-velocity hint",
+                                                                 "one seed (no interval)"}
+    assert plots.save_figure(fig, tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_gain_scatter_places_every_fine_tune(tmp_path):
+    pts = [{"system": "MonoDepth2", "ratio": 0.9, "change": -20.0}, {"system": "MonoDepth2", "ratio": 1.1,
+           "change": 5.0}, {"system": "SC-Depth", "ratio": 1.0, "change": 3.0, "cv": True}]
+    fig = plots.gain_scatter_figure(pts)
+    offsets = np.concatenate([c.get_offsets() for c in fig.axes[0].collections])
+    np.testing.assert_allclose(sorted(map(tuple, offsets)), [(0.9, -20.0), (1.0, 3.0), (1.1, 5.0)])
+    assert plots.save_figure(plots.gain_scatter_figure([]), tmp_path / "empty.png").stat().st_size > 1000

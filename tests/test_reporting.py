@@ -100,3 +100,54 @@ def test_label_diagnostics_under_the_table(tmp_path):
         {"monodepth2-baseline": one["monodepth2-baseline"], "monodepth2-unpaired": None}
     with pytest.raises(FormatError, match="monodepth2-paired.json"):
         load_finetune_records(tmp_path, ["monodepth2-paired"])
+
+
+def _eval_record(per_seed):
+    """An evaluate stage's record of several seeds (only the figures the report reads)."""
+    seeds = {s: {"sequences": {q: _m(1.0, 1.0, a) for q, a in ates.items()}, "mean": {}, "pooled": {}}
+             for s, ates in per_seed.items()}
+    first = next(iter(seeds.values()))
+    return {"sequences": first["sequences"], "seeds": seeds, "over_seeds": {}}
+
+
+def test_paired_verdict_block(tmp_path):
+    from motionhint.reporting import (load_seed_ates, several_seeds, verdict_latex, verdict_markdown,
+                                      verdict_record)
+    from motionhint.verdict import comparisons, row_roles
+
+    rows = ["monodepth2-baseline", "monodepth2-unpaired", "monodepth2-cv_hint"]
+    offsets = {"0": 1.0, "1": 1.5, "2": 0.7}
+    # unpaired: exactly 20 % lower on every seed; cv hint: +10 / -10 / 0 % (no verdict)
+    ates = {"monodepth2-baseline": {s: {"09": 50 * f, "10": 30 * f} for s, f in offsets.items()},
+            "monodepth2-unpaired": {s: {"09": 40 * f, "10": 24 * f} for s, f in offsets.items()},
+            "monodepth2-cv_hint": {"0": {"09": 55.0, "10": 33.0}, "1": {"09": 67.5, "10": 40.5},
+                                   "2": {"09": 35.0, "10": 21.0}}}
+    for r, a in ates.items():
+        (tmp_path / f"{r}.json").write_text(json.dumps(_eval_record(a)))
+    seed_ates = load_seed_ates(tmp_path, rows + ["monodepth2-paired"])     # an absent row is left out
+    assert set(seed_ates) == set(rows) and seed_ates["monodepth2-unpaired"]["1"]["09"] == pytest.approx(60.0)
+    assert several_seeds(seed_ates)
+    roles = row_roles({"monodepth2-baseline": {"system": "monodepth2", "motion_loss": False},
+                       "monodepth2-unpaired": {"system": "monodepth2", "ppnet": "unpaired"},
+                       "monodepth2-cv_hint": {"system": "monodepth2", "label_source": "constant_velocity"}})
+    comps = comparisons(rows, roles, seed_ates, ["09", "10"])
+    md = verdict_markdown(comps, ["09", "10"])
+    lines = [line for line in md.splitlines() if line.startswith("| MonoDepth2")]
+    assert lines[0] == ("| MonoDepth2 + PPnet (Unpaired Pose) | MonoDepth2 (Baseline) | 3 | -20.0 % [-20.0, -20.0] "
+                        "| -20.0 % [-20.0, -20.0] | -20.0 % [-20.0, -20.0] | **lower** |")
+    # +10, +0, -10 over three seeds: mean 0, sd 10, 4.303 * 10 / sqrt(3) = 24.8
+    assert lines[1].endswith("| +0.0 % [-24.8, +24.8] | not distinguishable |")
+    assert lines[2].startswith("| MonoDepth2 + PPnet (Unpaired Pose) | MonoDepth2 + constant-velocity hint")
+    assert "Student-t" in md
+    tex = verdict_latex(comps, ["09", "10"], "table3")
+    assert r"\textbf{lower}" in tex and tex.count(r"\\") >= 4 and "tab:table3-paired" in tex
+    rec = verdict_record(comps, ["09", "10"])
+    assert rec["comparisons"][0]["sum"]["verdict"] == "lower" and rec["comparisons"][0]["sum"]["n"] == 3
+    # one seed: the records have no "seeds"; every row is under the seed "-", and no verdict block is made
+    (tmp_path / "one.json").write_text(json.dumps({"sequences": {"09": _m(1, 2, 3)}}))
+    assert load_seed_ates(tmp_path, ["one"]) == {"one": {"-": {"09": 3.0}}}
+    assert not several_seeds(load_seed_ates(tmp_path, ["one"]))
+    assert verdict_markdown([], ["09"]) == "" and verdict_latex([], ["09"], "t") == ""
+    (tmp_path / "bad.json").write_text(json.dumps({"sequences": {}, "seeds": {"0": {"mean": {}}}}))
+    with pytest.raises(FormatError, match=r"seeds\.0\.sequences"):
+        load_seed_ates(tmp_path, ["bad"])

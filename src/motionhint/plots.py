@@ -18,7 +18,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 __all__ = ["new_figure", "save_figure", "trajectory_figure", "segment_error_figure",
-           "trajectory_comparison_figure", "training_curves_figure", "predicted_positions", "prediction_figure"]
+           "trajectory_comparison_figure", "training_curves_figure", "predicted_positions", "prediction_figure",
+           "forest_figure", "gain_scatter_figure"]
 
 GT_COLOR = "#222222"
 PRED_COLOR = "#d62728"
@@ -198,6 +199,100 @@ def training_curves_figure(curves: Mapping[str, Mapping[str, Sequence[float]]], 
         fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 5), fontsize=7)
     if title:
         fig.suptitle(title)
+    return fig
+
+
+# --------------------------------------------------------------------------------------------------------------
+# The verdict over seeds: a forest plot of the paired changes, and the gain against the labels' accuracy
+# --------------------------------------------------------------------------------------------------------------
+
+SYSTEM_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd")
+CV_COLOR = "#ff7f0e"
+
+
+def forest_figure(panels: Sequence[tuple[str, Sequence[Mapping[str, Any]]]], title: str = "",
+                  xlabel: str = "paired change of the summed ATE (%)") -> Any:
+    """One panel per ``(heading, entries)``; an entry is ``{"label", "system", "mean", "lo", "hi", "n", "cv"}``
+    (``lo`` / ``hi`` None: one seed, a hollow point without an interval; ``cv``: the constant-velocity hint row,
+    drawn as an orange diamond). Rows are grouped by system (top to bottom in order of appearance), the verdict's
+    zero line is marked, and each row's right margin says ``mean [lo, hi], n`` and a ``verdict`` of lower / higher."""
+    n_rows = max([len(e) for _, e in panels] + [1])
+    fig = new_figure(7.2 * max(len(panels), 1), 0.9 + 0.36 * (n_rows + 2), dpi=110)
+    axes = fig.subplots(1, max(len(panels), 1), squeeze=False)[0]
+    legend: dict[str, Any] = {}
+    for ax, (heading, entries) in zip(axes, panels):
+        systems = list(dict.fromkeys(e["system"] for e in entries))
+        colors = {s: SYSTEM_COLORS[i % len(SYSTEM_COLORS)] for i, s in enumerate(systems)}
+        ys, labels, y = [], [], 0.0
+        for system in systems:
+            for e in (x for x in entries if x["system"] == system):
+                ys.append((y, e))
+                labels.append(e["label"])
+                y -= 1.0
+            y -= 0.6                                          # a gap between the systems
+        for yy, e in ys:
+            color = CV_COLOR if e.get("cv") else colors[e["system"]]
+            marker = "D" if e.get("cv") else "o"
+            if e.get("lo") is not None and e.get("hi") is not None:
+                ax.errorbar([e["mean"]], [yy], xerr=[[e["mean"] - e["lo"]], [e["hi"] - e["mean"]]],
+                            fmt=marker, color=color, ms=6, capsize=3, lw=1.6)
+            elif e.get("mean") is not None:
+                ax.plot([e["mean"]], [yy], marker, mfc="white", mec=color, ms=6)
+            if e.get("mean") is not None:
+                text = f"{e['mean']:+.1f}" + ("" if e.get("lo") is None else f" [{e['lo']:+.1f}, {e['hi']:+.1f}]") \
+                    + f"  n={e.get('n', 1)}" + (f"  {e['verdict']}" if e.get("verdict") in ("lower", "higher") else "")
+                ax.annotate(text, (1.0, yy), xycoords=("axes fraction", "data"), xytext=(4, 0),
+                            textcoords="offset points", va="center", fontsize=7, color="#333333")
+        ax.axvline(0.0, color="#222222", lw=1.0, ls="--", zorder=0)
+        ax.set_yticks([yy for yy, _ in ys], labels, fontsize=8)
+        for tick, (_, e) in zip(ax.get_yticklabels(), ys):
+            tick.set_color(CV_COLOR if e.get("cv") else colors[e["system"]])
+        if ys:
+            ax.set_ylim(min(yy for yy, _ in ys) - 0.8, 0.8)
+        ax.set_xlabel(xlabel, fontsize=9)
+        ax.set_title(heading, fontsize=10)
+        ax.grid(axis="x", alpha=0.3)
+        for s in systems:
+            legend.setdefault(s, ax.plot([], [], "o", color=colors[s], label=s)[0])
+        if any(e.get("cv") for _, e in ys):
+            legend.setdefault("cv", ax.plot([], [], "D", color=CV_COLOR, label="constant-velocity hint")[0])
+        if any(e.get("lo") is None and e.get("mean") is not None for _, e in ys):
+            legend.setdefault("one", ax.plot([], [], "o", mfc="white", mec="#555555",
+                                             label="one seed (no interval)")[0])
+    if legend:
+        fig.legend(handles=list(legend.values()), loc="outside lower center", ncol=len(legend), fontsize=8)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def gain_scatter_figure(points: Sequence[Mapping[str, Any]], title: str = "") -> Any:
+    """Every (row, seed) fine-tune: ``{"system", "ratio", "change", "cv"}``, its label / prediction error ratio
+    (x; below 1 the labels are more accurate than the predictions they correct) against its paired ATE change
+    (y; below 0 the fine-tune lowered the ATE against the same seed's baseline). Colour per system; the
+    constant-velocity hint rows as triangles."""
+    fig = new_figure(6.4, 4.8, dpi=110)
+    ax = fig.add_subplot(1, 1, 1)
+    systems = list(dict.fromkeys(p["system"] for p in points))
+    colors = {s: SYSTEM_COLORS[i % len(SYSTEM_COLORS)] for i, s in enumerate(systems)}
+    for system in systems:
+        for cv, marker, what in ((False, "o", "PPnet rows"), (True, "^", "constant-velocity hint")):
+            sel = [p for p in points if p["system"] == system and bool(p.get("cv")) == cv]
+            if sel:
+                ax.scatter([p["ratio"] for p in sel], [p["change"] for p in sel], marker=marker, s=26,
+                           color=colors[system], alpha=0.75, edgecolors="white", linewidths=0.5,
+                           label=f"{system}, {what}")
+    ax.axhline(0.0, color="#222222", lw=0.9, ls="--")
+    ax.axvline(1.0, color="#222222", lw=0.9, ls=":")
+    ax.set_xlabel("label / prediction error (translation RMSE ratio; < 1: labels better)", fontsize=9)
+    ax.set_ylabel("paired change of the summed ATE (%)", fontsize=9)
+    ax.grid(alpha=0.3)
+    if points:
+        ax.legend(loc="best", fontsize=7, framealpha=0.85)
+    else:
+        ax.text(0.5, 0.5, "no fine-tune recorded label diagnostics", ha="center", va="center",
+                transform=ax.transAxes)
+    ax.set_title(title or "Gain against label accuracy, every (row, seed) fine-tune", fontsize=10)
     return fig
 
 

@@ -12,6 +12,12 @@ overlap). With one seed the tables are as before.
 Additions. A row the paper's table does not list (e.g. ``monodepth2-cv_hint``, the constant-velocity hint) is
 shown after the paper's rows, labelled from :data:`ADDED_ROWS` and marked as an addition; it is not ranked
 (the ranks stay those among the paper's rows) and has no line in the paper's block.
+
+Paired verdicts. With several seeds the tables also carry, under the paper's block, each row's paired change of
+the ATE against the same seed's baseline (and each PPnet row's against the same seed's constant-velocity hint row,
+where the table holds it), with its 95 % Student-t interval over seeds and the verdict word the interval supports
+(:mod:`motionhint.verdict`; :func:`verdict_markdown`, :func:`verdict_latex`). The per-seed ATEs come from the
+evaluation records' ``seeds`` (:func:`load_seed_ates`).
 """
 
 from __future__ import annotations
@@ -186,7 +192,8 @@ def _notes(table: Table) -> list[str]:
     if n > 1:
         notes.append(f"This pipeline's cells are mean ± std over {n} fine-tuning seeds (sample std); ranks and "
                      "ΔATE use the means; * = the ATE change exceeds the seed-to-seed spread (|mean - "
-                     "baseline mean| > std + baseline std).")
+                     "baseline mean| > std + baseline std). The paired change over seeds, with its 95 % "
+                     "interval and verdict, is the statistic to read (its block under the paper's).")
     if any(r.added for r in table.rows):
         notes.append(f"{ADDITION_MARK} = a row beyond the paper (not ranked; the paper has no number for it).")
     return notes
@@ -392,3 +399,182 @@ def reports_index(tables: dict[str, list[str]], figures: dict[str, str], data_no
     lines += ["", "The per-stage metrics are in `metrics/` (`dvc metrics show`), the plot data in `plots/` "
                   "(`dvc plots show`), and every run in MLflow (`make ui`)."]
     return "\n".join(lines) + "\n"
+
+
+# ---- paired verdicts over seeds (motionhint.verdict) ----------------------------------------------------------------
+
+def row_label(key: str, paper: dict[str, Any] | None = None) -> str:
+    """A row's label: the paper's (from whichever of its tables lists the row), else :data:`ADDED_ROWS`'s."""
+    paper = paper or paper_numbers()
+    for spec in paper["tables"].values():
+        meta = (spec.get("rows") or {}).get(key)
+        if meta and meta.get("label"):
+            return str(meta["label"])
+    return ADDED_ROWS.get(key, key)
+
+
+def load_seed_ates(metrics_dir: Path, row_keys: Sequence[str]) -> dict[str, dict[str, dict[str, float | None]]]:
+    """``{row: {seed: {seq: ATE}}}`` from ``metrics_dir/<row>.json`` (the evaluate stage's record): every seed's
+    under its ``seeds`` (an evaluation of several seeds), else the record's own sequences under the seed ``"-"``
+    (one seed: the rows of one pipeline run share it). A row whose file is absent is left out."""
+    from motionhint.fileio import read_json
+
+    out: dict[str, dict[str, dict[str, float | None]]] = {}
+    for key in row_keys:
+        path = metrics_dir / f"{key}.json"
+        if not path.exists():
+            continue
+        data = read_json(path)
+        if not isinstance(data, dict):
+            raise FormatError("expected a JSON object (an evaluation record)", path)
+        seeds = data.get("seeds")
+        if seeds is None:
+            seeds = {"-": {"sequences": data.get("sequences")}}
+        if not isinstance(seeds, dict):
+            raise FormatError("'seeds' must map each seed to its record ({'sequences': ...})", path)
+        out[key] = {}
+        for seed, rec in seeds.items():
+            seqs = rec.get("sequences") if isinstance(rec, dict) else None
+            if not isinstance(seqs, dict):
+                where = "sequences" if seed == "-" else f"seeds.{seed}.sequences"
+                raise FormatError(f"{where}: expected a mapping of per-sequence metrics", path)
+            out[key][str(seed)] = {seq: _num(m.get("ate_m")) if isinstance(m, dict) else None
+                                   for seq, m in seqs.items()}
+    return out
+
+
+def several_seeds(seed_ates: dict[str, dict[str, Any]]) -> bool:
+    """Whether any row has more than one seed (else the verdict blocks are left out: one seed decides nothing)."""
+    return any(len(v) > 1 for v in seed_ates.values())
+
+
+def _ci(pc: Any, digits: int = 1) -> str:
+    iv = pc.interval
+    if iv.mean is None:
+        return "–"
+    text = f"{iv.mean:+.{digits}f} %"
+    return text if iv.lo is None else f"{text} [{iv.lo:+.{digits}f}, {iv.hi:+.{digits}f}]"
+
+
+VERDICT_NOTE = ("Paired: for every seed the row's ATE against the same seed's reference row, (row_s − ref_s) / "
+                "ref_s (the seed fixes the batches and augmentation both rows saw, so a seed that helps or hurts "
+                "every row cancels); mean over the seeds with its 95 % Student-t interval (mean ± t(0.975, n−1) · "
+                "sd / √n, sd the sample std). Verdict (on the summed ATE): **lower** / **higher** = the whole "
+                "interval lies below / above 0; not distinguishable = it holds 0. Against the constant-velocity "
+                "hint: what PPnet adds over the simplest motion model.")
+
+
+VERDICT_NOTE_TEX = (r"Paired: for every seed the row's ATE against the same seed's reference row, "
+                    r"$(\mathrm{row}_s - \mathrm{ref}_s) / \mathrm{ref}_s$; mean over the $n$ seeds with its 95\% "
+                    r"Student-t interval ($\pm t_{0.975,n-1}\,\mathrm{sd}/\sqrt{n}$). Verdict (summed ATE): lower / "
+                    r"higher = the whole interval below / above 0; not distinguishable = it holds 0.")
+
+
+def verdict_rows(comps: Sequence[dict[str, Any]], sequences: Sequence[str],
+                 labels: dict[str, str] | None = None) -> list[list[str]]:
+    """One row of cells per comparison: method, reference, seeds, the change per sequence and summed, verdict."""
+    from motionhint.verdict import HIGHER, LOWER, SUM
+
+    labels = labels or {}
+    rows = []
+    for c in comps:
+        s = c[SUM]
+        word = f"**{s.verdict}**" if s.verdict in (LOWER, HIGHER) else s.verdict
+        ref = labels.get(s.reference, row_label(s.reference))
+        rows.append([labels.get(s.row, row_label(s.row)), ref, str(s.interval.n)]
+                    + [_ci(c[q]) for q in sequences] + [_ci(s), word])
+    return rows
+
+
+def verdict_markdown(comps: Sequence[dict[str, Any]], sequences: Sequence[str],
+                     labels: dict[str, str] | None = None, heading: str = "####") -> str:
+    """The Markdown block of paired changes (:func:`motionhint.verdict.comparisons`); empty for none."""
+    if not comps:
+        return ""
+    head = ["Method", "against", "seeds"] + [f"{q} ΔATE" for q in sequences] + ["summed ΔATE", "verdict"]
+    lines = [f"{heading} Paired change of the ATE over seeds (95 % Student-t interval)", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in verdict_rows(comps, sequences, labels)]
+    missing = sorted({f"{c['sum'].row} against {c['sum'].reference}: seed(s) {', '.join(c['sum'].missing)}"
+                      for c in comps if c["sum"].missing})
+    lines += ["", VERDICT_NOTE]
+    if missing:
+        lines += ["", "Not paired (one of the two rows lacks the seed): " + "; ".join(missing) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def verdict_latex(comps: Sequence[dict[str, Any]], sequences: Sequence[str], name: str,
+                  labels: dict[str, str] | None = None) -> str:
+    """The paired changes as a LaTeX table (empty for none)."""
+    if not comps:
+        return ""
+    cols = 3 + len(sequences) + 2
+    note = VERDICT_NOTE_TEX
+    lines = [r"\begin{table*}[t]", r"\centering",
+             rf"\caption{{Paired change of the ATE over seeds (95\% Student-t interval). {note}}}",
+             r"\resizebox{\textwidth}{!}{", r"\begin{tabular}{l|l|c|" + "c" * (cols - 3) + "}", r"\hline",
+             " & ".join(["Method", "Against", "Seeds"] + [rf"$\Delta$ATE {q}" for q in sequences]
+                        + [r"$\Delta$ATE summed", "Verdict"]) + r" \\ \hline"]
+    for r in verdict_rows(comps, sequences, labels):
+        cells = [_tex_escape(c.replace("**", "")) for c in r]
+        if r[-1].startswith("**"):
+            cells[-1] = rf"\textbf{{{cells[-1]}}}"
+        lines.append(" & ".join(cells) + r" \\")
+    lines += [r"\hline", r"\end{tabular}", "}", rf"\label{{tab:{name}-paired}}", r"\end{table*}"]
+    return "\n".join(lines) + "\n"
+
+
+def verdict_record(comps: Sequence[dict[str, Any]], sequences: Sequence[str]) -> dict[str, Any]:
+    """``reports/verdict.json``: every comparison's per-seed changes, interval and verdict per quantity."""
+    from motionhint.verdict import LEVEL, SUM
+
+    return {"level": LEVEL, "interval": "student-t over seeds", "sequences": list(sequences),
+            "comparisons": [{q: c[q].record() for q in (SUM, *sequences)} for c in comps]}
+
+
+SYSTEM_NAMES = {"monodepth2": "MonoDepth2", "scdepth": "SC-Depth"}
+
+
+def forest_panels(comps: Sequence[dict[str, Any]], roles: dict[str, Any], labels: dict[str, str] | None = None
+                  ) -> list[tuple[str, list[dict[str, Any]]]]:
+    """The forest plot's panels (:func:`motionhint.plots.forest_figure`): every row against its baseline, then
+    (where any) every PPnet row against the constant-velocity hint; the summed ATE's paired change."""
+    from motionhint.verdict import SUM
+
+    labels = labels or {}
+    panels: dict[str, list[dict[str, Any]]] = {}
+    for c in comps:
+        s = c[SUM]
+        ref_kind = roles[s.reference].kind
+        heading = "against the same seed's baseline" if ref_kind == "baseline" else \
+            "PPnet rows against the same seed's constant-velocity hint"
+        role = roles[s.row]
+        panels.setdefault(heading, []).append({
+            "label": labels.get(s.row, row_label(s.row)), "system": SYSTEM_NAMES.get(role.system, role.system),
+            "mean": s.interval.mean, "lo": s.interval.lo, "hi": s.interval.hi, "n": s.interval.n,
+            "cv": role.kind == "cv", "verdict": s.verdict})
+    return list(panels.items())
+
+
+def gain_points(comps: Sequence[dict[str, Any]], roles: dict[str, Any],
+                records: dict[str, dict[str, Any] | None]) -> list[dict[str, Any]]:
+    """Every (row, seed) fine-tune of a PPnet or constant-velocity row: its label / prediction error ratio
+    (translation; ``records[row]``: the fine-tune record, one seed's at its top level, every seed's under
+    ``seeds``) and its paired change of the summed ATE against the same seed's baseline. A seed without the
+    ratio is left out; so are the rows with metric ground-truth labels (their ratio compares two scales)."""
+    from motionhint.verdict import SUM
+
+    out = []
+    for c in comps:
+        s = c[SUM]
+        role = roles[s.row]
+        if roles[s.reference].kind != "baseline" or role.kind not in ("ppnet", "cv"):
+            continue
+        rec = records.get(s.row) or {}
+        per_seed = rec.get("seeds") or {"-": rec}
+        for seed, change in s.per_seed.items():
+            ratio = _record_value(per_seed.get(seed) or {}, "label_diagnostics.labelled.label_to_pred_t")
+            if ratio is not None:
+                out.append({"row": s.row, "seed": seed, "system": SYSTEM_NAMES.get(role.system, role.system),
+                            "ratio": ratio, "change": change, "cv": role.kind == "cv"})
+    return out

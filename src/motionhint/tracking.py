@@ -295,6 +295,7 @@ class StageRun:
         self._warned = False
         self._pending: list[Any] = []
         self._last_flush = time.monotonic()
+        self.parent_id: str | None = None     # the pipeline's parent run (set by stage_run)
 
     @property
     def active(self) -> bool:
@@ -313,6 +314,13 @@ class StageRun:
                                "the stage goes on without it")
                 self._warned = True
             return None
+
+    def parent(self) -> "StageRun":
+        """A handle on the pipeline's parent run (what a stage records for the whole pipeline run, e.g. the
+        verdict table); inactive, so that every call is a no-op, where tracking is off or there is no parent."""
+        if not self.active or self.parent_id is None:
+            return StageRun(stage=self.stage)
+        return StageRun(self.client, self.parent_id, self.stage, self.uri, self.root)
 
     def log_params(self, params: dict[str, Any]) -> None:
         if not self.active:
@@ -521,6 +529,7 @@ def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None
             if v is not None:
                 all_tags[k if "." in k else f"{TAG_PREFIX}{k}"] = str(v)
         handle = StageRun(client, client.create_run(exp_id, run_name=name, tags=all_tags), stage, uri, root)
+        handle.parent_id = parent
         _OPENED.append(handle)
         handle._call("update_run", parent, status="RUNNING")
         if section:
