@@ -161,14 +161,24 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     assert untimed(m2) == untimed(fm) and m2["label_diagnostics"] == fm["label_diagnostics"]
 
 
-def test_study_profile_runs_three_seeds(tmp_path):
+def test_study_profile_runs_five_longer_seeds(tmp_path):
     from motionhint.profiles import apply_profile
 
     out = tmp_path / "params.yaml"
     apply_profile(ROOT, "study", ROOT / "params.yaml", out)
     p = yaml.safe_load(out.read_text())
-    assert p["finetune"]["seeds"] == [0, 1, 2] and p["report"]["profile"] == "study"
+    default = yaml.safe_load((ROOT / "params.yaml").read_text())
+    assert p["finetune"]["seeds"] == [0, 1, 2, 3, 4] and p["report"]["profile"] == "study"
     cfg = from_dict(FinetuneConfig, p["finetune"], "finetune")
-    assert cfg.seed_list(p["seed"]) == [0, 1, 2]
+    assert cfg.seed_list(p["seed"]) == [0, 1, 2, 3, 4]
+    # 3x the default's fine-tune with MLRA's update at the same quarter of it, pre-training 2x as long
+    assert p["finetune"]["train"]["max_steps_per_epoch"] == 3 * default["finetune"]["train"]["max_steps_per_epoch"]
+    steps, batch = p["finetune"]["train"]["max_steps_per_epoch"], p["finetune"]["train"]["batch_size"]
+    assert p["finetune"]["mlra_samples"] / (steps * batch) == \
+        default["finetune"]["mlra_samples"] / (default["finetune"]["train"]["max_steps_per_epoch"] * batch)
+    assert p["pretrain"]["common"]["train"]["epochs"] == 2 * default["pretrain"]["common"]["train"]["epochs"]
+    # the rest of the study's settings are the default's (the statistics change how results are reported)
+    for section in ("ablations", "ppnet", "evaluate", "dataset"):
+        assert p[section] == default[section], section
     for table in ("table1", "table2"):
         assert all(r in p["ablations"] for r in p["report"]["tables"][table])

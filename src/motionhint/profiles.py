@@ -3,7 +3,8 @@
 ``profiles/<name>/*.yaml`` (one file per params section, merged in name order) or ``profiles/<name>.yaml``.
 - ``smoke``: tiny images, few sequences' frames and steps: the whole DAG in about 8 minutes (CI).
 - ``paper``: the paper's scale (real KITTI at 640x192, 20 epochs; set ``dataset.root`` to your download).
-- ``study``: the default with three fine-tuning seeds per row (``finetune.seeds``): tables of mean +- std.
+- ``study``: five fine-tuning seeds per row (``finetune.seeds``), 3x longer fine-tunes, 2x pre-training: the
+  paired verdicts over seeds (reports/verdict.md).
 - ``default``: params.yaml as committed (``git checkout params.yaml`` restores it).
 
 ``motionhint profile smoke`` (motionhint.cli.profile) rewrites params.yaml in place; ``--out FILE`` writes elsewhere.
