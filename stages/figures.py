@@ -57,9 +57,10 @@ def write_verdict(params: dict, report, seqs: list[str], align: str, out: Path, 
     comps.sort(key=lambda c: (roles[c[SUM].reference].kind != "baseline", order[roles[c[SUM].row].system]))
     records = load_finetune_records(Path(report.finetune_metrics_dir), all_rows)
     n_max = max((c[SUM].interval.n for c in comps), default=0)
+    what = (f"over {n_max} seeds: mean and 95 % Student-t interval" if n_max > 1
+            else "of one seed (no interval: run several seeds, finetune.seeds)")
     fig3 = save_figure(forest_figure(forest_panels(comps, roles),
-                                     f"Paired change of the summed ATE ({', '.join(seqs)}) over "
-                                     f"{n_max} seed(s): mean and 95 % Student-t interval"),
+                                     f"Paired change of the summed ATE ({', '.join(seqs)}) {what}"),
                        out / "figures" / "forest_paired_changes.png", dpi=110)
     fig4 = save_figure(gain_scatter_figure(gain_points(comps, roles, records)),
                        out / "figures" / "gain_vs_labels.png", dpi=110)

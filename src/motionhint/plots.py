@@ -244,6 +244,7 @@ def forest_figure(panels: Sequence[tuple[str, Sequence[Mapping[str, Any]]]], tit
                 ax.annotate(text, (1.0, yy), xycoords=("axes fraction", "data"), xytext=(4, 0),
                             textcoords="offset points", va="center", fontsize=7, color="#333333")
         ax.axvline(0.0, color="#222222", lw=1.0, ls="--", zorder=0)
+        ax.margins(x=0.08)
         ax.set_yticks([yy for yy, _ in ys], labels, fontsize=8)
         for tick, (_, e) in zip(ax.get_yticklabels(), ys):
             tick.set_color(CV_COLOR if e.get("cv") else colors[e["system"]])
