@@ -145,6 +145,13 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     assert report.main(["--table", "table1"]) == 0
     md = (tmp_path / "reports" / "table1.md").read_text()
     assert f"{st['mean']:.3f}" in md and f"± {st['std']:.3f}" in md and "over 2 fine-tuning seeds" in md
+    # the paired change of the real fine-tunes: each seed's ATE against the same seed's baseline
+    base = json.loads((tmp_path / "metrics" / "eval" / "monodepth2-baseline.json").read_text())["seeds"]
+    unp = ev["seeds"]
+    changes = [100 * (unp[s]["sequences"]["09"]["ate_m"] - base[s]["sequences"]["09"]["ate_m"])
+               / base[s]["sequences"]["09"]["ate_m"] for s in unp]
+    paired = next(line for line in md.splitlines() if line.startswith("| MonoDepth2 + PPnet (Unpaired Pose) | Mono"))
+    assert "| 2 |" in paired and paired.split(" | ")[-2].startswith(f"{np.mean(changes):+.1f} %")
     assert "±" in (tmp_path / "reports" / "table1.tex").read_text().replace(r"$\pm$", "±")
 
     # the same seeds again: the same models and the same numbers
