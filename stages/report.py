@@ -47,10 +47,7 @@ def run(args: argparse.Namespace) -> int:
         raise MotionHintError(f"unknown table '{args.table}' (params report.tables has "
                               f"{', '.join(sorted(cfg.tables))})", args.params)
     rows = cfg.tables[args.table]
-    ablations = params.get("ablations") or {}
-    unknown = [r for r in rows if r not in ablations]
-    if unknown:
-        raise MotionHintError(f"report.tables.{args.table}: no ablations block for {', '.join(unknown)}", args.params)
+    ablations = params.get("ablations") or {}     # a row without a block (not a fine-tune) is compared with none
     roles = row_roles({r: {**block} for r, block in ablations.items()})   # every row's block (params: ablations)
     seqs, root = list(shared.dataset.test_sequences), shared.dataset.root
     kind = "the embedded synthetic benchmark" if "synthetic" in str(root) else "KITTI odometry"
