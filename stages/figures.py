@@ -37,7 +37,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
-def write_verdict(params: dict, report, seqs: list[str], align: str, out: Path, tracker) -> list[Path]:
+def write_verdict(params: dict, report, seqs: list[str], align: str, out: Path, tracker,
+                  params_file: str = "params.yaml") -> list[Path]:
     """reports/verdict.md, verdict.json, figures/forest_paired_changes.png and figures/gain_vs_labels.png from
     the evaluation and fine-tune records of every row of ``report.tables``; the table and the figures also go to
     the MLflow parent run. Returns the files written."""
@@ -50,7 +51,7 @@ def write_verdict(params: dict, report, seqs: list[str], align: str, out: Path, 
 
     # the verdict over seeds: paired changes, their intervals, the forest plot and the gain scatter
     ablations = params.get("ablations") or {}
-    roles = row_roles({r: {**block} for r, block in ablations.items()})     # params: ablations
+    roles = row_roles({r: {**block} for r, block in ablations.items()}, params_file)     # params: ablations
     all_rows = [r for r in dict.fromkeys(r for rows in report.tables.values() for r in rows) if r in roles]
     comps = comparisons(all_rows, roles, load_seed_ates(Path(report.metrics_dir), all_rows), seqs)
     order = {sy: i for i, sy in enumerate(dict.fromkeys(roles[r].system for r in all_rows))}
@@ -140,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
             raise MotionHintError("no fine-tuning history found", args.models)
         fig2 = save_figure(training_curves_figure(curves, "MotionHint fine-tuning"),
                            out / "figures" / "training_curves.png", dpi=100)
-        verdict_files = write_verdict(params, report, seqs, align, out, tracker)
+        verdict_files = write_verdict(params, report, seqs, align, out, tracker, args.params)
         kind = "the embedded synthetic benchmark" if "synthetic" in str(root) else "KITTI odometry"
         figures = {
             "figures/fig1_trajectories.png": "Fig. 1: ground truth, baseline and MotionHint (unpaired), "

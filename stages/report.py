@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
                               f"{', '.join(sorted(cfg.tables))})", args.params)
     rows = cfg.tables[args.table]
     ablations = params.get("ablations") or {}     # a row without a block (not a fine-tune) is compared with none
-    roles = row_roles({r: {**block} for r, block in ablations.items()})   # every row's block (params: ablations)
+    roles = row_roles({r: {**block} for r, block in ablations.items()}, args.params)   # params: ablations
     seqs, root = list(shared.dataset.test_sequences), shared.dataset.root
     kind = "the embedded synthetic benchmark" if "synthetic" in str(root) else "KITTI odometry"
     note = (f"Data: {kind} ({root}), test sequences {', '.join(seqs)}; profile '{cfg.profile}'; "

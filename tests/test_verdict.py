@@ -92,5 +92,7 @@ def test_roles_and_which_rows_are_compared():
     # a table without the cv row compares against the baseline only
     got = [(c[SUM].row, c[SUM].reference) for c in comparisons(["md-baseline", "md-unpaired"], roles, ates, ["09"])]
     assert got == [("md-unpaired", "md-baseline")]
-    with pytest.raises(ValueError, match="ablations.bad"):
-        row_roles({"bad": {"ppnet": "none"}})
+    from motionhint.errors import ParamsError
+
+    with pytest.raises(ParamsError, match=r"params.yaml: ablations\.bad: expected a mapping with a 'system'"):
+        row_roles({"bad": {"ppnet": "none"}}, "params.yaml")

@@ -154,13 +154,16 @@ class RowRole:
     kind: str
 
 
-def row_roles(ablations: Mapping[str, Mapping[str, Any]]) -> dict[str, RowRole]:
+def row_roles(ablations: Mapping[str, Mapping[str, Any]], where: str | None = None) -> dict[str, RowRole]:
     """Each row's :class:`RowRole` from params ``ablations`` (a row's ``system``, ``motion_loss``, ``label_source``
-    and ``ppnet``, with the fine-tuner's defaults: motion loss on, labels from the PPnet)."""
+    and ``ppnet``, with the fine-tuner's defaults: motion loss on, labels from the PPnet). A block without a
+    ``system`` is a :class:`~motionhint.errors.ParamsError` naming ``where`` (the params file) and the row."""
+    from motionhint.errors import ParamsError
+
     roles = {}
     for key, row in ablations.items():
         if not isinstance(row, Mapping) or "system" not in row:
-            raise ValueError(f"ablations.{key}: expected a mapping with a 'system'")
+            raise ParamsError(f"ablations.{key}: expected a mapping with a 'system'", where)
         source = row.get("label_source", "ppnet")
         if row.get("motion_loss", True) is False:
             kind = "baseline"
