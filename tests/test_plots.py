@@ -73,6 +73,7 @@ def test_forest_figure_draws_each_interval_and_zero(tmp_path):
     assert {t.get_text() for t in fig.legends[0].get_texts()} == {"MonoDepth2", "SC-Depth", "constant-velocity hint",
                                                                  "one seed (no interval)"}
     assert plots.save_figure(fig, tmp_path / "f.png").stat().st_size > 1000
+    assert plots.save_figure(plots.forest_figure([]), tmp_path / "none.png").stat().st_size > 500   # no row
 
 
 def test_gain_scatter_places_every_fine_tune(tmp_path):
