@@ -341,7 +341,6 @@ stages:
         - metrics/finetune/${item.v9}.json
       params:
         - report
-        - ablations                      # which row is a baseline, a PPnet or a constant-velocity hint row
         - dataset.root                   # the tables' caption names the data, the sequences and the alignment
         - dataset.test_sequences
         - evaluate.align
@@ -412,7 +411,6 @@ stages:
       - report.profile
       - report.metrics_dir
       - report.finetune_metrics_dir
-      - ablations                    # which row is a baseline, a PPnet or a constant-velocity hint row
       - dataset.root
       - dataset.test_sequences
       - evaluate.align

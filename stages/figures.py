@@ -3,7 +3,8 @@ reports/README.md.
 
 The verdict (motionhint.verdict): every row of ``report.tables`` against the same seed's baseline, and every
 PPnet row against the same seed's constant-velocity hint row, paired over the fine-tuning seeds with a 95 %
-Student-t interval (``report.metrics_dir``/<row>.json's ``seeds``; which row is which from params ``ablations``).
+Student-t interval (``report.metrics_dir``/<row>.json's ``seeds``; which row is which from each fine-tune record's
+``row``).
 It writes reports/verdict.md (the table), reports/verdict.json (every seed's change, the intervals and verdicts),
 reports/figures/forest_paired_changes.png (each row's mean paired change with its interval) and
 reports/figures/gain_vs_labels.png (every (row, seed) fine-tune's label / prediction error ratio, from
@@ -37,26 +38,25 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return ap.parse_args(argv)
 
 
-def write_verdict(params: dict, report, seqs: list[str], align: str, out: Path, tracker,
-                  params_file: str = "params.yaml") -> list[Path]:
+def write_verdict(report, seqs: list[str], align: str, out: Path, tracker) -> list[Path]:
     """reports/verdict.md, verdict.json, figures/forest_paired_changes.png and figures/gain_vs_labels.png from
     the evaluation and fine-tune records of every row of ``report.tables``; the table and the figures also go to
     the MLflow parent run. Returns the files written."""
     from motionhint.fileio import atomic_open
     from motionhint.plots import forest_figure, gain_scatter_figure, save_figure
     from motionhint.reporting import (forest_panels, gain_points, load_finetune_records, load_seed_ates,
-                                      verdict_markdown, verdict_record)
+                                      record_roles, verdict_markdown, verdict_record)
     from motionhint.tracking import pipeline_id
-    from motionhint.verdict import HIGHER, LOWER, SUM, comparisons, row_roles
+    from motionhint.verdict import HIGHER, LOWER, SUM, comparisons
 
     # the verdict over seeds: paired changes, their intervals, the forest plot and the gain scatter
-    ablations = params.get("ablations") or {}
-    roles = row_roles({r: {**block} for r, block in ablations.items()}, params_file)     # params: ablations
-    all_rows = [r for r in dict.fromkeys(r for rows in report.tables.values() for r in rows) if r in roles]
+    table_rows = list(dict.fromkeys(r for rows in report.tables.values() for r in rows))
+    records = load_finetune_records(Path(report.finetune_metrics_dir), table_rows)
+    roles = record_roles(records, Path(report.finetune_metrics_dir))      # each record's row: what the row is
+    all_rows = [r for r in table_rows if r in roles]
     comps = comparisons(all_rows, roles, load_seed_ates(Path(report.metrics_dir), all_rows), seqs)
     order = {sy: i for i, sy in enumerate(dict.fromkeys(roles[r].system for r in all_rows))}
     comps.sort(key=lambda c: (roles[c[SUM].reference].kind != "baseline", order[roles[c[SUM].row].system]))
-    records = load_finetune_records(Path(report.finetune_metrics_dir), all_rows)
     n_max = max((c[SUM].interval.n for c in comps), default=0)
     what = (f"over {n_max} seeds: mean and 95 % Student-t interval" if n_max > 1
             else "of one seed (no interval: run several seeds, finetune.seeds)")
@@ -141,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
             raise MotionHintError("no fine-tuning history found", args.models)
         fig2 = save_figure(training_curves_figure(curves, "MotionHint fine-tuning"),
                            out / "figures" / "training_curves.png", dpi=100)
-        verdict_files = write_verdict(params, report, seqs, align, out, tracker, args.params)
+        verdict_files = write_verdict(report, seqs, align, out, tracker)
         kind = "the embedded synthetic benchmark" if "synthetic" in str(root) else "KITTI odometry"
         figures = {
             "figures/fig1_trajectories.png": "Fig. 1: ground truth, baseline and MotionHint (unpaired), "

@@ -12,7 +12,8 @@ trajectories/NN.txt (KITTI, every frame), depth/NN.npz ("depth" float16 [N, H, W
 history.json (per-step curves, MLRA weights and events) and summary.json; metrics/finetune/<ablation>.json holds
 the labelled share and the label diagnostics (:class:`motionhint.finetune.diagnostics.LabelDiagnostics`: the
 pseudo labels' and the SSM-VO's own predictions' errors against the ground truth on the same training pairs, after a
-per-sequence least-squares scale alignment), also logged to MLflow as finetune.diag.<subset>.<figure>.
+per-sequence least-squares scale alignment), also logged to MLflow as finetune.diag.<subset>.<figure>, and
+what the row is (``row``: system, ppnet, motion_loss, label_source; the reports' paired verdicts read it).
 
 Seeds (finetune.seeds; null = the top-level seed): each seed is one fine-tune from the same pre-trained model,
 with its own MLflow run (tag seed). The first seed writes models/finetune/<ablation>/ exactly as a single-seed
@@ -53,15 +54,22 @@ METRIC_KEYS = ("global_step", "labelled_share", "labelled_pair_share", "mean_con
                "fill_seconds", "train_seconds", "skipped_batches")
 
 
-def finetune_metrics(ablation: str, seed: int, summary: dict) -> dict:
+# what the row is (the reports pair each row with its system's baseline and constant-velocity hint row by these)
+ROW_KEYS = ("system", "ppnet", "motion_loss", "label_source")
+
+
+def finetune_metrics(ablation: str, seed: int, summary: dict, row: dict | None = None) -> dict:
     """One fine-tune's metrics record: the labelled share and the label diagnostics beside the loss figures
-    (the per-sequence scales of the diagnostics stay in summary.json)."""
+    (the per-sequence scales of the diagnostics stay in summary.json), and ``row``: the row's :data:`ROW_KEYS`."""
     diag = summary.get("label_diagnostics")
     if diag:
         diag = {k: ({kk: vv for kk, vv in v.items() if kk != "sequences"} if isinstance(v, dict) else v)
                 for k, v in diag.items()}
-    return {"ablation": ablation, "seed": seed, **{k: summary.get(k) for k in METRIC_KEYS},
-            "label_diagnostics": diag}
+    out = {"ablation": ablation, "seed": seed, **{k: summary.get(k) for k in METRIC_KEYS},
+           "label_diagnostics": diag}
+    if row is not None:
+        out["row"] = {k: row[k] for k in ROW_KEYS}
+    return out
 
 
 def seeds_metrics(records: dict[int, dict]) -> dict:
@@ -73,7 +81,8 @@ def seeds_metrics(records: dict[int, dict]) -> dict:
     first = next(iter(records.values()))
     if len(records) == 1:
         return first
-    flat = {s: flatten({k: v for k, v in r.items() if k not in ("ablation", "seed")}) for s, r in records.items()}
+    flat = {s: flatten({k: v for k, v in r.items() if k not in ("ablation", "seed", "row")})
+            for s, r in records.items()}
     keys = [k for k, v in flatten(first).items() if k in flat[next(iter(flat))]
             and isinstance(v, (int, float)) and not isinstance(v, bool)]
     return {**first, "seeds": {str(s): r for s, r in records.items()},
@@ -218,7 +227,7 @@ def run(args: argparse.Namespace) -> int:
                 scalars = {k: v for k, v in res.summary.items()
                            if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None}
                 tracker.log_metrics({f"finetune.{k}": v for k, v in scalars.items()})
-                records[seed] = finetune_metrics(args.ablation, seed, res.summary)
+                records[seed] = finetune_metrics(args.ablation, seed, res.summary, to_dict(row))
                 if records[seed]["label_diagnostics"]:
                     tracker.log_metrics({"finetune.diag": {k: v for k, v in records[seed]["label_diagnostics"].items()
                                                        if isinstance(v, dict)}})

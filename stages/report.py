@@ -4,8 +4,8 @@ The Markdown table also shows, under the paper's numbers, what each row's fine-t
 (``report.finetune_metrics_dir``/<row>.json: labelled share, label / prediction error, MLRA's motion weight).
 With several fine-tuning seeds it also shows each row's paired change of the ATE against the same seed's baseline
 (and each PPnet row's against the constant-velocity hint row, where the table has one), its 95 % Student-t
-interval over seeds and the verdict (motionhint.verdict); which row is which comes from params
-``ablations``. The stage's MLflow run logs the paired changes as metrics.
+interval over seeds and the verdict (motionhint.verdict); which row is which comes from each fine-tune record's
+``row`` (system, ppnet, motion_loss, label_source). The stage's MLflow run logs the paired changes as metrics.
 """
 
 from __future__ import annotations
@@ -35,10 +35,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def run(args: argparse.Namespace) -> int:
     from motionhint.fileio import atomic_open
     from motionhint.reporting import (build_table, diagnostics_markdown, load_finetune_records, load_seed_ates,
-                                      load_table_inputs, several_seeds, to_latex, to_markdown, verdict_latex,
-                                      verdict_markdown)
+                                      load_table_inputs, record_roles, several_seeds, to_latex, to_markdown,
+                                      verdict_latex, verdict_markdown)
     from motionhint.tracking import stage_run
-    from motionhint.verdict import SUM, comparisons, row_roles
+    from motionhint.verdict import SUM, comparisons
 
     params = load_params(args.params)
     shared = shared_params(params, "report", "dataset.root", "dataset.test_sequences")
@@ -47,8 +47,6 @@ def run(args: argparse.Namespace) -> int:
         raise MotionHintError(f"unknown table '{args.table}' (params report.tables has "
                               f"{', '.join(sorted(cfg.tables))})", args.params)
     rows = cfg.tables[args.table]
-    ablations = params.get("ablations") or {}     # a row without a block (not a fine-tune) is compared with none
-    roles = row_roles({r: {**block} for r, block in ablations.items()}, args.params)   # params: ablations
     seqs, root = list(shared.dataset.test_sequences), shared.dataset.root
     kind = "the embedded synthetic benchmark" if "synthetic" in str(root) else "KITTI odometry"
     note = (f"Data: {kind} ({root}), test sequences {', '.join(seqs)}; profile '{cfg.profile}'; "
@@ -57,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
                    all_params=params) as tracker:
         measured = load_table_inputs(Path(cfg.metrics_dir), rows)
         table = build_table(args.table, rows, measured, seqs)
-        diag = diagnostics_markdown(table, load_finetune_records(Path(cfg.finetune_metrics_dir), rows))
+        records = load_finetune_records(Path(cfg.finetune_metrics_dir), rows)
+        diag = diagnostics_markdown(table, records)
+        roles = record_roles(records, Path(cfg.finetune_metrics_dir))
         seed_ates = load_seed_ates(Path(cfg.metrics_dir), rows)
         comps = comparisons(rows, roles, seed_ates, seqs) if several_seeds(seed_ates) else []
         labels = {r.key: r.label for r in table.rows}

@@ -197,7 +197,7 @@ def test_readme_commands_run_as_typed(smoke):
 
 def _branch_of(proj: Path, source: str) -> set[str]:
     """What swapping ``source`` must rerun: its import, the PPnets whose setup names it, the rows that use those
-    PPnets (fine-tune and evaluation), the tables listing those rows, and figures if it shows one of them."""
+    PPnets (fine-tune and evaluation), the tables listing those rows, and figures if a table lists one of them."""
     from motionhint.config import from_dict
     from motionhint.finetune.options import AblationConfig
 
@@ -208,10 +208,11 @@ def _branch_of(proj: Path, source: str) -> set[str]:
     # a row that names a PPnet uses it: the baselines, w/o PPnet and cv_hint name none (AblationConfig refuses more)
     assert rows == {a for a, row in parsed.items() if row.ppnet in variants}
     tables = {t for t, tab_rows in params["report"]["tables"].items() if set(tab_rows) & rows}
-    figure_rows = {f"{s}-{v}" for s in ("monodepth2", "scdepth") for v in ("baseline", "unpaired")}
+    # figures: the verdict over seeds reads the records of every row of the tables
+    table_rows = {r for tab_rows in params["report"]["tables"].values() for r in tab_rows}
     return ({f"import_trajectories@{source}"} | {f"ppnet@{v}" for v in variants} | {f"finetune@{a}" for a in rows}
             | {f"evaluate@{a}" for a in rows} | {f"report@{t}" for t in tables}
-            | ({"figures"} if rows & figure_rows else set()))
+            | ({"figures"} if rows & table_rows else set()))
 
 
 @pytest.mark.parametrize("source", ["orbslam2_paired", "orbslam2_unpaired"])

@@ -75,13 +75,14 @@ def test_one_ablation_change_reruns_only_its_branch(again):
     finally:
         params_path.write_text(original)
     assert changed_stages(proj) == set()
-    # the same change as an experiment: exactly its branch runs (fine-tune, evaluation, its table)
+    # the same change as an experiment: exactly its branch runs (fine-tune, evaluation, its table, and the figures
+    # stage's verdict over every row)
     sh(["git", "add", "-A"], proj)
     sh(["git", "commit", "-qm", "smoke results", "--allow-empty"], proj)
     r = sh([sys.executable, "-m", "dvc", "exp", "run", "-n", "thr09", "-S",
             "ablations.monodepth2-no_mlra.threshold=0.9"], proj)
     ran = set(re.findall(r"Running stage '([^']+)'", r.stdout))
     assert "finetune@monodepth2-no_mlra" in ran
-    assert ran <= {"finetune@monodepth2-no_mlra", "evaluate@monodepth2-no_mlra", "report@table3"}, ran
+    assert ran <= {"finetune@monodepth2-no_mlra", "evaluate@monodepth2-no_mlra", "report@table3", "figures"}, ran
     show = sh([sys.executable, "-m", "dvc", "exp", "show", "--no-pager", "--csv"], proj).stdout
     assert "thr09" in show

@@ -109,7 +109,8 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
         "ablations": {"monodepth2-baseline": {"system": "monodepth2", "ppnet": "none", "motion_loss": False},
                       "monodepth2-unpaired": {"system": "monodepth2", "ppnet": "unpaired"}},
         "evaluate": {"align": "7dof", "segment_lengths": [2, 4], "step_size": 1},
-        "report": {"tables": {"table1": ["monodepth2-baseline", "monodepth2-unpaired"]}},
+        "report": {"tables": {"table1": ["monodepth2-baseline", "monodepth2-unpaired"]},
+                   "finetune_metrics_dir": "metrics/models/finetune"},
     }
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
 
@@ -134,6 +135,8 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     fm = json.loads((tmp_path / "metrics" / "models" / "finetune" / "monodepth2-unpaired.json").read_text())
     assert fm["seed"] == 3 and set(fm["seeds"]) == {"3", "4"} and fm["over_seeds"]["labelled_share"]["n"] == 2
     assert fm["over_seeds"]["label_diagnostics.labelled.label_t_rmse_m"]["n"] == 2
+    assert fm["row"] == {"system": "monodepth2", "ppnet": "unpaired", "motion_loss": True, "label_source": "ppnet"}
+    assert not any(k.startswith("row.") for k in fm["over_seeds"])
     ev = json.loads((tmp_path / "metrics" / "eval" / "monodepth2-unpaired.json").read_text())
     ates = [ev["seeds"][s]["sequences"]["09"]["ate_m"] for s in ("3", "4")]
     assert ates[0] != ates[1] and ev["sequences"]["09"]["ate_m"] == ates[0]        # top level: the first seed

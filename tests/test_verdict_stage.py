@@ -41,7 +41,11 @@ def write_project(root: Path, effect: dict[str, float]) -> dict:
             {"name": r, "sequences": seeds["0"]["sequences"], "mean": {}, "seeds": seeds,
              "over_seeds": over_seeds(seeds)}))
         lab = None if "baseline" in r else {"labelled": {"label_to_pred_t": 0.8 + 0.1 * e}}
-        fs = {s: {"labelled_share": 0.0 if "baseline" in r else 0.8, "label_diagnostics": lab} for s in SEEDS}
+        block = params["ablations"][r]
+        what = {"system": block["system"], "ppnet": block["ppnet"], "motion_loss": block.get("motion_loss", True),
+                "label_source": block.get("label_source", "ppnet")}          # what the finetune stage records
+        fs = {s: {"labelled_share": 0.0 if "baseline" in r else 0.8, "label_diagnostics": lab, "row": what}
+              for s in SEEDS}
         (root / "metrics/finetune" / f"{r}.json").write_text(json.dumps({**fs["0"], "seeds": fs}))
     return params
 
@@ -57,7 +61,7 @@ def test_verdict_files(tmp_path, monkeypatch):
     params = write_project(tmp_path, EFFECT)
     monkeypatch.chdir(tmp_path)
     report = shared_params(params, "report").report
-    files = write_verdict(params, report, ["09", "10"], "7dof", Path("reports"), StageRun())
+    files = write_verdict(report, ["09", "10"], "7dof", Path("reports"), StageRun())
     assert [f.name for f in files] == ["verdict.md", "verdict.json", "forest_paired_changes.png",
                                        "gain_vs_labels.png"]
     rec = json.loads((tmp_path / "reports/verdict.json").read_text())
@@ -77,6 +81,14 @@ def test_verdict_files(tmp_path, monkeypatch):
     assert "| MonoDepth2 + PPnet (Unpaired Pose) | MonoDepth2 (Baseline) | 5 |" in md and "**lower**" in md
     for f in files[2:]:
         assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a record from before the fine-tunes recorded their row: that row is compared with nothing
+    rec_path = tmp_path / "metrics/finetune/monodepth2-cv_hint.json"
+    rec_path.write_text(json.dumps({k: v for k, v in json.loads(rec_path.read_text()).items() if k != "row"}))
+    write_verdict(report, ["09", "10"], "7dof", Path("reports"), StageRun())
+    pairs = {(c["sum"]["row"], c["sum"]["reference"]) for c in
+             json.loads((tmp_path / "reports/verdict.json").read_text())["comparisons"]}
+    assert ("monodepth2-unpaired", "monodepth2-baseline") in pairs
+    assert not any("monodepth2-cv_hint" in p for p in pairs)
 
 
 def test_report_stage_carries_the_paired_block(tmp_path, monkeypatch):
@@ -107,7 +119,7 @@ PARENT_SCRIPT = textwrap.dedent("""
     from stages.figures import write_verdict
     params = load_params("params.yaml")
     with stage_run("figures", all_params=params) as tracker:
-        write_verdict(params, shared_params(params, "report").report, ["09", "10"], "7dof", Path("reports"), tracker)
+        write_verdict(shared_params(params, "report").report, ["09", "10"], "7dof", Path("reports"), tracker)
 """)
 
 

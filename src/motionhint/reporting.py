@@ -443,6 +443,16 @@ def load_seed_ates(metrics_dir: Path, row_keys: Sequence[str]) -> dict[str, dict
     return out
 
 
+def record_roles(records: dict[str, dict[str, Any] | None], path: Path | None = None) -> dict[str, Any]:
+    """Each row's :class:`motionhint.verdict.RowRole` from its fine-tune record's ``row`` (system, ppnet,
+    motion_loss, label_source; what the finetune stage writes); a row without a record or without ``row`` (a
+    record from before it) gets none, and so no comparison."""
+    from motionhint.verdict import row_roles
+
+    blocks = {k: rec["row"] for k, rec in records.items() if isinstance(rec, dict) and isinstance(rec.get("row"), dict)}
+    return row_roles(blocks, None if path is None else str(path))
+
+
 def several_seeds(seed_ates: dict[str, dict[str, Any]]) -> bool:
     """Whether any row has more than one seed (else the verdict blocks are left out: one seed decides nothing)."""
     return any(len(v) > 1 for v in seed_ates.values())
