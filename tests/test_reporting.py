@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import pytest
 
@@ -151,3 +152,16 @@ def test_paired_verdict_block(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"sequences": {}, "seeds": {"0": {"mean": {}}}}))
     with pytest.raises(FormatError, match=r"seeds\.0\.sequences"):
         load_seed_ates(tmp_path, ["bad"])
+
+
+def test_roles_come_from_the_fine_tune_records():
+    from motionhint.reporting import record_roles
+    from motionhint.verdict import RowRole
+
+    recs = {"a": {"row": {"system": "monodepth2", "ppnet": "none", "motion_loss": False, "label_source": "ppnet"}},
+            "b": {"row": {"system": "scdepth", "ppnet": "none", "motion_loss": True,
+                          "label_source": "constant_velocity"}},
+            "old": {"labelled_share": 0.5}, "none": None}
+    assert record_roles(recs) == {"a": RowRole("monodepth2", "baseline"), "b": RowRole("scdepth", "cv")}
+    with pytest.raises(FormatError, match=r"metrics/finetune/bad\.json: 'row' must be a mapping"):
+        record_roles({"bad": {"row": {"ppnet": "none"}}}, Path("metrics/finetune"))

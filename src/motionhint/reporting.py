@@ -449,8 +449,12 @@ def record_roles(records: dict[str, dict[str, Any] | None], path: Path | None = 
     record from before it) gets none, and so no comparison."""
     from motionhint.verdict import row_roles
 
-    blocks = {k: rec["row"] for k, rec in records.items() if isinstance(rec, dict) and isinstance(rec.get("row"), dict)}
-    return row_roles(blocks, None if path is None else str(path))
+    blocks = {k: rec["row"] for k, rec in records.items() if isinstance(rec, dict) and rec.get("row") is not None}
+    for key, block in blocks.items():
+        if not isinstance(block, dict) or not isinstance(block.get("system"), str):
+            raise FormatError("'row' must be a mapping with the row's 'system' (and ppnet, motion_loss, label_source)",
+                              (path or Path(".")) / f"{key}.json")
+    return row_roles(blocks)
 
 
 def several_seeds(seed_ates: dict[str, dict[str, Any]]) -> bool:
