@@ -109,7 +109,8 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
         "ablations": {"monodepth2-baseline": {"system": "monodepth2", "ppnet": "none", "motion_loss": False},
                       "monodepth2-unpaired": {"system": "monodepth2", "ppnet": "unpaired"}},
         "evaluate": {"align": "7dof", "segment_lengths": [2, 4], "step_size": 1},
-        "report": {"tables": {"table1": ["monodepth2-baseline", "monodepth2-unpaired"]}},
+        "report": {"tables": {"table1": ["monodepth2-baseline", "monodepth2-unpaired"]},
+                   "finetune_metrics_dir": "metrics/models/finetune"},
     }
     (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
 
@@ -134,6 +135,8 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     fm = json.loads((tmp_path / "metrics" / "models" / "finetune" / "monodepth2-unpaired.json").read_text())
     assert fm["seed"] == 3 and set(fm["seeds"]) == {"3", "4"} and fm["over_seeds"]["labelled_share"]["n"] == 2
     assert fm["over_seeds"]["label_diagnostics.labelled.label_t_rmse_m"]["n"] == 2
+    assert fm["row"] == {"system": "monodepth2", "ppnet": "unpaired", "motion_loss": True, "label_source": "ppnet"}
+    assert not any(k.startswith("row.") for k in fm["over_seeds"])
     ev = json.loads((tmp_path / "metrics" / "eval" / "monodepth2-unpaired.json").read_text())
     ates = [ev["seeds"][s]["sequences"]["09"]["ate_m"] for s in ("3", "4")]
     assert ates[0] != ates[1] and ev["sequences"]["09"]["ate_m"] == ates[0]        # top level: the first seed
@@ -145,6 +148,13 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     assert report.main(["--table", "table1"]) == 0
     md = (tmp_path / "reports" / "table1.md").read_text()
     assert f"{st['mean']:.3f}" in md and f"± {st['std']:.3f}" in md and "over 2 fine-tuning seeds" in md
+    # the paired change of the real fine-tunes: each seed's ATE against the same seed's baseline
+    base = json.loads((tmp_path / "metrics" / "eval" / "monodepth2-baseline.json").read_text())["seeds"]
+    unp = ev["seeds"]
+    changes = [100 * (unp[s]["sequences"]["09"]["ate_m"] - base[s]["sequences"]["09"]["ate_m"])
+               / base[s]["sequences"]["09"]["ate_m"] for s in unp]
+    paired = next(line for line in md.splitlines() if line.startswith("| MonoDepth2 + PPnet (Unpaired Pose) | Mono"))
+    assert "| 2 |" in paired and paired.split(" | ")[-2].startswith(f"{np.mean(changes):+.1f} %")
     assert "±" in (tmp_path / "reports" / "table1.tex").read_text().replace(r"$\pm$", "±")
 
     # the same seeds again: the same models and the same numbers
@@ -161,14 +171,24 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     assert untimed(m2) == untimed(fm) and m2["label_diagnostics"] == fm["label_diagnostics"]
 
 
-def test_study_profile_runs_three_seeds(tmp_path):
+def test_study_profile_runs_five_longer_seeds(tmp_path):
     from motionhint.profiles import apply_profile
 
     out = tmp_path / "params.yaml"
     apply_profile(ROOT, "study", ROOT / "params.yaml", out)
     p = yaml.safe_load(out.read_text())
-    assert p["finetune"]["seeds"] == [0, 1, 2] and p["report"]["profile"] == "study"
+    default = yaml.safe_load((ROOT / "params.yaml").read_text())
+    assert p["finetune"]["seeds"] == [0, 1, 2, 3, 4] and p["report"]["profile"] == "study"
     cfg = from_dict(FinetuneConfig, p["finetune"], "finetune")
-    assert cfg.seed_list(p["seed"]) == [0, 1, 2]
+    assert cfg.seed_list(p["seed"]) == [0, 1, 2, 3, 4]
+    # 3x the default's fine-tune with MLRA's update at the same quarter of it, pre-training 2x as long
+    assert p["finetune"]["train"]["max_steps_per_epoch"] == 3 * default["finetune"]["train"]["max_steps_per_epoch"]
+    steps, batch = p["finetune"]["train"]["max_steps_per_epoch"], p["finetune"]["train"]["batch_size"]
+    assert p["finetune"]["mlra_samples"] / (steps * batch) == \
+        default["finetune"]["mlra_samples"] / (default["finetune"]["train"]["max_steps_per_epoch"] * batch)
+    assert p["pretrain"]["common"]["train"]["epochs"] == 2 * default["pretrain"]["common"]["train"]["epochs"]
+    # the rest of the study's settings are the default's (the statistics change how results are reported)
+    for section in ("ablations", "ppnet", "evaluate", "dataset"):
+        assert p[section] == default[section], section
     for table in ("table1", "table2"):
         assert all(r in p["ablations"] for r in p["report"]["tables"][table])
