@@ -1,0 +1,349 @@
+"""The ``orbslam3`` engine: monocular ORB-SLAM3 (``pyorbslam3``) over a sequence's ``image_2`` frames.
+
+Per sequence it writes, into one output folder (``data/trajectories/<source>/raw/<seq>/`` in the pipeline),
+what ORB-SLAM users know:
+
+* ``KeyFrameTrajectory.txt`` (TUM: ``t tx ty tz qx qy qz qw``, camera-to-world): the keyframes of **every**
+  map of the run. ORB-SLAM3 saves the active map only, so the engine saves the map that is about to be left
+  each time tracking is lost (the state turns ``LOST``; ORB-SLAM3 starts the next map on the following
+  frame) and the active map at the end; a keyframe saved again later (a merged map) keeps its latest pose.
+  Each map's block starts with a ``# map N ...`` comment line; every map has its own origin and scale, so
+  the importer's break detection splits at the change exactly as in a user's file (the jump to the new
+  origin, the new scale);
+* ``CameraTrajectory.txt`` (TUM): the live pose of every frame tracked (state ``OK``), with a ``# map N``
+  comment where the map changes (a map ORB-SLAM3 reset because it had too few keyframes has live poses
+  here but no keyframes in the other file; run.json marks it);
+* ``run.json``: frames per tracking state, the maps (frames, keyframes), frames per second, the settings
+  and the vocabulary's sha256;
+* ``orbslam3.log``: what ORB-SLAM3 printed, and ``settings.yaml``: the settings file it read.
+
+ORB-SLAM3 runs its local mapping and loop closing in threads, so two runs over the same frames differ:
+SLAM output is data (README, "Reproducibility").
+
+The settings follow ORB-SLAM's KITTI files (2000 features, scale 1.2, 8 levels, FAST 20 / 7) at KITTI's
+size; for a smaller image the feature count shrinks with the square root of the pixel count and the pyramid
+keeps only the levels whose image is at least ``min_level_pixels`` high (:func:`extractor_settings`).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import dataclasses
+import hashlib
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from motionhint.config import require
+from motionhint.errors import MotionHintError
+
+__all__ = ["OrbParams", "Orbslam3Params", "extractor_settings", "settings_yaml", "require_pyorbslam3",
+           "run_sequence", "assemble_keyframes", "file_sha256", "INSTALL_HINT", "KITTI_PIXELS"]
+
+INSTALL_HINT = ('the orbslam3 engine needs the pyorbslam3 package (ORB-SLAM3, GPL-3.0): pip install ".[orbslam3]" '
+                "(or make setup); the simulated engine runs without it")
+KITTI_PIXELS = 1241 * 376          # the image size ORB-SLAM's KITTI settings are made for
+
+
+@dataclasses.dataclass
+class OrbParams:
+    """ORB extractor settings at KITTI's image size (ORB-SLAM's KITTI00-02.yaml); scaled for smaller images."""
+
+    n_features: int = 2000
+    scale_factor: float = 1.2
+    n_levels: int = 8
+    ini_th_fast: int = 20
+    min_th_fast: int = 7
+    # pyramid levels whose image is less than this high are left out (ORB-SLAM's extractor needs a border of
+    # 19 pixels on every side of every level)
+    min_level_pixels: int = 80
+    # features at a smaller image: n_features x (pixels / KITTI's pixels) ** feature_exponent, at most n_features
+    feature_exponent: float = 0.5
+
+    def validate(self, where: str) -> None:
+        require(100 <= self.n_features <= 20000, f"{where}.n_features", "must be in 100..20000")
+        require(1.0 < self.scale_factor <= 2.0, f"{where}.scale_factor", "must be in (1, 2]")
+        require(1 <= self.n_levels <= 16, f"{where}.n_levels", "must be in 1..16")
+        require(1 <= self.min_th_fast <= self.ini_th_fast <= 255, f"{where}", "needs 1 <= min_th_fast <= ini_th_fast")
+        require(self.min_level_pixels >= 48, f"{where}.min_level_pixels", "must be >= 48")
+        require(0.0 <= self.feature_exponent <= 1.0, f"{where}.feature_exponent", "must be in [0, 1]")
+
+
+@dataclasses.dataclass
+class Orbslam3Params:
+    """``trajectories.orbslam3``: the engine's settings shared by every source that uses it."""
+
+    # the official ORBvoc.txt (skips the orb_vocabulary stage's build); "" = the stage's built vocabulary
+    vocabulary: str = ""
+    # where the orb_vocabulary stage writes (vocabulary.json + the built ORBvoc.txt)
+    vocabulary_dir: str = "data/orb_vocabulary"
+    orb: OrbParams = dataclasses.field(default_factory=OrbParams)
+    progress: bool = True
+
+    def validate(self, where: str) -> None:
+        require(bool(self.vocabulary_dir), f"{where}.vocabulary_dir", "must name a folder")
+
+
+def extractor_settings(orb: OrbParams, height: int, width: int) -> dict[str, Any]:
+    """The ORB extractor settings for an image of ``height x width`` pixels."""
+    ratio = min(1.0, (height * width) / KITTI_PIXELS)
+    n_features = int(round(orb.n_features * ratio ** orb.feature_exponent))
+    levels = 1
+    while levels < orb.n_levels and min(height, width) / orb.scale_factor ** levels >= orb.min_level_pixels:
+        levels += 1
+    return {"n_features": max(100, n_features), "scale_factor": orb.scale_factor, "n_levels": levels,
+            "ini_th_fast": orb.ini_th_fast, "min_th_fast": orb.min_th_fast}
+
+
+def settings_yaml(K: np.ndarray, height: int, width: int, fps: float, ex: dict[str, Any]) -> str:
+    """An ORB-SLAM3 monocular settings file (OpenCV YAML) for a rectified pinhole camera."""
+    lines = ["%YAML:1.0", 'Camera.type: "PinHole"',
+             f"Camera.fx: {float(K[0, 0])!r}", f"Camera.fy: {float(K[1, 1])!r}",
+             f"Camera.cx: {float(K[0, 2])!r}", f"Camera.cy: {float(K[1, 2])!r}",
+             "Camera.k1: 0.0", "Camera.k2: 0.0", "Camera.p1: 0.0", "Camera.p2: 0.0",
+             f"Camera.width: {int(width)}", f"Camera.height: {int(height)}", f"Camera.fps: {float(fps)!r}",
+             "Camera.RGB: 1",
+             f"ORBextractor.nFeatures: {int(ex['n_features'])}",
+             f"ORBextractor.scaleFactor: {float(ex['scale_factor'])!r}",
+             f"ORBextractor.nLevels: {int(ex['n_levels'])}",
+             f"ORBextractor.iniThFAST: {int(ex['ini_th_fast'])}",
+             f"ORBextractor.minThFAST: {int(ex['min_th_fast'])}",
+             # read by ORB-SLAM3's drawers even without a viewer
+             "Viewer.KeyFrameSize: 0.05", "Viewer.KeyFrameLineWidth: 1.0", "Viewer.GraphLineWidth: 0.9",
+             "Viewer.PointSize: 2.0", "Viewer.CameraSize: 0.08", "Viewer.CameraLineWidth: 3.0",
+             "Viewer.ViewpointX: 0.0", "Viewer.ViewpointY: -0.7", "Viewer.ViewpointZ: -1.8",
+             "Viewer.ViewpointF: 500.0"]
+    return "\n".join(lines) + "\n"
+
+
+def require_pyorbslam3() -> Any:
+    """``pyorbslam3``, or a MotionHintError saying what to install."""
+    try:
+        import pyorbslam3
+    except ImportError as e:
+        raise MotionHintError(f"{INSTALL_HINT} ({e})", "params.yaml") from None
+    return pyorbslam3
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 22), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def _stdout_to(path: Path) -> Iterator[None]:
+    """Send file descriptor 1 (ORB-SLAM3's std::cout) to ``path`` for the block."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with open(path, "ab") as log:
+        os.dup2(log.fileno(), 1)
+        try:
+            yield
+        finally:
+            sys.stdout.flush()
+            os.dup2(saved, 1)
+            os.close(saved)
+
+
+def _tum_line(t: float, T: np.ndarray) -> str:
+    from motionhint.geometry import matrix_to_quat, project_to_so3
+
+    q = matrix_to_quat(project_to_so3(T[:3, :3]))          # (x, y, z, w)
+    x, y, z = (float(v) for v in T[:3, 3])
+    return f"{t:.6f} {x:.9f} {y:.9f} {z:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}"
+
+
+def _read_tum_blocks(path: Path) -> list[tuple[float, np.ndarray]]:
+    from motionhint.trajectory import read_trajectory
+
+    if not path.is_file() or not path.read_text(encoding="utf-8").strip():
+        return []
+    traj = read_trajectory(path, "tum")
+    assert traj.stamps is not None
+    return [(float(t), p) for t, p in zip(traj.stamps, traj.poses)]
+
+
+def assemble_keyframes(saves: list[list[tuple[float, np.ndarray]]], frame_times: np.ndarray,
+                       tolerance_s: float = 1e-4) -> list[tuple[int, int, np.ndarray]]:
+    """One keyframe list from the maps saved along a run: ``(frame, save index, pose)`` in frame order.
+
+    Each save holds one map's keyframes (timestamps); a frame saved again later (ORB-SLAM3 merged the map
+    that held it into the active one) keeps its latest pose."""
+    latest: dict[int, tuple[int, np.ndarray]] = {}
+    for s, entries in enumerate(saves):
+        for t, pose in entries:
+            i = int(np.argmin(np.abs(frame_times - t)))
+            if abs(frame_times[i] - t) > tolerance_s:
+                raise MotionHintError(f"ORB-SLAM3 saved a keyframe at {t:.6f} s, which is no frame time")
+            latest[i] = (s, pose)
+    return [(f, s, p) for f, (s, p) in sorted(latest.items())]
+
+
+def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str | Path,
+                 orb: OrbParams, progress: bool = True, label: str = "",
+                 log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run monocular ORB-SLAM3 over ``sequence_dir/image_2`` (camera from ``calib.txt`` P2, times from
+    ``times.txt``); write the files of the module docstring into ``out_dir`` (created); return run.json."""
+    from motionhint.kitti import KittiSequence
+    from motionhint.fileio import write_json
+
+    pos = require_pyorbslam3()
+    import cv2
+
+    seq = KittiSequence(sequence_dir)
+    vocabulary = Path(vocabulary)
+    if not vocabulary.is_file():
+        raise MotionHintError("ORB vocabulary not found (build it with the orb_vocabulary stage, or set "
+                              "trajectories.orbslam3.vocabulary to the official ORBvoc.txt)", vocabulary)
+    times = seq.times
+    n = seq.num_frames
+    height, width = seq.image_size
+    K = seq.intrinsics()
+    fps_cam = 1.0 / float(np.median(np.diff(times))) if n > 1 else 10.0
+    ex = extractor_settings(orb, height, width)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = out / "settings.yaml"
+    settings.write_text(settings_yaml(K, height, width, fps_cam, ex), encoding="utf-8")
+    log_path = out / "orbslam3.log"
+    log_path.write_bytes(b"")
+    states = np.zeros(n, dtype=np.int64)
+    valid = np.zeros(n, dtype=bool)
+    poses = np.zeros((n, 4, 4))
+    map_of = np.full(n, -1, dtype=np.int64)
+    tracked = np.zeros(n, dtype=np.int64)
+    saves: list[list[tuple[float, np.ndarray]]] = []
+    TS = pos.TrackingState
+    OK_STATES = {int(TS.OK), int(getattr(TS, "OK_KLT", TS.OK))}
+    t_load = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n, desc=f"ORB-SLAM3 {label or seq.name}", unit="frame", file=sys.stderr,
+                   dynamic_ncols=True, mininterval=1.0)
+    with _stdout_to(log_path):
+        slam = pos.Slam(str(vocabulary), str(settings), pos.Sensor.MONOCULAR)
+        load_s = time.perf_counter() - t_load
+        t0 = time.perf_counter()
+        current_map, in_map, prev_ok = -1, False, False
+        discarded: list[bool] = []
+        save_map: list[int] = []
+        try:
+            for i in range(n):
+                img = cv2.imread(str(seq.image_path(i)), cv2.IMREAD_GRAYSCALE)
+                if img is None:
+                    raise MotionHintError("cannot read image (missing, unreadable or corrupt)", seq.image_path(i))
+                r = slam.track_monocular(img, float(times[i]))
+                st = int(r.state)
+                states[i] = st
+                tracked[i] = int(r.num_tracked_points)
+                if st in OK_STATES and not in_map:          # an initialisation: a new map
+                    current_map += 1
+                    in_map = True
+                    discarded.append(False)
+                elif in_map and st not in OK_STATES and st not in (int(TS.RECENTLY_LOST), int(TS.LOST)):
+                    in_map = False                           # ORB-SLAM3 reset a map too small to keep
+                    discarded[current_map] = True
+                if in_map and st in OK_STATES and bool(r.pose_valid):
+                    valid[i] = True
+                    poses[i] = np.asarray(r.pose_wc, dtype=np.float64)
+                    map_of[i] = current_map
+                if st == int(TS.LOST) and in_map:
+                    # the map is left on the next frame: save its keyframes now
+                    tmp = out / f".map{current_map}.tum"
+                    slam.save_keyframe_trajectory_tum(str(tmp))
+                    saves.append(_read_tum_blocks(tmp))
+                    save_map.append(current_map)
+                    tmp.unlink(missing_ok=True)
+                    in_map = False
+                prev_ok = st in OK_STATES
+                if bar is not None:
+                    bar.update(1)
+            seconds = time.perf_counter() - t0
+            if in_map:
+                tmp = out / f".map{current_map}.tum"
+                slam.save_keyframe_trajectory_tum(str(tmp))
+                saves.append(_read_tum_blocks(tmp))
+                save_map.append(current_map)
+                tmp.unlink(missing_ok=True)
+        finally:
+            slam.shutdown()
+            if bar is not None:
+                bar.close()
+    del prev_ok
+    kfs = assemble_keyframes(saves, times)
+    kf_lines: list[str] = []
+    last = None
+    for f, s, p in kfs:
+        if s != last:
+            kf_lines.append(f"# map {save_map[s]}: keyframes saved when ORB-SLAM3 left this map "
+                            "(own origin and scale)")
+            last = s
+        kf_lines.append(_tum_line(float(times[f]), p))
+    (out / "KeyFrameTrajectory.txt").write_text("\n".join(kf_lines) + ("\n" if kf_lines else ""),
+                                               encoding="utf-8")
+    cam_lines: list[str] = []
+    last = None
+    for i in np.flatnonzero(valid):
+        if map_of[i] != last:
+            cam_lines.append(f"# map {int(map_of[i])}")
+            last = map_of[i]
+        cam_lines.append(_tum_line(float(times[i]), poses[i]))
+    (out / "CameraTrajectory.txt").write_text("\n".join(cam_lines) + ("\n" if cam_lines else ""),
+                                             encoding="utf-8")
+    names = {int(v): k for k, v in TS.__members__.items()}
+    counts = collections.Counter(names.get(int(s), str(int(s))) for s in states)
+    maps = []
+    for m in range(current_map + 1):
+        fr = np.flatnonzero(map_of == m)
+        maps.append({"map": m, "first_frame": int(fr[0]) if len(fr) else None,
+                     "last_frame": int(fr[-1]) if len(fr) else None, "frames_with_pose": int(len(fr)),
+                     "keyframes": int(sum(1 for _, s, _ in kfs if save_map[s] == m)),
+                     "discarded_by_orbslam3": bool(discarded[m])})
+    info: dict[str, Any] = {
+        "engine": "orbslam3",
+        "pyorbslam3": getattr(pos, "__version__", None) or _dist_version("pyorbslam3"),
+        "sequence": str(sequence_dir),
+        "frames": int(n),
+        "image_size": [int(height), int(width)],
+        "frames_per_state": dict(sorted(counts.items())),
+        "frames_with_pose": int(valid.sum()),
+        "tracked_share": float(valid.mean()) if n else 0.0,
+        "maps": len(maps),
+        "per_map": maps,
+        "keyframes": len(kfs),
+        "median_tracked_points": float(np.median(tracked[valid])) if valid.any() else 0.0,
+        "seconds": seconds,
+        "load_seconds": load_s,
+        "frames_per_second": n / seconds if seconds > 0 else None,
+        "vocabulary": str(vocabulary),
+        "vocabulary_sha256": file_sha256(vocabulary),
+        "extractor": ex,
+        "camera": {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2]),
+                   "fps": fps_cam},
+    }
+    write_json(out / "run.json", info)
+    log(f"{label or seq.name}: ORB-SLAM3 {info['frames_with_pose']}/{n} frames with a pose "
+        f"({info['tracked_share']:.1%}) in {len(maps)} map(s), {len(kfs)} keyframes, "
+        f"{info['frames_per_second'] or 0:.1f} frames/s")
+    return info
+
+
+def _dist_version(name: str) -> str | None:
+    try:
+        from importlib.metadata import version
+        return version(name)
+    except Exception:       # noqa: BLE001 - metadata is optional
+        return None
+
+
+del math
