@@ -27,6 +27,30 @@ stages:
       - reports/figures/synthetic_preview.png:
           cache: false
 
+  # ---- issue 29: ORB-SLAM3 (begin) ----
+  # The orbslam3 engine's vocabulary (a DBoW2 tree of training frames' ORB descriptors); builds nothing where
+  # trajectories.orbslam3.vocabulary names the official ORBvoc.txt or build.sequences is empty (smoke).
+  orb_vocabulary:
+    cmd: python stages/orb_vocabulary.py
+    deps:
+      - stages/orb_vocabulary.py
+      - src/motionhint/stage.py
+      - src/motionhint/slam/params.py
+      - src/motionhint/slam/vocabulary.py
+      - src/motionhint/slam/vocabulary_io.py
+      - src/motionhint/slam/orbslam3.py
+      - src/motionhint/kitti.py
+      - src/motionhint/trajectory.py
+      - src/motionhint/geometry.py
+      - src/motionhint/config.py
+      - src/motionhint/fileio.py
+      - ${trajectories.orbslam3.build.dataset}
+    params:
+      - trajectories.orbslam3
+    outs:
+      - ${trajectories.orbslam3.vocabulary_dir}
+  # ---- issue 29: ORB-SLAM3 (end) ----
+
   import_trajectories:
     foreach: ${trajectories.sources}
     do:
@@ -36,6 +60,10 @@ stages:
         - src/motionhint/stage.py
         - src/motionhint/importer.py
         - src/motionhint/importer_io.py
+        - src/motionhint/slam/__init__.py
+        - src/motionhint/slam/params.py
+        - src/motionhint/slam/orbslam3.py
+        - ${trajectories.orbslam3.vocabulary_dir}
         - src/motionhint/trajectory.py
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py
@@ -49,6 +77,7 @@ stages:
         - trajectories.sources.${key}
         - trajectories.import
         - trajectories.quality
+        - trajectories.orbslam3
       outs:
         - data/trajectories/${key}
 

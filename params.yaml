@@ -19,8 +19,8 @@ synthesize:
   out: data/synthetic
   preview: reports/figures/synthetic_preview.png
   sequences: 22            # 00..21 (KITTI's frame counts and character: urban, highway, residential, ...)
-  height: 96               # rendered size; the training stages resize
-  width: 320
+  height: 192              # rendered size; the training stages resize (issue 29: ORB-SLAM3 loses
+  width: 640               # track within tens of frames at 96x320 and tracks at 192x640, docs/performance.md)
   size_multiple: 32        # height and width must be multiples of this (2 allows KITTI's 370x1226)
   frame_scale: 0.1         # frames = KITTI's count x frame_scale, clipped to [min_frames, max_frames]
   min_frames: 150
@@ -50,18 +50,47 @@ trajectories:
       format: tum
       dataset: data/synthetic
       sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08"]
+      run: {engine: orbslam3}     # issue 29: real ORB-SLAM3 on the rendered frames (simulated: the synthesize stage's files)
     orbslam2_unpaired:
       path: data/synthetic/orbslam2
       pattern: "{seq}/KeyFrameTrajectory.txt"
       format: tum
       dataset: data/synthetic
       sequences: ["11", "12", "13", "14", "15", "16", "17", "18", "19", "20", "21"]
+      run: {engine: orbslam3}
   # A source may also name a SLAM executable to run first (ORB-SLAM2's mono_kitti contract: argv = vocabulary
   # settings sequence_dir, writes KeyFrameTrajectory.txt in its working folder), e.g.
   #   run: {executable: /opt/ORB_SLAM2/Examples/Monocular/mono_kitti, vocabulary: /opt/ORB_SLAM2/Vocabulary/ORBvoc.txt,
   #         settings: {"00": KITTI00-02.yaml, ...}, timeout_s: 7200}
   # Its outputs are kept under <out>/<source>/raw/; `path` is then not read (point it at the SLAM installation,
   # so that DVC reruns the import when the executable changes).
+  # ---- issue 29: ORB-SLAM3 (begin) ----
+  # run: {engine: orbslam3} runs monocular ORB-SLAM3 (pip install ".[orbslam3]", GPL-3.0) over the source's
+  # image_2 frames; its KeyFrameTrajectory.txt (every map), CameraTrajectory.txt and run.json go to
+  # <out>/<source>/raw/NN/ and are imported as a user's files. run: {engine: simulated} reads the simulated
+  # ORB-SLAM2 files of the synthesize stage instead (`path`).
+  orbslam3:
+    vocabulary: ""                  # the official ORBvoc.txt (the orb_vocabulary stage then builds nothing)
+    vocabulary_dir: data/orb_vocabulary
+    build:                          # the orb_vocabulary stage: ORB descriptors of training frames only
+      dataset: data/synthetic
+      sequences: ["00", "02", "05", "08"]   # never 09 / 10 (refused)
+      frame_step: 4
+      k: 10                         # branches
+      L: 6                          # levels: ORB-SLAM matches features by the node 4 levels above the words, so
+                                    # L <= 4 leaves it the root and tracking collapses (docs/performance.md)
+      seed: 0
+      max_iterations: 10
+    orb:                            # ORB-SLAM's KITTI settings at 1241x376; a smaller image gets
+      n_features: 2000              # n_features x sqrt(pixels / 1241x376) features and only the pyramid
+      scale_factor: 1.2             # levels at least min_level_pixels high
+      n_levels: 8
+      ini_th_fast: 20
+      min_th_fast: 7
+      min_level_pixels: 80
+      feature_exponent: 0.5
+    progress: true
+  # ---- issue 29: ORB-SLAM3 (end) ----
   import:               # association, segmentation, interpolation (shared by every source)
     stamp_tolerance_s: 0.01         # a timestamp belongs to the nearest times.txt frame within this (s)
     max_gap_frames: 20              # split where consecutive poses are more than this many frames apart

@@ -1,7 +1,8 @@
 """DVC stage import_trajectories@<source>: SLAM outputs -> per-frame, segmented, quality-gated trajectories.
 
 Reads params ``trajectories`` (the named source, ``import`` and ``quality``), imports every listed sequence
-(running the SLAM executable first where the source names one) and writes ``<out>/<source>/`` atomically:
+(running the source's SLAM first where it names one: an executable, or the orbslam3 engine of
+motionhint.slam, whose files go to ``<out>/<source>/raw/NN/``) and writes ``<out>/<source>/`` atomically:
 ``NN.txt`` (frame index + 3x4, every frame of the kept segments) for kept sequences, ``segments.json`` and
 ``report.json`` (figures, errors, kept / dropped with the reason for every sequence). Logs to MLflow.
 
@@ -48,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
     src = tp.source(args.source)
     section = {"out": tp.out, "source": tp.as_dict()["sources"][args.source],
                "import": tp.as_dict()["import"], "quality": tp.as_dict()["quality"]}
+    if src.run is not None and src.run.engine == "orbslam3":
+        section["orbslam3"] = tp.as_dict()["orbslam3"]
     with stage_run("import_trajectories", params=section, tags={"source": args.source},
                    all_params=params) as tracker:
         report = import_source(tp, args.source)

@@ -8,3 +8,9 @@ trajectories:
     max_t_err_pct: null
     metrics_segment_lengths: [2, 5, 10, 20]
     metrics_step_size: 2
+  # the simulated engine (ORB-SLAM3 is tested on its own, tests/test_slam.py): nothing for the vocabulary to build
+  sources:
+    orbslam2_paired: {run: {engine: simulated}}
+    orbslam2_unpaired: {run: {engine: simulated}}
+  orbslam3:
+    build: {sequences: []}

@@ -35,9 +35,10 @@ import numpy as np
 from motionhint.config import from_dict, require
 from motionhint.errors import ParamsError
 from motionhint.geometry import axis_angle_to_matrix, matrix_to_axis_angle, rotation_angle
+from motionhint.slam.params import Orbslam3Params
 
 __all__ = [
-    "FORMATS", "RunParams", "SourceParams", "ImportParams", "QualityParams", "TrajectoriesParams",
+    "FORMATS", "ENGINES", "RunParams", "SourceParams", "ImportParams", "QualityParams", "TrajectoriesParams",
     "trajectories_params", "Association", "associate_stamps", "Break", "step_features", "find_breaks", "split_at_breaks",
     "interpolate_segment", "ImportResult", "import_poses", "segment_path_length", "combine_segment_metrics",
     "QualityDecision", "quality_gate", "is_excluded",
@@ -51,24 +52,43 @@ Format = Literal["auto", "kitti", "kitti-indexed", "tum", "euroc-ns"]
 # params
 # ----------------------------------------------------------------------------------------------------------
 
+ENGINES = ("executable", "orbslam3", "simulated")
+
+
 @dataclass
 class RunParams:
-    """Run a SLAM executable per sequence before importing (ORB-SLAM2's ``mono_kitti`` contract).
+    """How a source's trajectories are produced before importing (``engine``).
 
-    The command is ``executable vocabulary settings <dataset>/sequences/NN``, run in a fresh temporary
-    folder; it must leave ``output`` (``KeyFrameTrajectory.txt``) there. ``settings`` is one file, or a
-    mapping ``sequence -> file`` (KITTI needs KITTI00-02.yaml, KITTI03.yaml and KITTI04-12.yaml); a
-    ``{seq}`` in a single file name is replaced by the sequence name.
+    ``executable`` (ORB-SLAM2's ``mono_kitti`` contract): the command is ``executable vocabulary settings
+    <dataset>/sequences/NN``, run in a fresh temporary folder; it must leave ``output``
+    (``KeyFrameTrajectory.txt``) there. ``settings`` is one file, or a mapping ``sequence -> file`` (KITTI
+    needs KITTI00-02.yaml, KITTI03.yaml and KITTI04-12.yaml); a ``{seq}`` in a single file name is replaced by
+    the sequence name.
+
+    ``orbslam3``: monocular ORB-SLAM3 (the ``pyorbslam3`` package) over ``<dataset>/sequences/NN/image_2``
+    (:mod:`motionhint.slam`; vocabulary and extractor settings from ``trajectories.orbslam3``); it writes
+    ``KeyFrameTrajectory.txt`` (tum), ``CameraTrajectory.txt`` and ``run.json`` per sequence.
+
+    ``simulated``: nothing runs; the files are ``path``/``pattern`` as the ``synthesize`` stage wrote them
+    (the simulated ORB-SLAM2 of :mod:`motionhint.synthetic.orbslam_sim`), as without ``run``.
     """
 
-    executable: str
-    vocabulary: str
-    settings: str | dict[str, str]
+    engine: str = "executable"
+    executable: str = ""
+    vocabulary: str = ""
+    settings: str | dict[str, str] = ""
     timeout_s: float = 7200.0
     output: str = "KeyFrameTrajectory.txt"
 
     def validate(self, where: str) -> None:
-        require(bool(self.executable), f"{where}.executable", "must name the executable")
+        require(self.engine in ENGINES, f"{where}.engine", f"must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if self.engine == "executable":
+            require(bool(self.executable), f"{where}.executable", "must name the executable")
+        else:
+            for key in ("executable", "vocabulary", "settings"):
+                require(not getattr(self, key), f"{where}.{key}",
+                        f"belongs to engine executable, not {self.engine} (the orbslam3 engine's vocabulary is "
+                        "trajectories.orbslam3.vocabulary)")
         require(self.timeout_s > 0, f"{where}.timeout_s", f"must be > 0, got {self.timeout_s}")
         require(bool(self.output) and "/" not in self.output, f"{where}.output",
                 f"must be a plain file name, got {self.output!r}")
@@ -187,6 +207,7 @@ class TrajectoriesParams:
     sources: dict[str, SourceParams]
     import_: ImportParams
     quality: QualityParams
+    orbslam3: Orbslam3Params = field(default_factory=Orbslam3Params)
 
     def source(self, name: str) -> SourceParams:
         if name not in self.sources:
@@ -198,14 +219,14 @@ class TrajectoriesParams:
         from motionhint.config import to_dict
 
         return {"out": self.out, "sources": to_dict(self.sources), "import": to_dict(self.import_),
-                "quality": to_dict(self.quality)}
+                "quality": to_dict(self.quality), "orbslam3": to_dict(self.orbslam3)}
 
 
 def trajectories_params(section: Any, where: str = "trajectories") -> TrajectoriesParams:
     """Build :class:`TrajectoriesParams` from the params section (strict: unknown keys are errors)."""
     if not isinstance(section, dict):
         raise ParamsError(f"{where}: expected a mapping, got {section!r}", "params.yaml")
-    known = {"out", "sources", "import", "quality"}
+    known = {"out", "sources", "import", "quality", "orbslam3"}
     unknown = sorted(set(section) - known)
     if unknown:
         raise ParamsError(f"{where}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} "
@@ -229,7 +250,8 @@ def trajectories_params(section: Any, where: str = "trajectories") -> Trajectori
     return TrajectoriesParams(
         out=out, sources=built,
         import_=from_dict(ImportParams, section.get("import"), f"{where}.import"),
-        quality=from_dict(QualityParams, section.get("quality"), f"{where}.quality"))
+        quality=from_dict(QualityParams, section.get("quality"), f"{where}.quality"),
+        orbslam3=from_dict(Orbslam3Params, section.get("orbslam3"), f"{where}.orbslam3"))
 
 
 # ----------------------------------------------------------------------------------------------------------

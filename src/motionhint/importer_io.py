@@ -349,13 +349,26 @@ def import_source(tp: TrajectoriesParams, name: str, out_root: str | Path | None
     with atomic_dir(out_root / name) as tmp:
         for seq in src.sequences:
             frame_times, times_path = sequence_times(src.dataset, seq)
-            if src.run is not None:
+            if src.run is not None and src.run.engine not in ("executable", "simulated"):
+                from motionhint.slam import ENGINE_OUTPUT, run_engine
+
+                out_dir = tmp / "raw" / seq
+                info = run_engine(src.run.engine, tp.orbslam3, src.dataset, seq, out_dir, f"{name}/{seq}", log)
+                traj_path = out_dir / ENGINE_OUTPUT
+                produced_by = {"engine": src.run.engine, "seconds": info["seconds"],
+                               "frames_per_second": info["frames_per_second"],
+                               "frames_with_pose": info["frames_with_pose"], "tracked_share": info["tracked_share"],
+                               "maps": info["maps"], "keyframes": info["keyframes"],
+                               "frames_per_state": info["frames_per_state"],
+                               "vocabulary_sha256": info["vocabulary_sha256"],
+                               "run_json": str(Path("raw") / seq / "run.json")}
+            elif src.run is not None and src.run.engine == "executable":
                 traj_path = tmp / "raw" / src.file_for(seq)
                 info = run_slam(src.run, src.dataset, seq, traj_path, f"{where}.run")
                 log_path = traj_path.parent / f"{Path(src.file_for(seq)).name}.log"
                 log_path.write_text(info["log"], encoding="utf-8")
                 produced_by = {"executable": src.run.executable, "seconds": info["seconds"]}
-            else:
+            else:                                       # a user's files, or the simulated engine's
                 traj_path = Path(src.path) / src.file_for(seq)
                 produced_by = None
             entry: dict[str, Any]
@@ -373,7 +386,8 @@ def import_source(tp: TrajectoriesParams, name: str, out_root: str | Path | None
                     if (e := importer.is_excluded(tp.quality.exclude, name, seq)) else []))
                 result = None
             else:
-                fi = import_file(traj_path, src.format, frame_times, tp.import_, tp.quality.min_segment_frames,
+                fmt = "tum" if produced_by is not None and "engine" in produced_by else src.format
+                fi = import_file(traj_path, fmt, frame_times, tp.import_, tp.quality.min_segment_frames,
                                  times_path)
                 entry, result = fi.report, fi.result
                 gt, kind, gt_path = _ground_truth(src.dataset, seq)
@@ -403,6 +417,18 @@ def import_source(tp: TrajectoriesParams, name: str, out_root: str | Path | None
                 log(f"{name}/{seq}: dropped: {decision.reason}")
         kept = [s for s, e in sequences.items() if e["kept"]]
         dropped = {s: e["reason"] for s, e in sequences.items() if not e["kept"]}
+        n_all = sum(int(e.get("frames", 0)) for e in sequences.values())
+        n_kept = sum(int(e.get("frames_covered", 0)) for e in sequences.values() if e["kept"])
+        totals: dict[str, Any] = {"frames": n_all, "frames_in_kept_segments": n_kept,
+                                  "share_in_kept_segments": n_kept / n_all if n_all else 0.0}
+        runs = [e["produced_by"] for e in sequences.values() if "tracked_share" in (e.get("produced_by") or {})]
+        if runs:
+            n_tracked = sum(int(r["frames_with_pose"]) for r in runs)
+            totals.update({"frames_tracked": n_tracked, "tracked_share": n_tracked / n_all if n_all else 0.0,
+                           "maps": sum(int(r["maps"]) for r in runs),
+                           "slam_seconds": sum(float(r["seconds"]) for r in runs)})
+        log(f"{name}: {n_kept}/{n_all} frames ({totals['share_in_kept_segments']:.1%}) in kept segments"
+            + (f"; {totals['frames_tracked']} tracked by the SLAM in {totals['maps']} map(s)" if runs else ""))
         report = {
             "source": name,
             "path": src.path,
@@ -412,6 +438,7 @@ def import_source(tp: TrajectoriesParams, name: str, out_root: str | Path | None
             "kept": kept,
             "dropped": dropped,
             "sequences": sequences,
+            "totals": totals,
             "params": {"import": dataclasses.asdict(tp.import_), "quality": dataclasses.asdict(tp.quality)},
             "seconds": time.perf_counter() - t_start,
         }
@@ -442,6 +469,7 @@ def source_metrics(report: dict[str, Any]) -> dict[str, Any]:
     """The figures of a source report as flat MLflow metrics."""
     out: dict[str, Any] = {"kept_sequences": len(report["kept"]), "dropped_sequences": len(report["dropped"]),
                            "seconds": report["seconds"]}
+    out.update({f"total_{k}": v for k, v in (report.get("totals") or {}).items()})
     for seq, e in report["sequences"].items():
         m = {k: e.get(k) for k in ("coverage", "frames_covered", "keyframes", "unmatched_stamps", "median_step")}
         m["segments"] = len(e.get("segments") or [])

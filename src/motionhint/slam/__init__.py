@@ -7,3 +7,30 @@
 Running a SLAM is not importing one: :mod:`motionhint.importer_io` reads what the engine wrote exactly as it
 reads a user's files.
 """
+
+from __future__ import annotations
+
+
+
+from pathlib import Path
+from typing import Any, Callable
+
+__all__ = ["run_engine", "ENGINE_OUTPUT"]
+
+ENGINE_OUTPUT = "KeyFrameTrajectory.txt"      # what the importer reads from an engine's folder (tum)
+
+
+def run_engine(engine: str, orbslam3: Any, dataset: str | Path, seq: str, out_dir: str | Path,
+               label: str = "", log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run ``engine`` over ``<dataset>/sequences/<seq>`` into ``out_dir``; return its run.json figures."""
+    from motionhint.errors import DatasetError, MotionHintError
+
+    seq_dir = Path(dataset) / "sequences" / seq
+    if not seq_dir.is_dir():
+        raise DatasetError(f"sequence {seq} not found", seq_dir)
+    if engine == "orbslam3":
+        from motionhint.slam.orbslam3 import run_sequence
+
+        return run_sequence(seq_dir, out_dir, orbslam3.vocabulary_file(), orbslam3.orb,
+                            progress=orbslam3.progress, label=label, log=log)
+    raise MotionHintError(f"unknown SLAM engine {engine!r}", "params.yaml")

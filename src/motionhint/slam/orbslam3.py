@@ -40,54 +40,15 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from motionhint.config import require
+from motionhint.slam.params import OrbParams
 from motionhint.errors import MotionHintError
 
-__all__ = ["OrbParams", "Orbslam3Params", "extractor_settings", "settings_yaml", "require_pyorbslam3",
+__all__ = ["extractor_settings", "settings_yaml", "require_pyorbslam3",
            "run_sequence", "assemble_keyframes", "file_sha256", "INSTALL_HINT", "KITTI_PIXELS"]
 
 INSTALL_HINT = ('the orbslam3 engine needs the pyorbslam3 package (ORB-SLAM3, GPL-3.0): pip install ".[orbslam3]" '
                 "(or make setup); the simulated engine runs without it")
 KITTI_PIXELS = 1241 * 376          # the image size ORB-SLAM's KITTI settings are made for
-
-
-@dataclasses.dataclass
-class OrbParams:
-    """ORB extractor settings at KITTI's image size (ORB-SLAM's KITTI00-02.yaml); scaled for smaller images."""
-
-    n_features: int = 2000
-    scale_factor: float = 1.2
-    n_levels: int = 8
-    ini_th_fast: int = 20
-    min_th_fast: int = 7
-    # pyramid levels whose image is less than this high are left out (ORB-SLAM's extractor needs a border of
-    # 19 pixels on every side of every level)
-    min_level_pixels: int = 80
-    # features at a smaller image: n_features x (pixels / KITTI's pixels) ** feature_exponent, at most n_features
-    feature_exponent: float = 0.5
-
-    def validate(self, where: str) -> None:
-        require(100 <= self.n_features <= 20000, f"{where}.n_features", "must be in 100..20000")
-        require(1.0 < self.scale_factor <= 2.0, f"{where}.scale_factor", "must be in (1, 2]")
-        require(1 <= self.n_levels <= 16, f"{where}.n_levels", "must be in 1..16")
-        require(1 <= self.min_th_fast <= self.ini_th_fast <= 255, f"{where}", "needs 1 <= min_th_fast <= ini_th_fast")
-        require(self.min_level_pixels >= 48, f"{where}.min_level_pixels", "must be >= 48")
-        require(0.0 <= self.feature_exponent <= 1.0, f"{where}.feature_exponent", "must be in [0, 1]")
-
-
-@dataclasses.dataclass
-class Orbslam3Params:
-    """``trajectories.orbslam3``: the engine's settings shared by every source that uses it."""
-
-    # the official ORBvoc.txt (skips the orb_vocabulary stage's build); "" = the stage's built vocabulary
-    vocabulary: str = ""
-    # where the orb_vocabulary stage writes (vocabulary.json + the built ORBvoc.txt)
-    vocabulary_dir: str = "data/orb_vocabulary"
-    orb: OrbParams = dataclasses.field(default_factory=OrbParams)
-    progress: bool = True
-
-    def validate(self, where: str) -> None:
-        require(bool(self.vocabulary_dir), f"{where}.vocabulary_dir", "must name a folder")
 
 
 def extractor_settings(orb: OrbParams, height: int, width: int) -> dict[str, Any]:
