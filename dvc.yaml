@@ -35,6 +35,7 @@ stages:
     deps:
       - stages/orb_vocabulary.py
       - src/motionhint/stage.py
+      - src/motionhint/slam/__init__.py
       - src/motionhint/slam/params.py
       - src/motionhint/slam/vocabulary.py
       - src/motionhint/slam/vocabulary_io.py

@@ -84,6 +84,8 @@ class RunParams:
         require(self.engine in ENGINES, f"{where}.engine", f"must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if self.engine == "executable":
             require(bool(self.executable), f"{where}.executable", "must name the executable")
+            for key in ("vocabulary", "settings"):
+                require(bool(getattr(self, key)), where, f"missing required key {key!r} (engine executable)")
         else:
             for key in ("executable", "vocabulary", "settings"):
                 require(not getattr(self, key), f"{where}.{key}",
