@@ -22,21 +22,26 @@ ROOT = Path(__file__).resolve().parents[1]
 DISTRIBUTION_OF = {"cv2": "opencv-python-headless", "yaml": "PyYAML", "ruamel": "ruamel.yaml", "PIL": "pillow"}
 
 
-def _declared() -> dict[str, Requirement]:
+def _declared(extras: bool = True) -> dict[str, Requirement]:
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     reqs = [Requirement(r) for r in meta["dependencies"]]
+    # the optional engines' extras (not the test tools): pinned in requirements-<extra>.txt, installed by make
+    for extra, items in meta.get("optional-dependencies", {}).items():
+        if extra != "test" and extras:
+            reqs += [Requirement(r) for r in items]
     return {canonicalize_name(r.name): r for r in reqs}
 
 
 def _pins() -> dict[str, str]:
     pins = {}
-    for n, line in enumerate((ROOT / "requirements.txt").read_text().splitlines(), 1):
-        line = line.split("#")[0].strip()
-        if not line:
-            continue
-        name, sep, version = line.partition("==")
-        assert sep, f"requirements.txt:{n}: not a pin: {line!r}"
-        pins[canonicalize_name(name)] = version.strip()
+    for lock in ["requirements.txt"] + sorted(p.name for p in ROOT.glob("requirements-*.txt")):
+        for n, line in enumerate((ROOT / lock).read_text().splitlines(), 1):
+            line = line.split("#")[0].strip()
+            if not line:
+                continue
+            name, sep, version = line.partition("==")
+            assert sep, f"{lock}:{n}: not a pin: {line!r}"
+            pins[canonicalize_name(name)] = version.strip()
     return pins
 
 
@@ -91,7 +96,7 @@ def test_built_wheel_carries_package_data_and_imports(tmp_path):
     assert {"motionhint/finetune/run.py", "motionhint/cli/__init__.py", "motionhint/importer_io.py"} <= names
     requires = {canonicalize_name(Requirement(line.split(":", 1)[1].strip()).name)
                 for line in meta.splitlines() if line.startswith("Requires-Dist:") and "extra ==" not in line}
-    assert requires == set(_declared())
+    assert requires == set(_declared(extras=False))
 
     probe = (
         "import sys; sys.path.insert(0, sys.argv[1])\n"
