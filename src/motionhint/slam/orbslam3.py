@@ -4,15 +4,15 @@ Per sequence it writes, into one output folder (``data/trajectories/<source>/raw
 what ORB-SLAM users know:
 
 * ``KeyFrameTrajectory.txt`` (TUM: ``t tx ty tz qx qy qz qw``, camera-to-world): the keyframes of **every**
-  map of the run. ORB-SLAM3 saves the active map only, so the engine saves the map that is about to be left
-  each time tracking is lost (the state turns ``LOST``; ORB-SLAM3 starts the next map on the following
-  frame) and the active map at the end; a keyframe saved again later (a merged map) keeps its latest pose.
+  map of the run. ORB-SLAM3 saves the active map only, so the engine saves the active map each time tracking
+  is lost (the state turns ``RECENTLY_LOST`` or ``LOST``: ORB-SLAM3 then relocalises in it, starts a new
+  map, or resets a map of few keyframes, whose keyframes the file keeps) and at the end; a keyframe saved
+  again later (after a relocalisation, or in a merged map) keeps its latest pose.
   Each map's block starts with a ``# map N ...`` comment line; every map has its own origin and scale, so
   the importer's break detection splits at the change exactly as in a user's file (the jump to the new
   origin, the new scale);
 * ``CameraTrajectory.txt`` (TUM): the live pose of every frame tracked (state ``OK``), with a ``# map N``
-  comment where the map changes (a map ORB-SLAM3 reset because it had too few keyframes has live poses
-  here but no keyframes in the other file; run.json marks it);
+  comment where the map changes (run.json marks a map ORB-SLAM3 reset for having too few keyframes);
 * ``run.json``: frames per tracking state, the maps (frames, keyframes), frames per second, the settings
   and the vocabulary's sha256;
 * ``orbslam3.log``: what ORB-SLAM3 printed, and ``settings.yaml``: the settings file it read.
@@ -218,14 +218,17 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
                     valid[i] = True
                     poses[i] = np.asarray(r.pose_wc, dtype=np.float64)
                     map_of[i] = current_map
-                if st == int(TS.LOST) and in_map:
-                    # the map is left on the next frame: save its keyframes now
+                if in_map and (st == int(TS.LOST) or (st == int(TS.RECENTLY_LOST) and prev_ok)):
+                    # tracking was just lost: save the map's keyframes while it exists (ORB-SLAM3 starts a new
+                    # map after LOST, and resets a map of few keyframes, whose keyframes then vanish; a
+                    # relocalisation keeps the map, and its later save supersedes this one)
                     tmp = out / f".map{current_map}.tum"
                     slam.save_keyframe_trajectory_tum(str(tmp))
                     saves.append(_read_tum_blocks(tmp))
                     save_map.append(current_map)
                     tmp.unlink(missing_ok=True)
-                    in_map = False
+                    if st == int(TS.LOST):
+                        in_map = False
                 prev_ok = st in OK_STATES
                 if bar is not None:
                     bar.update(1)
@@ -245,10 +248,10 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
     kf_lines: list[str] = []
     last = None
     for f, s, p in kfs:
-        if s != last:
-            kf_lines.append(f"# map {save_map[s]}: keyframes saved when ORB-SLAM3 left this map "
+        if save_map[s] != last:
+            kf_lines.append(f"# map {save_map[s]}: keyframes saved when ORB-SLAM3 lost track in this map "
                             "(own origin and scale)")
-            last = s
+            last = save_map[s]
         kf_lines.append(_tum_line(float(times[f]), p))
     (out / "KeyFrameTrajectory.txt").write_text("\n".join(kf_lines) + ("\n" if kf_lines else ""),
                                                encoding="utf-8")
