@@ -64,7 +64,6 @@ stages:
         - src/motionhint/slam/__init__.py
         - src/motionhint/slam/params.py
         - src/motionhint/slam/orbslam3.py
-        - ${trajectories.orbslam3.vocabulary_dir}
         - src/motionhint/trajectory.py
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py

@@ -45,14 +45,14 @@ trajectories:
   out: data/trajectories
   sources:
     orbslam2_paired:
-      path: data/synthetic/orbslam2
+      path: data/orb_vocabulary   # issue 29, engine orbslam3: the orb_vocabulary stage's folder (its vocabulary)
       pattern: "{seq}/KeyFrameTrajectory.txt"
       format: tum
       dataset: data/synthetic
       sequences: ["00", "01", "02", "03", "04", "05", "06", "07", "08"]
-      run: {engine: orbslam3}     # issue 29: real ORB-SLAM3 on the rendered frames (simulated: the synthesize stage's files)
+      run: {engine: orbslam3}     # real ORB-SLAM3 on the rendered frames (simulated: path data/synthetic/orbslam2)
     orbslam2_unpaired:
-      path: data/synthetic/orbslam2
+      path: data/orb_vocabulary
       pattern: "{seq}/KeyFrameTrajectory.txt"
       format: tum
       dataset: data/synthetic
@@ -68,7 +68,8 @@ trajectories:
   # run: {engine: orbslam3} runs monocular ORB-SLAM3 (pip install ".[orbslam3]", GPL-3.0) over the source's
   # image_2 frames; its KeyFrameTrajectory.txt (every map), CameraTrajectory.txt and run.json go to
   # <out>/<source>/raw/NN/ and are imported as a user's files. run: {engine: simulated} reads the simulated
-  # ORB-SLAM2 files of the synthesize stage instead (`path`).
+  # ORB-SLAM2 files of the synthesize stage instead (`path: data/synthetic/orbslam2`). An orbslam3 source's `path`
+  # is the orb_vocabulary stage's folder (vocabulary.json names the vocabulary it loads).
   orbslam3:
     vocabulary: ""                  # the official ORBvoc.txt (the orb_vocabulary stage then builds nothing)
     vocabulary_dir: data/orb_vocabulary

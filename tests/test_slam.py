@@ -192,11 +192,12 @@ def test_engine_files_import_through_the_importer_as_a_users(rendered: Path, voc
     from motionhint.importer import ImportParams
 
     section = {"out": str(tmp_path / "traj"),
-               "sources": {"real": {"path": str(rendered), "pattern": "{seq}/KeyFrameTrajectory.txt", "format": "tum",
+               "sources": {"real": {"path": str(vocabulary.parent), "pattern": "{seq}/KeyFrameTrajectory.txt",
+                                    "format": "tum",
                                     "dataset": str(rendered), "sequences": ["00"], "run": {"engine": "orbslam3"}}},
                "quality": {"min_coverage": 0.3, "max_t_err_pct": None, "metrics_segment_lengths": [2, 5, 10],
                            "metrics_step_size": 2},
-               "orbslam3": {"vocabulary": str(vocabulary), "progress": False}}
+               "orbslam3": {"progress": False}}
     tp = trajectories_params(section)
     report = import_source(tp, "real", log=lambda s: None)
     raw = tmp_path / "traj" / "real" / "raw" / "00"
@@ -276,7 +277,28 @@ def test_orb_vocabulary_stage_builds_nothing_where_no_sequence_is_listed(tmp_pat
 
 @needs_orbslam3
 def test_engine_without_a_vocabulary_stops_naming_the_file(rendered: Path, tmp_path: Path) -> None:
-    from motionhint.slam.orbslam3 import run_sequence
+    from motionhint.slam.orbslam3 import resolve_vocabulary, run_sequence
 
     with pytest.raises(MotionHintError, match=r"ORB vocabulary not found.*orb_vocabulary"):
         run_sequence(rendered / "sequences" / "00", tmp_path / "o", tmp_path / "none.txt", OrbParams(), progress=False)
+    with pytest.raises(MotionHintError, match=r"vocabulary.json: no vocabulary.json: the source's path must be"):
+        resolve_vocabulary(tmp_path, Orbslam3Params())
+
+
+def test_smoke_frames_give_a_tiny_vocabulary(tmp_path: Path) -> None:
+    """The smoke profile's orb_vocabulary: 32x96 frames (enlarged for ORB's patches), k=4, L=2."""
+    from motionhint.slam.orbslam3 import resolve_vocabulary
+    from motionhint.slam.vocabulary_io import build_from_dataset, read_vocabulary
+    from motionhint.synthetic.benchmark import render_benchmark
+    from motionhint.synthetic.params import synthesize_params
+
+    root = tmp_path / "synthetic"
+    render_benchmark(synthesize_params({"out": str(root), "sequences": 1, "height": 32, "width": 96, "frames": 30,
+                                        "min_length_m": {}, "depth": False}), seed=0, out=root)
+    p = Orbslam3Params(vocabulary_dir=str(tmp_path / "voc"),
+                       build=VocabularyBuildParams(dataset=str(root), sequences=["00"], frame_step=10, k=4, L=2))
+    info = build_from_dataset(p, log=lambda s: None)
+    assert info["built"] and info["images"] == 3
+    voc = read_vocabulary(tmp_path / "voc" / "ORBvoc.txt")
+    assert (voc.k, voc.L) == (4, 2) and voc.n_words == info["words"] > 4
+    assert resolve_vocabulary(tmp_path / "voc", p) == tmp_path / "voc" / "ORBvoc.txt"

@@ -8,9 +8,11 @@ trajectories:
     max_t_err_pct: null
     metrics_segment_lengths: [2, 5, 10, 20]
     metrics_step_size: 2
-  # the simulated engine (ORB-SLAM3 is tested on its own, tests/test_slam.py): nothing for the vocabulary to build
+  # The simulated engine: ORB-SLAM3 cannot extract features from 32x96 frames (ORB-SLAM keeps 19 pixels of every
+  # border); the engine is tested on its own (tests/test_slam.py). The orb_vocabulary stage still runs its real
+  # code, on a tiny tree (k=4, L=2) of every 10th frame of two sequences: a fraction of a second.
   sources:
-    orbslam2_paired: {run: {engine: simulated}}
-    orbslam2_unpaired: {run: {engine: simulated}}
+    orbslam2_paired: {path: data/synthetic/orbslam2, run: {engine: simulated}}
+    orbslam2_unpaired: {path: data/synthetic/orbslam2, run: {engine: simulated}}
   orbslam3:
-    build: {sequences: []}
+    build: {sequences: ["00", "02"], frame_step: 10, k: 4, L: 2}

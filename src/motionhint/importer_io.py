@@ -353,7 +353,8 @@ def import_source(tp: TrajectoriesParams, name: str, out_root: str | Path | None
                 from motionhint.slam import ENGINE_OUTPUT, run_engine
 
                 out_dir = tmp / "raw" / seq
-                info = run_engine(src.run.engine, tp.orbslam3, src.dataset, seq, out_dir, f"{name}/{seq}", log)
+                info = run_engine(src.run.engine, tp.orbslam3, src.dataset, seq, out_dir, src.path,
+                                  f"{name}/{seq}", log)
                 traj_path = out_dir / ENGINE_OUTPUT
                 produced_by = {"engine": src.run.engine, "seconds": info["seconds"],
                                "frames_per_second": info["frames_per_second"],

@@ -21,16 +21,20 @@ ENGINE_OUTPUT = "KeyFrameTrajectory.txt"      # what the importer reads from an 
 
 
 def run_engine(engine: str, orbslam3: Any, dataset: str | Path, seq: str, out_dir: str | Path,
-               label: str = "", log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Run ``engine`` over ``<dataset>/sequences/<seq>`` into ``out_dir``; return its run.json figures."""
+               vocabulary_dir: str | Path, label: str = "", log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run ``engine`` over ``<dataset>/sequences/<seq>`` into ``out_dir``; return its run.json figures.
+
+    ``vocabulary_dir``: the orb_vocabulary stage's folder (the source's ``path``), whose ``vocabulary.json``
+    names the vocabulary to load (the one it built, or ``trajectories.orbslam3.vocabulary``)."""
     from motionhint.errors import DatasetError, MotionHintError
 
     seq_dir = Path(dataset) / "sequences" / seq
     if not seq_dir.is_dir():
         raise DatasetError(f"sequence {seq} not found", seq_dir)
     if engine == "orbslam3":
-        from motionhint.slam.orbslam3 import run_sequence
+        from motionhint.slam.orbslam3 import resolve_vocabulary, run_sequence
 
-        return run_sequence(seq_dir, out_dir, orbslam3.vocabulary_file(), orbslam3.orb,
-                            progress=orbslam3.progress, label=label, log=log)
+        vocabulary = resolve_vocabulary(vocabulary_dir, orbslam3)
+        return run_sequence(seq_dir, out_dir, vocabulary, orbslam3.orb, progress=orbslam3.progress, label=label,
+                            log=log)
     raise MotionHintError(f"unknown SLAM engine {engine!r}", "params.yaml")

@@ -43,7 +43,7 @@ import numpy as np
 from motionhint.slam.params import OrbParams
 from motionhint.errors import MotionHintError
 
-__all__ = ["extractor_settings", "settings_yaml", "require_pyorbslam3",
+__all__ = ["resolve_vocabulary", "extractor_settings", "settings_yaml", "require_pyorbslam3",
            "run_sequence", "assemble_keyframes", "file_sha256", "INSTALL_HINT", "KITTI_PIXELS"]
 
 INSTALL_HINT = ('the orbslam3 engine needs the pyorbslam3 package (ORB-SLAM3, GPL-3.0): pip install ".[orbslam3]" '
@@ -147,6 +147,34 @@ def assemble_keyframes(saves: list[list[tuple[float, np.ndarray]]], frame_times:
                 raise MotionHintError(f"ORB-SLAM3 saved a keyframe at {t:.6f} s, which is no frame time")
             latest[i] = (s, pose)
     return [(f, s, p) for f, (s, p) in sorted(latest.items())]
+
+
+def resolve_vocabulary(vocabulary_dir: str | Path, p: Any) -> Path:
+    """The vocabulary file that ``<vocabulary_dir>/vocabulary.json`` (the orb_vocabulary stage's) names;
+    it must agree with ``trajectories.orbslam3.vocabulary`` (p)."""
+    import json
+
+    from motionhint.slam.params import VOCABULARY_FILE, VOCABULARY_INFO
+
+    info_path = Path(vocabulary_dir) / VOCABULARY_INFO
+    if not info_path.is_file():
+        raise MotionHintError("no vocabulary.json: the source's path must be the orb_vocabulary stage's folder "
+                              "(trajectories.orbslam3.vocabulary_dir; dvc repro orb_vocabulary)", info_path)
+    try:
+        info = json.loads(info_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise MotionHintError(f"cannot read ({e})", info_path) from None
+    if info.get("built"):
+        return Path(vocabulary_dir) / VOCABULARY_FILE
+    if p.vocabulary:
+        if info.get("vocabulary") != p.vocabulary:
+            raise MotionHintError(f"written for vocabulary {info.get('vocabulary')!r}, but "
+                                  f"trajectories.orbslam3.vocabulary is {p.vocabulary!r}: rerun orb_vocabulary",
+                                  info_path)
+        return Path(p.vocabulary)
+    raise MotionHintError(f"the orb_vocabulary stage built no vocabulary ({info.get('reason')}): list training "
+                          "sequences in trajectories.orbslam3.build.sequences or set trajectories.orbslam3.vocabulary",
+                          info_path)
 
 
 def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str | Path,

@@ -21,6 +21,8 @@ from motionhint.errors import DatasetError, MotionHintError
 from motionhint.fileio import atomic_dir, atomic_path, write_json
 from motionhint.slam.params import VOCABULARY_FILE, VOCABULARY_INFO, Orbslam3Params
 
+_MARGIN = 31 - 19            # ORB's border (31) less ORB-SLAM's (19): pad so that features reach 19 px from the edge
+
 __all__ = ["extract_descriptors", "build_from_dataset", "write_vocabulary", "read_vocabulary"]
 
 
@@ -39,15 +41,31 @@ def extract_descriptors(dataset: str | Path, sequences: list[str], frame_step: i
         s = ds.sequence(seq)
         h, w = s.image_size
         ex = extractor_settings(p.orb, h, w)
+        # like ORB-SLAM's extractor, features up to 19 pixels from the border: the image is mirrored outwards
+        # (reflect-101) by that margin, keypoints outside the image proper are left out
         orb = cv2.ORB_create(nfeatures=int(ex["n_features"]), scaleFactor=float(ex["scale_factor"]),
-                             nlevels=int(ex["n_levels"]), fastThreshold=int(ex["ini_th_fast"]))
+                             nlevels=int(ex["n_levels"]), edgeThreshold=31, patchSize=31,
+                             fastThreshold=int(ex["ini_th_fast"]))
         frames = range(0, s.num_frames, frame_step)
         for i in frames:
             path = s.image_path(i)
             g = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             if g is None:
                 raise DatasetError("cannot read image (missing, unreadable or corrupt)", path)
-            _, d = orb.detectAndCompute(g, None)
+            if g.shape[0] < p.orb.min_level_pixels:
+                # too small for ORB's 31-pixel patches (the smoke profile's 32x96 frames): enlarged first
+                f = p.orb.min_level_pixels / g.shape[0]
+                g = cv2.resize(g, (int(round(g.shape[1] * f)), p.orb.min_level_pixels), interpolation=cv2.INTER_LINEAR)
+            padded = cv2.copyMakeBorder(g, _MARGIN, _MARGIN, _MARGIN, _MARGIN, cv2.BORDER_REFLECT_101)
+            orb.setFastThreshold(int(ex["ini_th_fast"]))
+            kp, d = orb.detectAndCompute(padded, None)
+            if len(kp) < int(ex["n_features"]) // 4:       # ORB-SLAM retries a poor cell with minThFAST
+                orb.setFastThreshold(int(ex["min_th_fast"]))
+                kp, d = orb.detectAndCompute(padded, None)
+            if d is not None and len(d):
+                xy = np.array([k.pt for k in kp]) - _MARGIN
+                inside = ((xy[:, 0] >= 0) & (xy[:, 0] < g.shape[1]) & (xy[:, 1] >= 0) & (xy[:, 1] < g.shape[0]))
+                d = d[inside]
             if d is not None and len(d):
                 descs.append(d)
                 ids.append(np.full(len(d), image, dtype=np.int64))
