@@ -302,3 +302,18 @@ def test_smoke_frames_give_a_tiny_vocabulary(tmp_path: Path) -> None:
     voc = read_vocabulary(tmp_path / "voc" / "ORBvoc.txt")
     assert (voc.k, voc.L) == (4, 2) and voc.n_words == info["words"] > 4
     assert resolve_vocabulary(tmp_path / "voc", p) == tmp_path / "voc" / "ORBvoc.txt"
+
+
+def test_keyframes_of_every_saved_map_in_frame_order_the_latest_save_winning() -> None:
+    from motionhint.slam.orbslam3 import assemble_keyframes
+
+    times = np.arange(10) * 0.1
+    pose = lambda x: np.diag([1.0, 1.0, 1.0, 1.0]) + np.pad(np.array([[0, 0, 0, x]]), ((0, 3), (0, 0)))  # noqa: E731
+    first = [(0.2, pose(1)), (0.3, pose(2))]                     # map 0, saved when tracking was lost
+    again = [(0.3, pose(5)), (0.4, pose(6))]                     # map 0 after a relocalisation
+    second = [(0.7, pose(0)), (0.9, pose(3))]                    # map 1
+    out = assemble_keyframes([first, again, second], times)
+    assert [(f, s) for f, s, _ in out] == [(2, 0), (3, 1), (4, 1), (7, 2), (9, 2)]
+    assert out[1][2][0, 3] == 5
+    with pytest.raises(MotionHintError, match=r"0.250000 s, which is no frame time"):
+        assemble_keyframes([[(0.25, pose(1))]], times)

@@ -228,6 +228,7 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
         save_map: list[int] = []
         try:
             for i in range(n):
+                sys.audit("motionhint.read", str(seq.image_path(i)))   # OpenCV reads without Python's open
                 img = cv2.imread(str(seq.image_path(i)), cv2.IMREAD_GRAYSCALE)
                 if img is None:
                     raise MotionHintError("cannot read image (missing, unreadable or corrupt)", seq.image_path(i))

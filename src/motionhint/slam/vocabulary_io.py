@@ -11,6 +11,7 @@ to set).
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -49,6 +50,7 @@ def extract_descriptors(dataset: str | Path, sequences: list[str], frame_step: i
         frames = range(0, s.num_frames, frame_step)
         for i in frames:
             path = s.image_path(i)
+            sys.audit("motionhint.read", str(path))     # OpenCV reads without Python's open (motionhint.stage)
             g = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             if g is None:
                 raise DatasetError("cannot read image (missing, unreadable or corrupt)", path)
