@@ -82,14 +82,14 @@ trajectories:
                                     # L <= 4 leaves it the root and tracking collapses (docs/performance.md)
       seed: 0
       max_iterations: 10
-    orb:                            # ORB-SLAM's KITTI settings at 1241x376; a smaller image gets
-      n_features: 2000              # n_features x sqrt(pixels / 1241x376) features and only the pyramid
-      scale_factor: 1.2             # levels at least min_level_pixels high
+    orb:                            # ORB-SLAM's KITTI settings at 1241x376; a smaller image keeps only the
+      n_features: 2000              # pyramid levels at least min_level_pixels high (192x640: 5) and gets
+      scale_factor: 1.2             # n_features x (pixels / 1241x376) ^ feature_exponent features
       n_levels: 8
       ini_th_fast: 20
       min_th_fast: 7
       min_level_pixels: 80
-      feature_exponent: 0.5
+      feature_exponent: 0.0         # 0.5 (1026 at 192x640) tracked 76 % of 00-08's frames, 0 (2000) 87 %
     progress: true
   # ---- issue 29: ORB-SLAM3 (end) ----
   import:               # association, segmentation, interpolation (shared by every source)

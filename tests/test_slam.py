@@ -123,8 +123,10 @@ def test_extractor_settings_are_kittis_at_kittis_size_and_scaled_below() -> None
     kitti = extractor_settings(OrbParams(), 376, 1241)
     assert kitti == {"n_features": 2000, "scale_factor": 1.2, "n_levels": 8, "ini_th_fast": 20, "min_th_fast": 7}
     small = extractor_settings(OrbParams(), 192, 640)
-    assert small["n_features"] == round(2000 * np.sqrt(192 * 640 / (1241 * 376)))
+    assert small["n_features"] == 2000
     assert small["n_levels"] == 5 and 192 / 1.2 ** 4 >= 80 > 192 / 1.2 ** 5
+    fewer = extractor_settings(OrbParams(feature_exponent=0.5), 192, 640)
+    assert fewer["n_features"] == round(2000 * np.sqrt(192 * 640 / (1241 * 376))) == 1026
 
 
 def test_missing_pyorbslam3_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:

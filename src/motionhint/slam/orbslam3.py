@@ -21,8 +21,9 @@ ORB-SLAM3 runs its local mapping and loop closing in threads, so two runs over t
 SLAM output is data (README, "Reproducibility").
 
 The settings follow ORB-SLAM's KITTI files (2000 features, scale 1.2, 8 levels, FAST 20 / 7) at KITTI's
-size; for a smaller image the feature count shrinks with the square root of the pixel count and the pyramid
-keeps only the levels whose image is at least ``min_level_pixels`` high (:func:`extractor_settings`).
+size; for a smaller image the pyramid keeps only the levels whose image is at least ``min_level_pixels`` high,
+and the feature count may shrink with a power of the pixel count (``feature_exponent``; 0 by default:
+:func:`extractor_settings`).
 """
 
 from __future__ import annotations

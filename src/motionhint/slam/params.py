@@ -26,7 +26,9 @@ class OrbParams:
     # 19 pixels on every side of every level)
     min_level_pixels: int = 80
     # features at a smaller image: n_features x (pixels / KITTI's pixels) ** feature_exponent, at most n_features
-    feature_exponent: float = 0.5
+    # (0: KITTI's count at any size; at 192x640, 2000 features tracked 87 % of the frames of 00-08 against 76 % for
+    # the 1026 of exponent 0.5, docs/performance.md)
+    feature_exponent: float = 0.0
 
     def validate(self, where: str) -> None:
         require(100 <= self.n_features <= 20000, f"{where}.n_features", "must be in 100..20000")
