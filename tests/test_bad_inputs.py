@@ -65,6 +65,10 @@ PARAM_CASES = [
     ("import_trajectories", ["--source", "orbslam2_paired"],
      _set("trajectories.sources.orbslam2_paired.format", "g2o"), ["format", "g2o"]),
     ("pretrain", ["--system", "monodepth2"], _set("pretrain.common.batch_size", -4), ["batch_size"]),
+    ("import_trajectories", ["--source", "orbslam2_paired"],
+     _set("trajectories.sources.orbslam2_paired.run", {"engine": "orbslam2"}), ["run.engine", "orbslam2"]),
+    ("orb_vocabulary", [], _set("trajectories.orbslam3.build.sequences", ["00", "09"]),
+     ["trajectories.orbslam3.build.sequences", "test sequences (09)"]),
 ]
 
 

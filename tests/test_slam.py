@@ -319,3 +319,23 @@ def test_keyframes_of_every_saved_map_in_frame_order_the_latest_save_winning() -
     assert out[1][2][0, 3] == 5
     with pytest.raises(MotionHintError, match=r"0.250000 s, which is no frame time"):
         assemble_keyframes([[(0.25, pose(1))]], times)
+
+
+def test_a_source_with_the_engine_stops_without_pyorbslam3_and_writes_nothing(tmp_path: Path,
+                                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    from motionhint.importer import trajectories_params
+    from motionhint.importer_io import import_source
+    from motionhint.kitti import write_calib, write_times
+
+    seq = tmp_path / "ds" / "sequences" / "00"
+    (seq / "image_2").mkdir(parents=True)
+    write_times(seq / "times.txt", [0.0, 0.1])
+    write_calib(seq / "calib.txt", {k: np.hstack([np.eye(3), np.zeros((3, 1))]) for k in ("P0", "P1", "P2", "P3", "Tr")})
+    section = {"out": str(tmp_path / "traj"),
+               "sources": {"real": {"path": str(tmp_path / "voc"), "pattern": "{seq}/KeyFrameTrajectory.txt",
+                                    "format": "tum", "dataset": str(tmp_path / "ds"), "sequences": ["00"],
+                                    "run": {"engine": "orbslam3"}}}}
+    monkeypatch.setitem(sys.modules, "pyorbslam3", None)      # what `import` sees where it is not installed
+    with pytest.raises(MotionHintError, match=r'orbslam3 engine needs the pyorbslam3 package.*pip install "\.\[orbslam3\]"'):
+        import_source(trajectories_params(section), "real", log=lambda s: None)
+    assert not (tmp_path / "traj").exists() or not any((tmp_path / "traj").iterdir())
