@@ -329,6 +329,10 @@ def test_a_source_with_the_engine_stops_without_pyorbslam3_and_writes_nothing(tm
 
     seq = tmp_path / "ds" / "sequences" / "00"
     (seq / "image_2").mkdir(parents=True)
+    import cv2
+
+    for i in range(2):
+        cv2.imwrite(str(seq / "image_2" / f"{i:06d}.png"), np.zeros((64, 64, 3), dtype=np.uint8))
     write_times(seq / "times.txt", [0.0, 0.1])
     write_calib(seq / "calib.txt", {k: np.hstack([np.eye(3), np.zeros((3, 1))]) for k in ("P0", "P1", "P2", "P3", "Tr")})
     section = {"out": str(tmp_path / "traj"),
