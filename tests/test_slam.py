@@ -277,12 +277,27 @@ def test_orb_vocabulary_stage_builds_nothing_where_no_sequence_is_listed(tmp_pat
     assert not (tmp_path / "voc" / "ORBvoc.txt").exists()
 
 
+def _tiny_sequence(seq: Path) -> Path:
+    """A KITTI-layout sequence of two black 64x64 frames."""
+    import cv2
+
+    from motionhint.kitti import write_calib, write_times
+
+    (seq / "image_2").mkdir(parents=True)
+    for i in range(2):
+        cv2.imwrite(str(seq / "image_2" / f"{i:06d}.png"), np.zeros((64, 64, 3), dtype=np.uint8))
+    write_times(seq / "times.txt", [0.0, 0.1])
+    write_calib(seq / "calib.txt", {k: np.hstack([np.eye(3), np.zeros((3, 1))]) for k in ("P0", "P1", "P2", "P3", "Tr")})
+    return seq
+
+
 @needs_orbslam3
-def test_engine_without_a_vocabulary_stops_naming_the_file(rendered: Path, tmp_path: Path) -> None:
+def test_engine_without_a_vocabulary_stops_naming_the_file(tmp_path: Path) -> None:
     from motionhint.slam.orbslam3 import resolve_vocabulary, run_sequence
 
     with pytest.raises(MotionHintError, match=r"ORB vocabulary not found.*orb_vocabulary"):
-        run_sequence(rendered / "sequences" / "00", tmp_path / "o", tmp_path / "none.txt", OrbParams(), progress=False)
+        run_sequence(_tiny_sequence(tmp_path / "00"), tmp_path / "o", tmp_path / "none.txt", OrbParams(),
+                     progress=False)
     with pytest.raises(MotionHintError, match=r"vocabulary.json: no vocabulary.json: the source's path must be"):
         resolve_vocabulary(tmp_path, Orbslam3Params())
 
@@ -327,14 +342,7 @@ def test_a_source_with_the_engine_stops_without_pyorbslam3_and_writes_nothing(tm
     from motionhint.importer_io import import_source
     from motionhint.kitti import write_calib, write_times
 
-    seq = tmp_path / "ds" / "sequences" / "00"
-    (seq / "image_2").mkdir(parents=True)
-    import cv2
-
-    for i in range(2):
-        cv2.imwrite(str(seq / "image_2" / f"{i:06d}.png"), np.zeros((64, 64, 3), dtype=np.uint8))
-    write_times(seq / "times.txt", [0.0, 0.1])
-    write_calib(seq / "calib.txt", {k: np.hstack([np.eye(3), np.zeros((3, 1))]) for k in ("P0", "P1", "P2", "P3", "Tr")})
+    _tiny_sequence(tmp_path / "ds" / "sequences" / "00")
     section = {"out": str(tmp_path / "traj"),
                "sources": {"real": {"path": str(tmp_path / "voc"), "pattern": "{seq}/KeyFrameTrajectory.txt",
                                     "format": "tum", "dataset": str(tmp_path / "ds"), "sequences": ["00"],
