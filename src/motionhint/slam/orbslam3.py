@@ -30,9 +30,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
-import dataclasses
 import hashlib
-import math
 import os
 import sys
 import time
@@ -273,7 +271,6 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
             slam.shutdown()
             if bar is not None:
                 bar.close()
-    del prev_ok
     kfs = assemble_keyframes(saves, times)
     kf_lines: list[str] = []
     last = None
@@ -339,5 +336,3 @@ def _dist_version(name: str) -> str | None:
     except Exception:       # noqa: BLE001 - metadata is optional
         return None
 
-
-del math
