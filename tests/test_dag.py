@@ -103,7 +103,7 @@ def test_fill_stage_runs_under_dvc_and_its_run_names_the_locked_output(tmp_path,
         shutil.copytree(ROOT / name, proj / name, ignore=shutil.ignore_patterns("__pycache__", "*.egg-info"))
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
     data = tmp_kitti({"00": 24, "01": 12}, size=(64, 64), root=proj / "data" / "tiny")
-    params["dataset"] = {"root": "data/tiny", "train_sequences": ["00", "01"], "test_sequences": ["01"]}
+    params["dataset"].update(root="data/tiny", train_sequences=["00", "01"], test_sequences=["01"])
     params["device"] = "cpu"
     params["finetune"]["fill"] = "pose"
     (proj / "params.yaml").write_text(yaml.safe_dump(params, sort_keys=False))
@@ -120,8 +120,9 @@ def test_fill_stage_runs_under_dvc_and_its_run_names_the_locked_output(tmp_path,
     out = proj / "models" / "fill" / "monodepth2"
     assert sorted(p.name for p in out.iterdir()) == ["fill.json", "pose_manager.npz"]
     lock = yaml.safe_load((proj / "dvc.lock").read_text())["stages"]["fill@monodepth2"]
-    assert set(lock["params"]["params.yaml"]) == {"device", "num_threads", "dataset.root",
-                                                   "dataset.train_sequences", "finetune.fill", "finetune.predict_batch"}
+    assert set(lock["params"]["params.yaml"]) == {"device", "num_threads", "dataset.root", "dataset.train_sequences",
+                                                   "dataset.split_file", "dataset.intrinsics", "finetune.fill",
+                                                   "finetune.predict_batch"}
     runs = stage_runs(f"sqlite:///{proj / 'mlflow.db'}")
     (run,) = [x for x in runs if x["tags"].get("motionhint.kind") == "stage"]
     assert run["name"] == "fill@monodepth2" and run["status"] == "FINISHED"

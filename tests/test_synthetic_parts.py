@@ -63,7 +63,7 @@ def _profile(name: str) -> dict:
 
 def test_params_of_the_profiles_are_valid():
     p = synthesize_params(_profile("default"))
-    assert (p.height, p.width) == (96, 320) and p.sequences == 22
+    assert (p.height, p.width) == (192, 640) and p.sequences == 22
     total = sum(pl.frames for pl in sequence_plans(p))
     assert 2000 <= total <= 8000
     smoke = synthesize_params(_profile("smoke"))
