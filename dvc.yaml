@@ -39,7 +39,7 @@ stages:
         - src/motionhint/trajectory.py
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py
-        - src/motionhint/evaluation.py
+        - src/motionhint/evaluation/odometry.py
         - src/motionhint/config.py
         - src/motionhint/fileio.py
         - ${item.path}
@@ -63,7 +63,7 @@ stages:
         - src/motionhint/ssmvo
         - src/motionhint/splits.py
         - src/motionhint/kitti.py
-        - src/motionhint/evaluation.py
+        - src/motionhint/evaluation/depth.py
         - src/motionhint/trajectory.py
         - src/motionhint/geometry.py
         - src/motionhint/config.py
@@ -160,7 +160,7 @@ stages:
         - src/motionhint/fileio.py
         - src/motionhint/runtime.py
         - src/motionhint/geometry.py
-        - src/motionhint/evaluation.py
+        - src/motionhint/evaluation/depth.py
         - src/motionhint/kitti.py
         - src/motionhint/trajectory.py
         - src/motionhint/ssmvo/checkpoints.py
@@ -212,7 +212,7 @@ stages:
         - src/motionhint/ppnet/checkpoints.py
         - src/motionhint/ssmvo
         - src/motionhint/splits.py
-        - src/motionhint/evaluation.py
+        - src/motionhint/evaluation/depth.py
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py
         - src/motionhint/trajectory.py
@@ -247,9 +247,11 @@ stages:
         - stages/evaluate.py
         - src/motionhint/stage.py
         - src/motionhint/shared_params.py
-        - src/motionhint/evaluation.py
-        - src/motionhint/evaluation_records.py
-        - src/motionhint/evaluation_files.py
+        - src/motionhint/evaluation/odometry.py
+        - src/motionhint/evaluation/depth.py
+        - src/motionhint/evaluation/params.py
+        - src/motionhint/evaluation/records.py
+        - src/motionhint/evaluation/files.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
@@ -278,9 +280,11 @@ stages:
         - stages/evaluate.py
         - src/motionhint/stage.py
         - src/motionhint/shared_params.py
-        - src/motionhint/evaluation.py
-        - src/motionhint/evaluation_records.py
-        - src/motionhint/evaluation_files.py
+        - src/motionhint/evaluation/odometry.py
+        - src/motionhint/evaluation/depth.py
+        - src/motionhint/evaluation/params.py
+        - src/motionhint/evaluation/records.py
+        - src/motionhint/evaluation/files.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
@@ -320,9 +324,9 @@ stages:
         - stages/report.py
         - src/motionhint/stage.py
         - src/motionhint/shared_params.py
-        - src/motionhint/reporting.py
+        - src/motionhint/reporting/tables.py
         - src/motionhint/seeds.py
-        - src/motionhint/verdict.py
+        - src/motionhint/reporting/verdict.py
         - src/motionhint/paper_numbers.yaml
         - src/motionhint/config.py
         - src/motionhint/fileio.py
@@ -363,15 +367,15 @@ stages:
       - src/motionhint/shared_params.py
       - src/motionhint/plots.py
       - src/motionhint/seeds.py
-      - src/motionhint/reporting.py
-      - src/motionhint/verdict.py
-      - src/motionhint/evaluation.py
+      - src/motionhint/reporting/tables.py
+      - src/motionhint/reporting/verdict.py
+      - src/motionhint/evaluation/odometry.py
       - src/motionhint/geometry.py
       - src/motionhint/kitti.py
       - src/motionhint/trajectory.py
       - src/motionhint/config.py
       - src/motionhint/fileio.py
-      - src/motionhint/tracking.py
+      - src/motionhint/tracking/runs.py
       - models/finetune/monodepth2-baseline
       - models/finetune/monodepth2-unpaired
       - models/finetune/scdepth-baseline

@@ -3,7 +3,7 @@
 The baseline, :func:`segment_errors_loop`, computes the same numbers the way the kitti-odom-eval
 toolbox does: for every start frame (stride ``step_size``) and every length, walk forward frame by frame
 until the ground-truth path distance exceeds ``dist[start] + length``, then invert and multiply the 4x4
-poses of that one segment. :func:`motionhint.evaluation.segment_errors` finds all segment ends with one
+poses of that one segment. :func:`motionhint.evaluation.odometry.segment_errors` finds all segment ends with one
 ``searchsorted`` and evaluates all segments with batched products. Both run side by side on the same
 aligned poses; the results must agree.
 
@@ -32,7 +32,7 @@ def segment_errors_loop(gt_poses: np.ndarray, pred_poses: np.ndarray, valid: np.
                         lengths=(100, 200, 300, 400, 500, 600, 700, 800), step_size: int = 10) -> dict[str, list]:
     """Segment errors with one Python iteration per (start frame, length): the toolbox's way.
 
-    Same inputs and semantics as :func:`motionhint.evaluation.segment_errors`; returns plain lists
+    Same inputs and semantics as :func:`motionhint.evaluation.odometry.segment_errors`; returns plain lists
     ``first, last, length, t_err, r_err`` in the same order (start-major, then length).
     """
     n = len(gt_poses)
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
                     "the vectorised version runs 10x as often, interleaved")
     args = ap.parse_args(argv)
 
-    from motionhint import evaluation as ev
+    from motionhint.evaluation import odometry as ev
 
     gt_file = SHARED_DATA / "kitti_odometry" / "poses" / "00.txt"
     pred_file = SHARED_DATA / "orbslam2" / "KITTI_00_ORB_stereo.txt"

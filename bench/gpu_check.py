@@ -101,7 +101,8 @@ def throughput(name: str, device: str, height: int, width: int, batch: int, warm
     from motionhint.runtime import seed_everything
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import SystemConfig, build_system
-    from motionhint.ssmvo.trainer import TrainConfig, train
+    from motionhint.ssmvo.train_params import TrainConfig
+    from motionhint.ssmvo.trainer import train
 
     total = warmup + steps
     frames = min(total * batch, 5 * batch) + 2            # epochs repeat the frames: rendering is not the point

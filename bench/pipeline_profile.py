@@ -8,7 +8,7 @@ Peak memory is the maximum resident set size of the stage's process tree (os.wai
 ``--resume DIR`` continues a copy kept by ``--keep`` after a failed stage: the workspace's files are copied in
 again, the stages that succeeded before (read from ``--out``) are kept as recorded and the rest run;
 ``--rerun-from STAGE`` also runs that stage and every later one again (after a change to their code).
-The stages run through ``motionhint.repro.run_stages``, the runner of ``motionhint repro``: one at a time by
+The stages run through ``motionhint.repro.runner.run_stages``, the runner of ``motionhint repro``: one at a time by
 default, ``--jobs N`` up to N independent stages at once; each stage's wall time is its own process's, and the
 total is the pipeline's elapsed time. As with ``motionhint repro``, the stages log to the copy's SQLite store
 through a private MLflow server on 127.0.0.1 once it answers (``--no-server``: each stage opens the store itself).
@@ -83,7 +83,7 @@ def main() -> int:
         run(sys.executable, "-m", "motionhint", "tracking-init")
     names = [s for s in run(sys.executable, "-m", "dvc", "stage", "list", "--names-only").stdout.split() if s]
 
-    from motionhint.repro import run_stages
+    from motionhint.repro.runner import run_stages
 
     stages = [s for s in done if s["stage"] in names]
     clock = {"start": time.perf_counter() - elapsed_before}

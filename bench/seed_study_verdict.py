@@ -2,7 +2,7 @@
 
 The study's run (commit aad9b8d, "The seed study" in docs/performance.md) is not kept in the repository; its
 table lists, for every row, each seed's ATE on 09 / 10 (to 0.1 m) and label / prediction error ratio. This reads
-that table, pairs every row with the same seed's baseline and constant-velocity hint row (motionhint.verdict, the
+that table, pairs every row with the same seed's baseline and constant-velocity hint row (motionhint.reporting.verdict, the
 same code the report and figures stages use), and prints:
 
 - the verdict table (Markdown, as reports/verdict.md shows it);
@@ -107,8 +107,8 @@ def main() -> int:
     ap.add_argument("--target", type=float, default=10.0, help="95 %% half-width asked, percentage points")
     args = ap.parse_args()
 
-    from motionhint.reporting import forest_panels, gain_points, verdict_markdown, verdict_record
-    from motionhint.verdict import SUM, comparisons, row_roles
+    from motionhint.reporting.tables import forest_panels, gain_points, verdict_markdown, verdict_record
+    from motionhint.reporting.verdict import SUM, comparisons, row_roles
 
     params = yaml.safe_load((REPO / "params.yaml").read_text(encoding="utf-8"))
     roles = row_roles(params["ablations"])

@@ -6,7 +6,7 @@ under a temporary folder: this tree's dvc.yaml, params.yaml, stages/ and src/, a
 the test sequences 09/10 with ground truth, predicted trajectories and fine-tuning histories of the models the
 stages read, TUM keyframes for an import source) and logs to a real MLflow store (sqlite in that project). The
 interpreter runs a short driver that runs the stage script exactly as ``python stages/<x>.py ...`` does (runpy, as
-``__main__``) and timestamps, around the real ``motionhint.tracking.stage_run`` and changing nothing it calls:
+``__main__``) and timestamps, around the real ``motionhint.tracking.runs.stage_run`` and changing nothing it calls:
 
 * ``python_s``          process spawned -> first line of the driver (the interpreter's own start);
 * ``prep_s``            -> ``stage_run(...)`` called: the script's imports, argparse, params parsed and checked,
@@ -62,7 +62,7 @@ import time
 t_first = time.time()
 import contextlib, json, os, runpy, sys
 marks = {"first_line": t_first}
-import motionhint.tracking as _tracking
+import motionhint.tracking.runs as _tracking
 _stage_run = _tracking.stage_run
 
 @contextlib.contextmanager

@@ -244,7 +244,8 @@ def run_one(args: argparse.Namespace) -> dict:
     from motionhint.runtime import configure_threads, seed_everything
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import SystemConfig, build_system
-    from motionhint.ssmvo.trainer import TrainConfig, train
+    from motionhint.ssmvo.train_params import TrainConfig
+    from motionhint.ssmvo.trainer import train
 
     configure_threads(args.threads)
     h, w = _size(args.one[1])

@@ -16,7 +16,7 @@ Metrics and both outputs are also logged to MLflow (tag ``ablation=<name>``).
 Several seeds: where the model folder holds ``seeds.json`` (finetune.seeds with more than one seed), every
 seed's folder is evaluated (one MLflow run each, tag ``seed``). The record keeps the first seed's figures where a
 single-seed record has them and adds ``seeds`` (each seed's ``sequences``, ``mean``, ``pooled``) and
-``over_seeds`` (mean, sample std and count over the seeds, :func:`motionhint.reporting.over_seeds`), which the
+``over_seeds`` (mean, sample std and count over the seeds, :func:`motionhint.reporting.tables.over_seeds`), which the
 reports show as mean +- std; the plots folder has the first seed's plots and a ``seed-<s>/`` folder for each other.
 """
 
@@ -49,15 +49,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
-    from motionhint import evaluation_records as records
+    from motionhint.evaluation import records
     from motionhint.config import from_dict, load_params, require
     from motionhint.errors import DatasetError
-    from motionhint.evaluation import EvaluateParams
-    from motionhint.evaluation_files import evaluate_sequence, write_plots
+    from motionhint.evaluation.params import EvaluateParams
+    from motionhint.evaluation.files import evaluate_sequence, write_plots
     from motionhint.fileio import atomic_dir, write_json
     from motionhint.kitti import KittiOdometry
     from motionhint.shared_params import shared_params
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     params = load_params(args.params)
     cfg = from_dict(EvaluateParams, params.get("evaluate"), "evaluate")

@@ -1,7 +1,7 @@
 """DVC stage `figures`: the trajectory comparison of Fig. 1, the fine-tuning curves, the verdict over seeds, and
 reports/README.md.
 
-The verdict (motionhint.verdict): every row of ``report.tables`` against the same seed's baseline, and every
+The verdict (motionhint.reporting.verdict): every row of ``report.tables`` against the same seed's baseline, and every
 PPnet row against the same seed's constant-velocity hint row, paired over the fine-tuning seeds with a 95 %
 Student-t interval (``report.metrics_dir``/<row>.json's ``seeds``; which row is which from each fine-tune record's
 ``row``).
@@ -44,10 +44,10 @@ def write_verdict(report, seqs: list[str], align: str, out: Path, tracker) -> li
     the MLflow parent run. Returns the files written."""
     from motionhint.fileio import atomic_open
     from motionhint.plots import forest_figure, gain_scatter_figure, save_figure
-    from motionhint.reporting import (forest_panels, gain_points, load_finetune_records, load_seed_ates,
-                                      record_roles, verdict_markdown, verdict_record)
-    from motionhint.tracking import pipeline_id
-    from motionhint.verdict import HIGHER, LOWER, SUM, comparisons
+    from motionhint.reporting.tables import (forest_panels, gain_points, load_finetune_records, load_seed_ates,
+                                             record_roles, verdict_markdown, verdict_record)
+    from motionhint.tracking.runs import pipeline_id
+    from motionhint.reporting.verdict import HIGHER, LOWER, SUM, comparisons
 
     # the verdict over seeds: paired changes, their intervals, the forest plot and the gain scatter
     table_rows = list(dict.fromkeys(r for rows in report.tables.values() for r in rows))
@@ -97,12 +97,12 @@ def write_verdict(report, seqs: list[str], align: str, out: Path, tracker) -> li
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from motionhint.evaluation import evaluate_odometry
+    from motionhint.evaluation.odometry import evaluate_odometry
     from motionhint.fileio import atomic_open
     from motionhint.kitti import KittiOdometry
     from motionhint.plots import save_figure, trajectory_comparison_figure, training_curves_figure
-    from motionhint.reporting import reports_index
-    from motionhint.tracking import pipeline_id, stage_run
+    from motionhint.reporting.tables import reports_index
+    from motionhint.tracking.runs import pipeline_id, stage_run
     from motionhint.trajectory import read_trajectory
 
     params = load_params(args.params)

@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.shared_params import shared_params
     from motionhint.ssmvo.data import training_dataset
     from motionhint.ssmvo.systems import load_system
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     params = load_params(args.params)
     cfg = FillConfig.from_finetune(params.get("finetune"), "finetune")

@@ -147,7 +147,7 @@ def run(args: argparse.Namespace) -> int:
 
     from motionhint.ssmvo.data import training_dataset
     from motionhint.ssmvo.systems import load_system
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     pre_dir = Path(args.pretrain) / row.system
     system = load_system(pre_dir, row.system)
@@ -170,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
     tags = {"system": row.system, "ablation": args.ablation, "setup": row.ppnet,
             "label_source": row.label_source, "motion_loss": row.motion_loss}
     out_dir = Path(args.out) / args.ablation
-    from motionhint.ssmvo.trainer import dist_info
+    from motionhint.ssmvo.distributed import dist_info
 
     rank = dist_info()
     if rank.distributed and device.type == "cuda":

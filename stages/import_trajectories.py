@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.errors import MotionHintError
     from motionhint.importer import trajectories_params
     from motionhint.importer_io import import_source, source_metrics
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     params = load_params(args.params)
     if "trajectories" not in params:

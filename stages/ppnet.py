@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.ppnet.params import parse_ppnet_params
     from motionhint.ppnet.variant import run_variant
     from motionhint.runtime import seed_everything
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     params = load_params(args.params)
     raw = get_section(params, "ppnet")

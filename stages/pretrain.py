@@ -57,8 +57,10 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.ssmvo import inference
     from motionhint.ssmvo.data import training_dataset
     from motionhint.ssmvo.systems import SYSTEMS, build_system
-    from motionhint.ssmvo.trainer import dist_info, load_pretrain_settings, train
-    from motionhint.tracking import stage_run
+    from motionhint.ssmvo.distributed import dist_info
+    from motionhint.ssmvo.train_params import load_pretrain_settings
+    from motionhint.ssmvo.trainer import train
+    from motionhint.tracking.runs import stage_run
     from motionhint.trajectory import write_trajectory
 
     params = load_params(args.params)

@@ -4,7 +4,7 @@ The Markdown table also shows, under the paper's numbers, what each row's fine-t
 (``report.finetune_metrics_dir``/<row>.json: labelled share, label / prediction error, MLRA's motion weight).
 With several fine-tuning seeds it also shows each row's paired change of the ATE against the same seed's baseline
 (and each PPnet row's against the constant-velocity hint row, where the table has one), its 95 % Student-t
-interval over seeds and the verdict (motionhint.verdict); which row is which comes from each fine-tune record's
+interval over seeds and the verdict (motionhint.reporting.verdict); which row is which comes from each fine-tune record's
 ``row`` (system, ppnet, motion_loss, label_source). The stage's MLflow run logs the paired changes as metrics.
 """
 
@@ -34,11 +34,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def run(args: argparse.Namespace) -> int:
     from motionhint.fileio import atomic_open
-    from motionhint.reporting import (build_table, diagnostics_markdown, load_finetune_records, load_seed_ates,
-                                      load_table_inputs, record_roles, several_seeds, to_latex, to_markdown,
-                                      verdict_latex, verdict_markdown)
-    from motionhint.tracking import stage_run
-    from motionhint.verdict import SUM, comparisons
+    from motionhint.reporting.tables import (build_table, diagnostics_markdown, load_finetune_records, load_seed_ates,
+                                             load_table_inputs, record_roles, several_seeds, to_latex, to_markdown,
+                                             verdict_latex, verdict_markdown)
+    from motionhint.tracking.runs import stage_run
+    from motionhint.reporting.verdict import SUM, comparisons
 
     params = load_params(args.params)
     shared = shared_params(params, "report", "dataset.root", "dataset.test_sequences")

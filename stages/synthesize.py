@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.shared_params import shared_params
     from motionhint.synthetic.benchmark import render_benchmark, write_preview
     from motionhint.synthetic.params import synthesize_params
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     params = load_params(args.params)
     p = synthesize_params(params.get("synthesize"))

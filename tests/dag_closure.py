@@ -25,14 +25,17 @@ EXEMPT: dict[str, str] = {
     "src/motionhint/finetune/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/synthetic/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/errors.py": "exception classes: a failing stage writes nothing, so only error messages change",
-    "src/motionhint/tracking.py": "MLflow runs, params, metrics and artifacts (never fatal, never a stage output)",
-    "src/motionhint/tracking_clients.py": "how tracking.py talks to MLflow (REST or MLflow's client; never an output)",
-    "src/motionhint/tracking_server.py": "the runner's MLflow server (imported by tracking.py's callers only; no output)",
+    "src/motionhint/evaluation/__init__.py": "package docstring only (checked: no other statement)",
+    "src/motionhint/reporting/__init__.py": "package docstring only (checked: no other statement)",
+    "src/motionhint/tracking/__init__.py": "package docstring only (checked: no other statement)",
+    "src/motionhint/tracking/runs.py": "MLflow runs, params, metrics and artifacts (never fatal, never a stage output)",
+    "src/motionhint/tracking/clients.py": "how tracking.runs talks to MLflow (REST or MLflow's client; never an output)",
+    "src/motionhint/tracking/server.py": "the runner's MLflow server (imported by tracking.runs's callers only; no output)",
 }
 
 # Where an exempt module does reach an output, the stage depends on it after all.
 NOT_EXEMPT_FOR: dict[str, dict[str, str]] = {
-    "figures": {"src/motionhint/tracking.py": "reports/README.md names the pipeline run (tracking.pipeline_id)"},
+    "figures": {"src/motionhint/tracking/runs.py": "reports/README.md names the pipeline run (tracking.runs.pipeline_id)"},
 }
 
 CODE_PREFIXES = ("src/", "stages/")

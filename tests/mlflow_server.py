@@ -21,7 +21,7 @@ import uuid
 from pathlib import Path
 from typing import IO, Iterator
 
-from motionhint.tracking_server import server_env
+from motionhint.tracking.server import server_env
 
 TOKEN_TAG = "motionhint.test_server"
 

@@ -16,7 +16,7 @@ from motionhint.finetune.options import AblationConfig
 from motionhint.finetune.pose_manager import PoseManager
 from motionhint.finetune.pseudo_labels import CV_CONFIDENCE, constant_velocity_labels
 from motionhint.finetune.vectors import MIRROR
-from motionhint.reporting import ADDITION_MARK, build_table, to_latex, to_markdown
+from motionhint.reporting.tables import ADDITION_MARK, build_table, to_latex, to_markdown
 
 H, W = 64, 64
 

@@ -93,7 +93,7 @@ def test_fill_stage_runs_under_dvc_and_its_run_names_the_locked_output(tmp_path,
     import torch
 
     from motionhint.ssmvo.systems import SystemConfig, build_system
-    from motionhint.tracking import stage_runs
+    from motionhint.tracking.runs import stage_runs
 
     proj = tmp_path / "proj"
     proj.mkdir()

@@ -18,7 +18,8 @@ WORKER = textwrap.dedent('''
     from motionhint.runtime import seed_everything
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import SystemConfig, build_system
-    from motionhint.ssmvo.trainer import TrainConfig, train
+    from motionhint.ssmvo.train_params import TrainConfig
+    from motionhint.ssmvo.trainer import train
 
     def say(line):          # one write a line: the two ranks share the pipe, and print() writes the newline apart
         sys.stdout.write(line + "\\n")

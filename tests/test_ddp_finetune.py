@@ -29,7 +29,8 @@ WORKER = textwrap.dedent('''
     from motionhint.runtime import seed_everything
     from motionhint.ssmvo.data import TripletDataset
     from motionhint.ssmvo.systems import SystemConfig, build_system
-    from motionhint.ssmvo.trainer import TrainConfig, train
+    from motionhint.ssmvo.train_params import TrainConfig
+    from motionhint.ssmvo.trainer import train
     from test_finetune import confident_ppnet, random_motions
 
     root, out, global_batch = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])

@@ -1,4 +1,4 @@
-"""motionhint.dvc_cli: DVC's command line with dvc.lock read by the safe loader writes the bytes DVC writes."""
+"""motionhint.repro.dvc_command: DVC's command line with dvc.lock read by the safe loader writes the bytes DVC writes."""
 
 from __future__ import annotations
 
@@ -55,12 +55,12 @@ def _dvc_text(data) -> str:
 def patched(monkeypatch):
     from dvc.utils.serialize import _yaml
 
-    from motionhint import dvc_cli
+    from motionhint.repro import dvc_command
 
     monkeypatch.setattr(_yaml, "parse_yaml_for_update", _yaml.parse_yaml_for_update)   # restored afterwards
     round_trip = _yaml.parse_yaml_for_update
-    dvc_cli.install()
-    dvc_cli.install()                                                                   # idempotent
+    dvc_command.install()
+    dvc_command.install()                                                                   # idempotent
     return _yaml, round_trip
 
 
@@ -107,12 +107,12 @@ def _project(base: Path) -> Path:
 
 @pytest.mark.slow
 def test_stages_run_through_it_write_the_lock_dvc_writes(tmp_path):
-    """The same two-stage project run stage by stage through ``python -m dvc`` and ``python -m motionhint.dvc_cli``:
+    """The same two-stage project run stage by stage through ``python -m dvc`` and ``python -m motionhint.repro.dvc_command``:
     byte-identical dvc.lock files, both up to date for plain DVC, dvc.yaml untouched."""
     env = {**os.environ, "DVC_NO_ANALYTICS": "1",
            "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
     locks = []
-    for tool in (["dvc"], ["motionhint.dvc_cli"]):
+    for tool in (["dvc"], ["motionhint.repro.dvc_command"]):
         proj = _project(tmp_path / tool[0])
         spec = (proj / "dvc.yaml").read_text()
         for stage in ("a", "b", "a"):                     # the second `a` rewrites a lock that has both stages

@@ -22,7 +22,7 @@ from readme_blocks import readme_blocks
 from mlflow_server import mlflow_server
 from motionhint.config import PARAMS_LOG_ENV
 from motionhint.stage import READS_LOG_ENV
-from motionhint.tracking import stage_runs
+from motionhint.tracking.runs import stage_runs
 
 pytestmark = pytest.mark.slow
 

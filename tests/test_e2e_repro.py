@@ -35,7 +35,7 @@ def again(tmp_path_factory):
 
 
 def test_smoke_pipeline_is_bit_reproducible(again, tmp_path_factory):
-    from motionhint.tracking import stage_runs
+    from motionhint.tracking.runs import stage_runs
 
     again, r = again
     record = json.loads((again.parent / "repro.json").read_text())

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from motionhint import evaluation as ev
+from motionhint.evaluation import odometry as ev
 from motionhint import geometry
 from motionhint.cli import main as cli_main
 from motionhint.trajectory import Trajectory, read_trajectory, write_trajectory

@@ -11,11 +11,13 @@ import numpy as np
 import pytest
 import yaml
 
-from motionhint import evaluation as ev
 from motionhint import geometry
 from motionhint.cli import main as cli_main
 from motionhint.config import from_dict
 from motionhint.errors import MotionHintError, ParamsError
+from motionhint.evaluation import odometry as ev
+from motionhint.evaluation.depth import depth_metrics, resize_depth
+from motionhint.evaluation.params import EvaluateParams
 from motionhint.trajectory import Trajectory, read_trajectory, write_trajectory
 
 REPO = Path(__file__).resolve().parents[1]
@@ -342,18 +344,18 @@ def test_per_length_keys_and_values():
 
 def test_params_section():
     params = yaml.safe_load((REPO / "params.yaml").read_text())
-    cfg = from_dict(ev.EvaluateParams, params["evaluate"], "evaluate")
+    cfg = from_dict(EvaluateParams, params["evaluate"], "evaluate")
     assert cfg.align in ev.ALIGN_MODES and cfg.step_size >= 1
     smoke = yaml.safe_load((REPO / "profiles" / "smoke" / "evaluate.yaml").read_text())
-    from_dict(ev.EvaluateParams, {**params["evaluate"], **smoke["evaluate"]}, "evaluate")
+    from_dict(EvaluateParams, {**params["evaluate"], **smoke["evaluate"]}, "evaluate")
     with pytest.raises(ParamsError, match="evaluate.align"):
-        from_dict(ev.EvaluateParams, {"align": "sim3"}, "evaluate")
+        from_dict(EvaluateParams, {"align": "sim3"}, "evaluate")
     with pytest.raises(ParamsError, match="segment_lengths"):
-        from_dict(ev.EvaluateParams, {"segment_lengths": [100, -5]}, "evaluate")
+        from_dict(EvaluateParams, {"segment_lengths": [100, -5]}, "evaluate")
     with pytest.raises(ParamsError, match="max_depth"):
-        from_dict(ev.EvaluateParams, {"depth": {"min_depth": 1.0, "max_depth": 0.5}}, "evaluate")
+        from_dict(EvaluateParams, {"depth": {"min_depth": 1.0, "max_depth": 0.5}}, "evaluate")
     with pytest.raises(ParamsError, match="unknown key"):
-        from_dict(ev.EvaluateParams, {"lengths": [1]}, "evaluate")
+        from_dict(EvaluateParams, {"lengths": [1]}, "evaluate")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -363,7 +365,7 @@ def test_params_section():
 def test_depth_metrics_by_hand():
     gt = np.array([[1.0, 2.0], [4.0, 0.0]])          # 0 = no depth
     pred = np.array([[1.0, 2.0], [2.0, 5.0]])
-    m = ev.depth_metrics(pred, gt, median_scaling=False)
+    m = depth_metrics(pred, gt, median_scaling=False)
     assert m["abs_rel"] == pytest.approx((2 / 4) / 3)
     assert m["sq_rel"] == pytest.approx((4 / 4) / 3)
     assert m["rmse"] == pytest.approx(math.sqrt(4 / 3))
@@ -371,7 +373,7 @@ def test_depth_metrics_by_hand():
     assert (m["a1"], m["a2"], m["a3"]) == pytest.approx((2 / 3, 2 / 3, 2 / 3))
     assert m["n_images"] == 1 and "scale_ratio_median" not in m
     # medians are 2 and 2: median scaling changes nothing here
-    m2 = ev.depth_metrics(pred, gt, median_scaling=True)
+    m2 = depth_metrics(pred, gt, median_scaling=True)
     assert m2["abs_rel"] == pytest.approx(m["abs_rel"]) and m2["scale_ratio_median"] == pytest.approx(1.0)
 
 
@@ -380,33 +382,33 @@ def test_depth_median_scaling_clamping_and_averaging():
     gt = rng.uniform(2, 60, size=(3, 6, 7))
     gt[0, 0, 0] = 0.0
     gt[1, 1, 1] = 85.0                                   # beyond max_depth: ignored
-    m = ev.depth_metrics(gt * 3.0, gt)
+    m = depth_metrics(gt * 3.0, gt)
     assert m["abs_rel"] == pytest.approx(0, abs=1e-12) and m["a1"] == 1.0
     assert m["scale_ratio_median"] == pytest.approx(1 / 3) and m["scale_ratio_std"] == pytest.approx(0, abs=1e-12)
     # clamping to max_depth after scaling
     pred = np.full((1, 2, 2), 10.0)
     pred[0, 0, 0] = 1000.0
     g = np.array([[[10.0, 10.0], [10.0, 10.0]]])
-    c = ev.depth_metrics(pred, g, max_depth=80.0)
+    c = depth_metrics(pred, g, max_depth=80.0)
     assert c["rmse"] == pytest.approx(math.sqrt((80 - 10) ** 2 / 4))
     # the mean over images, not over pixels; an image without valid depth is skipped
     g2 = np.stack([np.full((2, 2), 10.0), np.full((2, 2), 10.0), np.zeros((2, 2))])
     p2 = np.stack([np.full((2, 2), 10.0), np.array([[10.0, 10.0], [10.0, 20.0]]), np.ones((2, 2))])
-    r = ev.depth_metrics(p2, g2, median_scaling=False)
+    r = depth_metrics(p2, g2, median_scaling=False)
     assert r["n_images"] == 2
     assert r["abs_rel"] == pytest.approx((0 + 0.25) / 2)
     with pytest.raises(MotionHintError, match="no image has valid"):
-        ev.depth_metrics(np.ones((2, 2)), np.zeros((2, 2)))
+        depth_metrics(np.ones((2, 2)), np.zeros((2, 2)))
     with pytest.raises(ValueError):
-        ev.depth_metrics(np.ones((2, 2)), np.ones((2, 3)))
+        depth_metrics(np.ones((2, 2)), np.ones((2, 3)))
 
 
 def test_resize_depth():
     d = np.arange(12, dtype=np.float32).reshape(3, 4)
-    up = ev.resize_depth(d[None], (6, 8))
+    up = resize_depth(d[None], (6, 8))
     assert up.shape == (1, 6, 8) and up.dtype == np.float32
     assert d.min() <= up.min() and up.max() <= d.max()
-    assert np.array_equal(ev.resize_depth(d, (3, 4)), d)
+    assert np.array_equal(resize_depth(d, (3, 4)), d)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -484,7 +486,7 @@ def _stage_setup(tmp_path, tmp_kitti, depth_for=("09",)):
     for seq in depth_for:
         frames = np.arange(0, 40, 3)
         gt_d = np.stack([ds.sequence(seq).load_depth(f) for f in frames])
-        pred = np.stack([ev.resize_depth(2.0 * np.where(g > 0, g, 1.0), (4, 12)) for g in gt_d]).astype(np.float16)
+        pred = np.stack([resize_depth(2.0 * np.where(g > 0, g, 1.0), (4, 12)) for g in gt_d]).astype(np.float16)
         (model / "depth").mkdir(parents=True, exist_ok=True)
         np.savez(model / "depth" / f"{seq}.npz", depth=pred, frames=frames)
     params = {
@@ -578,7 +580,7 @@ def test_stage_evaluate_logs_to_mlflow(tmp_path, tmp_kitti, monkeypatch):
     import subprocess
     import sys
 
-    from motionhint.tracking import stage_runs
+    from motionhint.tracking.runs import stage_runs
 
     root, model = _stage_setup(tmp_path, tmp_kitti)
     (tmp_path / "dvc.yaml").write_text("stages: {}\n")

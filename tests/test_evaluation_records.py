@@ -1,4 +1,4 @@
-"""motionhint.evaluation_records (pure) and motionhint.evaluation_files: the evaluate stage's record, CSV text and
+"""motionhint.evaluation.records (pure) and motionhint.evaluation.files: the evaluate stage's record, CSV text and
 depth archives, apart from the stage (its outputs: tests/test_evaluation.py)."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from motionhint.errors import FormatError, MotionHintError
-from motionhint.evaluation import DepthParams
-from motionhint.evaluation_files import evaluate_depth, load_depth_npz
-from motionhint.evaluation_records import csv_text, depth_summary, segment_errors_csv, sequence_line
+from motionhint.evaluation.params import DepthParams
+from motionhint.evaluation.files import evaluate_depth, load_depth_npz
+from motionhint.evaluation.records import csv_text, depth_summary, segment_errors_csv, sequence_line
 
 
 def test_csv_text_formats_floats_and_keeps_the_rest():

@@ -54,7 +54,8 @@ def _system(name="monodepth2", seed=0, size=(S, S)):
 
 def test_trainer_skips_the_step_of_a_batch_the_hook_drops(tmp_kitti):
     from motionhint.ssmvo.data import TripletDataset
-    from motionhint.ssmvo.trainer import TrainConfig, train
+    from motionhint.ssmvo.train_params import TrainConfig
+    from motionhint.ssmvo.trainer import train
 
     root = tmp_kitti(sequences={"00": 4, "01": 4}, size=(S, 2 * S))
     ds = TripletDataset(root, ["00", "01"], S, S, augment=False, seed=0)
@@ -359,7 +360,7 @@ def test_pretrain_imports_published_weights_unchanged(tmp_kitti, tmp_path, name)
     assert m["steps"] == 0 and m["epochs"] == 0 and m["imported"] is True and m["init_from"] == str(published)
     assert (model / "trajectories" / "09.txt").is_file() and "abs_rel" in m["depth"]["mean"]   # evaluated
     # without init_from, init_epochs does not apply: the system trains its epochs
-    from motionhint.ssmvo.trainer import load_pretrain_settings
+    from motionhint.ssmvo.train_params import load_pretrain_settings
 
     params["pretrain"][name]["init_from"] = ""
     assert load_pretrain_settings(params, name).train.epochs == 1
@@ -518,7 +519,7 @@ def resolved_paper_values(params: dict) -> dict:
     from motionhint.ppnet.labels import centralize_mode, centre_index
     from motionhint.ppnet.params import parse_ppnet_params
     from motionhint.ssmvo.data import TripletDataset
-    from motionhint.ssmvo.trainer import PretrainCommon, load_pretrain_settings
+    from motionhint.ssmvo.train_params import PretrainCommon, load_pretrain_settings
 
     from motionhint.shared_params import shared_params
     from motionhint.splits import intrinsics_mode

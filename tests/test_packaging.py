@@ -95,7 +95,7 @@ def test_built_wheel_carries_package_data_and_imports(tmp_path):
 
     probe = (
         "import sys; sys.path.insert(0, sys.argv[1])\n"
-        "import motionhint, motionhint.reporting as rep\n"
+        "import motionhint, motionhint.reporting.tables as rep\n"
         "assert motionhint.__file__.startswith(sys.argv[1]), motionhint.__file__\n"
         "nums = rep.paper_numbers()\n"
         "assert isinstance(nums, dict) and nums, nums\n"

@@ -43,7 +43,7 @@ def test_loader_records_values_read(tmp_path):
         "tracking": {"uri": ""}, "other": {"k": 1}}))
     code = """
 from motionhint.config import load_params, get_section, from_dict
-from motionhint.tracking import tracking_uri
+from motionhint.tracking.runs import tracking_uri
 import dataclasses, json
 @dataclasses.dataclass
 class S:

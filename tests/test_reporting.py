@@ -4,7 +4,7 @@ from pathlib import Path
 import pytest
 
 from motionhint.errors import FormatError
-from motionhint.reporting import build_table, load_table_inputs, paper_numbers, to_latex, to_markdown
+from motionhint.reporting.tables import build_table, load_table_inputs, paper_numbers, to_latex, to_markdown
 
 ROWS = ["monodepth2-baseline", "monodepth2-ground_truth", "monodepth2-paired", "monodepth2-unpaired"]
 
@@ -74,7 +74,7 @@ def _record(share, to_pred_t, to_pred_r, w2, motion_share, conf=0.9):
 
 
 def test_label_diagnostics_under_the_table(tmp_path):
-    from motionhint.reporting import diagnostics_markdown, load_finetune_records
+    from motionhint.reporting.tables import diagnostics_markdown, load_finetune_records
 
     t = build_table("table1", ROWS, measured())
     one = {"monodepth2-baseline": _record(0.0, None, None, 0.5, 0.0),
@@ -112,9 +112,9 @@ def _eval_record(per_seed):
 
 
 def test_paired_verdict_block(tmp_path):
-    from motionhint.reporting import (load_seed_ates, several_seeds, verdict_latex, verdict_markdown,
-                                      verdict_record)
-    from motionhint.verdict import comparisons, row_roles
+    from motionhint.reporting.tables import (load_seed_ates, several_seeds, verdict_latex, verdict_markdown,
+                                             verdict_record)
+    from motionhint.reporting.verdict import comparisons, row_roles
 
     rows = ["monodepth2-baseline", "monodepth2-unpaired", "monodepth2-cv_hint"]
     offsets = {"0": 1.0, "1": 1.5, "2": 0.7}
@@ -155,8 +155,8 @@ def test_paired_verdict_block(tmp_path):
 
 
 def test_roles_come_from_the_fine_tune_records():
-    from motionhint.reporting import record_roles
-    from motionhint.verdict import RowRole
+    from motionhint.reporting.tables import record_roles
+    from motionhint.reporting.verdict import RowRole
 
     recs = {"a": {"row": {"system": "monodepth2", "ppnet": "none", "motion_loss": False, "label_source": "ppnet"}},
             "b": {"row": {"system": "scdepth", "ppnet": "none", "motion_loss": True,

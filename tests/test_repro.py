@@ -12,8 +12,7 @@ import pytest
 import yaml
 
 from motionhint.errors import MotionHintError
-from motionhint.repro import (CHECKED_MARK, SKIPPED_MARK, ready_stages, run_stages, stage_graph,
-                              up_to_date_stages)
+from motionhint.repro.runner import CHECKED_MARK, SKIPPED_MARK, ready_stages, run_stages, stage_graph, up_to_date_stages
 
 # a diamond: src -> (left, right) -> join; `left` waits until `right` has started (a file it writes), so the
 # pipeline can only finish when two stages run at the same time
@@ -188,7 +187,7 @@ def _server_alive(proj) -> bool:
 # server answers (its port from the server's log), so that the stages after it start with the server up
 LOG_STAGE = r"""import json, os, re, sys, time, urllib.request
 from pathlib import Path
-from motionhint.tracking import stage_run
+from motionhint.tracking.runs import stage_run
 
 name = sys.argv[1]
 if name == "src":
@@ -212,7 +211,7 @@ print("mlflow imported:", "mlflow" in sys.modules)
 
 @pytest.mark.slow
 def test_the_runners_mlflow_server_carries_the_runs_of_the_stages_after_it_is_up(tmp_path):
-    from motionhint.tracking import stage_runs
+    from motionhint.tracking.runs import stage_runs
 
     proj = tmp_path / "p"
     proj.mkdir()
@@ -302,7 +301,7 @@ def test_the_runners_server_stops_when_the_runner_is_killed_outright(tmp_path):
 
     import psutil
 
-    code = ("import sys, os\nfrom pathlib import Path\nfrom motionhint.tracking_server import LocalServer\n"
+    code = ("import sys, os\nfrom pathlib import Path\nfrom motionhint.tracking.server import LocalServer\n"
             "root = Path(sys.argv[1])\n"
             "s = LocalServer(root, f'sqlite:///{root}/mlflow.db', dict(os.environ), root / 'server.log')\n"
             "assert s.ready.wait(300), (root / 'server.log').read_text()\n"

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _runs(uri: str) -> list[dict]:
-    from motionhint.tracking import stage_runs
+    from motionhint.tracking.runs import stage_runs
 
     return [r for r in stage_runs(uri) if r["tags"].get("motionhint.kind") == "stage"]
 
@@ -55,7 +55,7 @@ def test_an_error_prints_its_message_exits_2_and_leaves_logging_as_it_was(monkey
 def test_exit_codes_of_an_interrupted_trainer_and_of_ctrl_c(monkeypatch, capsys):
     monkeypatch.setenv("MOTIONHINT_TRACKING", "0")
 
-    class Stopped(MotionHintError):           # as motionhint.ssmvo.trainer.TrainingInterrupted carries it
+    class Stopped(MotionHintError):           # as motionhint.ssmvo.resume.TrainingInterrupted carries it
         exit_code = 130
 
     def stopped(args):
@@ -74,7 +74,7 @@ def test_exit_codes_of_an_interrupted_trainer_and_of_ctrl_c(monkeypatch, capsys)
 def test_runs_end_failed_or_killed_and_carry_the_stage_log(store, tmp_path, capsys):
     from mlflow.tracking import MlflowClient
 
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     def failing(args):
         with stage_run("demo", params={"a": 1}) as run:

@@ -87,7 +87,7 @@ def test_report_run_imports_no_torch_nor_plotting(tmp_path, tracking):
     assert not mods & {*TRAINING, "matplotlib", "evo"}, sorted(mods & {*TRAINING, "matplotlib", "evo"})
     if tracking:
         assert "mlflow" in mods and "warning: MLflow" not in err     # it really logged (failures only warn)
-        from motionhint.tracking import stage_runs
+        from motionhint.tracking.runs import stage_runs
 
         runs = [r for r in stage_runs(f"sqlite:///{tmp_path / 'mlflow.db'}") if r["tags"].get(
             "motionhint.stage") == "report"]

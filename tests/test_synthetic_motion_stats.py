@@ -123,7 +123,7 @@ def test_default_drives_turn_stop_and_change_speed(default_drives):
 
 
 def test_test_sequences_are_long_enough_for_every_kitti_segment_length(default_drives):
-    from motionhint.evaluation import segment_errors
+    from motionhint.evaluation.odometry import segment_errors
 
     params = yaml.safe_load((ROOT / "params.yaml").read_text())
     lengths = params["evaluate"]["segment_lengths"]

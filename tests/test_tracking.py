@@ -12,11 +12,11 @@ import time
 import pytest
 
 from mlflow_server import mlflow_server
-from motionhint.tracking import stage_runs
-from motionhint.tracking_clients import MlflowClientBackend, RestClient, RestError, open_client, uses_rest
+from motionhint.tracking.runs import stage_runs
+from motionhint.tracking.clients import MlflowClientBackend, RestClient, RestError, open_client, uses_rest
 
 SCRIPT = textwrap.dedent("""
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
     with stage_run("ppnet", params={"train": {"lr": 0.001, "epochs": 3}}, tags={"setup": "unpaired"}) as run:
         for step in range(3):
             run.log_metrics({"loss": 1.0 / (step + 1)}, step=step)
@@ -110,7 +110,7 @@ STAGE_SCRIPT = textwrap.dedent("""
     from pathlib import Path
     import numpy as np
     from motionhint.fileio import atomic_dir
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     mode = sys.argv[1]
     with stage_run("train", params={"lr": 0.1}, dataset="data/ds") as run:
@@ -231,7 +231,7 @@ def test_dvc_repro_run_has_mlflow_tags_dataset_and_output_hash_of_dvc_lock(dvc_p
 
 @pytest.mark.slow
 def test_metrics_are_sent_in_batches_with_one_separator(project, server, monkeypatch):
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     monkeypatch.chdir(project)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", server)
@@ -301,8 +301,8 @@ def test_failed_or_killed_stage_ends_its_parent_so(project, server, mode):
 
 @pytest.mark.slow
 def test_trainer_interrupted_by_a_signal_ends_the_run_killed(project, server, monkeypatch):
-    from motionhint.ssmvo.trainer import TrainingInterrupted
-    from motionhint.tracking import stage_run
+    from motionhint.ssmvo.resume import TrainingInterrupted
+    from motionhint.tracking.runs import stage_run
 
     monkeypatch.chdir(project)
     monkeypatch.setenv("MLFLOW_TRACKING_URI", server)
@@ -320,7 +320,7 @@ def test_dvc_hash_equals_what_dvc_add_records(tmp_path):
     """dvc_hash against real DVC on a folder with nested files, an empty file and a name that sorts oddly."""
     import yaml
 
-    from motionhint.tracking import dvc_hash
+    from motionhint.tracking.runs import dvc_hash
 
     _git(tmp_path, "init", "-q")
     subprocess.run([sys.executable, "-m", "dvc", "init", "-q"], cwd=tmp_path, check=True, capture_output=True)
@@ -344,7 +344,7 @@ def test_dvc_hash_equals_what_dvc_add_records(tmp_path):
 
 
 def test_hash_cache_gives_dvcs_hash_and_rehashes_only_changed_files(tmp_path, monkeypatch):
-    import motionhint.tracking as tracking
+    import motionhint.tracking.runs as tracking
 
     d = tmp_path / "data"
     (d / "s").mkdir(parents=True)
@@ -386,7 +386,7 @@ CLIENT_STAGE = textwrap.dedent("""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     with stage_run("evaluate", params={"eval": {"align": "7dof", "seqs": [9, 10]}, "seed": 3},
                    tags={"system": "monodepth2", "setup": None}, dataset="data/ds",
@@ -522,7 +522,7 @@ def test_the_client_is_chosen_by_the_uri(monkeypatch, tmp_path):
 
 @pytest.mark.slow
 def test_a_stage_that_logs_to_a_server_does_not_import_mlflow(logging_project, server):
-    code = ("import sys\nfrom motionhint.tracking import stage_run\n"
+    code = ("import sys\nfrom motionhint.tracking.runs import stage_run\n"
             "with stage_run('report', params={'a': 1}) as run:\n    run.log_metrics({'x': 1.0})\n"
             "    run.log_artifact('out/metrics.json')\nprint(sorted(m for m in sys.modules if m.split('.')[0] in "
             "('mlflow', 'sqlalchemy', 'pandas')))")

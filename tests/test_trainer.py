@@ -15,10 +15,10 @@ from motionhint.errors import CheckpointError, DatasetError, MotionHintError, Pa
 from motionhint.runtime import seed_everything
 from motionhint.ssmvo.data import TripletDataset
 from motionhint.ssmvo.systems import SystemConfig, build_system
-from motionhint.ssmvo.trainer import (
-    CHECKPOINT_NAME, HISTORY_NAME, EpochBatchSampler, TrainConfig, TrainingInterrupted, disparity_image,
-    load_pretrain_settings, lr_at, train,
-)
+from motionhint.ssmvo.resume import CHECKPOINT_NAME, TrainingInterrupted
+from motionhint.ssmvo.trainer import HISTORY_NAME, disparity_image, train
+from motionhint.ssmvo.sampling import EpochBatchSampler
+from motionhint.ssmvo.train_params import TrainConfig, load_pretrain_settings, lr_at
 
 S = 64          # the smallest size the ResNet encoders take (a 2x2 map at stride 32)
 
@@ -256,7 +256,9 @@ import torch
 from motionhint.runtime import seed_everything
 from motionhint.ssmvo.data import TripletDataset
 from motionhint.ssmvo.systems import SystemConfig, build_system
-from motionhint.ssmvo.trainer import TrainConfig, TrainingInterrupted, train
+from motionhint.ssmvo.resume import TrainingInterrupted
+from motionhint.ssmvo.train_params import TrainConfig
+from motionhint.ssmvo.trainer import train
 
 
 def main():

@@ -1,11 +1,12 @@
-"""The paired statistics over seeds (motionhint.verdict) on numbers whose answer is known."""
+"""The paired statistics over seeds (motionhint.reporting.verdict) on numbers whose answer is known."""
 
 import math
 
 import pytest
 
-from motionhint.verdict import (HIGHER, LOWER, NO_SEEDS, ONE_SEED, SUM, UNDECIDED, RowRole, comparisons,
-                                compare_rows, relative_changes, row_roles, summed_ate, t_interval, verdict_word)
+from motionhint.reporting.verdict import (HIGHER, LOWER, NO_SEEDS, ONE_SEED, SUM, UNDECIDED, RowRole, comparisons,
+                                          compare_rows, relative_changes, row_roles, summed_ate, t_interval,
+                                          verdict_word)
 
 
 def test_textbook_t_interval():

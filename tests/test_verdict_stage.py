@@ -56,7 +56,7 @@ EFFECT = {"monodepth2-unpaired": 0.8, "monodepth2-cv_hint": 0.9, "scdepth-paired
 def test_verdict_files(tmp_path, monkeypatch):
     from stages.figures import write_verdict
     from motionhint.shared_params import shared_params
-    from motionhint.tracking import StageRun
+    from motionhint.tracking.runs import StageRun
 
     params = write_project(tmp_path, EFFECT)
     monkeypatch.chdir(tmp_path)
@@ -115,7 +115,7 @@ PARENT_SCRIPT = textwrap.dedent("""
     from pathlib import Path
     from motionhint.config import load_params
     from motionhint.shared_params import shared_params
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
     from stages.figures import write_verdict
     params = load_params("params.yaml")
     with stage_run("figures", all_params=params) as tracker:
@@ -125,7 +125,7 @@ PARENT_SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_parent_run_carries_the_verdict(tmp_path):
-    from motionhint.tracking import stage_runs
+    from motionhint.tracking.runs import stage_runs
 
     write_project(tmp_path, EFFECT)
     env = {**os.environ, "MLFLOW_TRACKING_URI": "", "DVC_EXP_NAME": "verdict-run", "DVC_STAGE": "figures",

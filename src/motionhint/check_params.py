@@ -44,7 +44,7 @@ def _finetune(params: dict[str, Any]) -> None:
 
 
 def _pretrain(params: dict[str, Any]) -> None:
-    from motionhint.ssmvo.trainer import load_pretrain_settings
+    from motionhint.ssmvo.train_params import load_pretrain_settings
 
     for system in ("monodepth2", "scdepth"):
         load_pretrain_settings(params, system)
@@ -69,7 +69,7 @@ def _ppnet(params: dict[str, Any]) -> None:
 
 
 def _evaluate(params: dict[str, Any]) -> None:
-    from motionhint.evaluation import EvaluateParams
+    from motionhint.evaluation.params import EvaluateParams
 
     from_dict(EvaluateParams, params.get("evaluate"), "evaluate")
 

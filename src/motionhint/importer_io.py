@@ -140,7 +140,7 @@ def read_keyframes(path: str | Path, fmt: str, frame_times: np.ndarray | None,
 
 def _kitti_metrics(gt: Trajectory, pred: Trajectory, quality: QualityParams) -> dict[str, Any]:
     """The evaluation module's KITTI metrics (kitti-odom-eval semantics) after 7-DoF alignment."""
-    from motionhint.evaluation import evaluate_odometry
+    from motionhint.evaluation.odometry import evaluate_odometry
 
     return evaluate_odometry(gt, pred, align="7dof", segment_lengths=tuple(quality.metrics_segment_lengths),
                              step_size=quality.metrics_step_size).summary()

@@ -1,7 +1,7 @@
 """The frame of every DVC stage script: exit codes, the ``motionhint`` logger, the stage's log in MLflow.
 
 A stage script is ``parse_args(argv)`` plus ``run(args) -> int`` (the work, inside
-:func:`motionhint.tracking.stage_run`), and
+:func:`motionhint.tracking.runs.stage_run`), and
 
     def main(argv=None) -> int:
         return stage_main(run, parse_args(argv))
@@ -14,7 +14,7 @@ A stage script is ``parse_args(argv)`` plus ``run(args) -> int`` (the work, insi
 - a :class:`~motionhint.errors.MotionHintError` -> ``error: <message>`` on stderr and exit 2 (or the error's own
   ``exit_code``: a trainer stopped by SIGTERM / SIGINT after saving its resume state exits 143 / 130);
 - Ctrl-C outside training (KeyboardInterrupt) -> ``error: interrupted (SIGINT)`` and exit 130;
-- SIGTERM outside training: :class:`motionhint.tracking.StageKilled` (a SystemExit, exit 143) passes through.
+- SIGTERM outside training: :class:`motionhint.tracking.runs.StageKilled` (a SystemExit, exit 143) passes through.
 
 In every case the stage's MLflow run has already ended FINISHED / FAILED / KILLED (``stage_run`` does that, and
 the parent run follows), and the atomic outputs the block was writing are gone, since the exception unwound
@@ -132,7 +132,7 @@ def stage_logging() -> Iterator[Path | None]:
 
 def _runs_opened() -> int:
     """How many MLflow stage runs this process has opened (0 while motionhint.tracking is not even imported)."""
-    tracking = sys.modules.get("motionhint.tracking")
+    tracking = sys.modules.get("motionhint.tracking.runs")
     return len(tracking.opened_runs()) if tracking is not None else 0
 
 
@@ -141,7 +141,7 @@ def _attach_log(log_file: Path | None, since: int) -> None:
     nothing imported)."""
     if log_file is None or not log_file.is_file() or _runs_opened() <= since:
         return
-    from motionhint.tracking import opened_runs
+    from motionhint.tracking.runs import opened_runs
 
     for run in opened_runs()[since:]:
         run.log_artifact(log_file, LOG_ARTIFACT_DIR)

@@ -27,7 +27,7 @@ FORMATS = ("auto", "kitti", "kitti-indexed")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from motionhint.evaluation import ALIGN_MODES, DEFAULT_SEGMENT_LENGTHS
+    from motionhint.evaluation.odometry import ALIGN_MODES, DEFAULT_SEGMENT_LENGTHS
 
     parser.add_argument("--gt", required=True, metavar="FILE", help="ground-truth poses (KITTI format)")
     parser.add_argument("--pred", required=True, metavar="FILE", help="predicted poses (KITTI format)")
@@ -85,7 +85,7 @@ def _read(path: str, fmt: str, what: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from motionhint.evaluation import evaluate_odometry
+    from motionhint.evaluation.odometry import evaluate_odometry
     from motionhint.fileio import write_json
 
     if args.step_size < 1:

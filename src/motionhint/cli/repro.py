@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from motionhint.fileio import write_json
-    from motionhint.repro import run_stages
+    from motionhint.repro.runner import run_stages
 
     root = Path(args.cwd).resolve()
     if not (root / "dvc.yaml").is_file():

@@ -8,7 +8,7 @@ import os
 import subprocess
 import sys
 
-from motionhint import tracking
+from motionhint.tracking import runs
 
 logger = logging.getLogger(__name__)
 
@@ -18,9 +18,9 @@ def add_arguments_tracking_init(p: argparse.ArgumentParser) -> None:
 
 
 def run_tracking_init(args: argparse.Namespace) -> int:
-    uri = args.uri or tracking.tracking_uri(_params())
+    uri = args.uri or runs.tracking_uri(_params())
     try:
-        exp = tracking.init_store(uri, tracking.experiment_name(_params()))
+        exp = runs.init_store(uri, runs.experiment_name(_params()))
     except Exception as e:
         logger.warning(f"warning: could not initialise the MLflow store {uri}: "
                        f"{type(e).__name__}: {str(e)[:300]}")
@@ -36,14 +36,14 @@ def add_arguments_ui(p: argparse.ArgumentParser) -> None:
 
 
 def run_ui(args: argparse.Namespace) -> int:
-    root = tracking.project_root()
-    uri = args.uri or tracking.tracking_uri(_params(), root)
-    tracking.init_store(uri, tracking.experiment_name(_params()), root)
+    root = runs.project_root()
+    uri = args.uri or runs.tracking_uri(_params(), root)
+    runs.init_store(uri, runs.experiment_name(_params()), root)
     cmd = [sys.executable, "-m", "mlflow", "ui", "--host", args.host, "--port", str(args.port),
            "--backend-store-uri", uri, "--default-artifact-root", (root / "mlartifacts").as_uri()]
     print("running:", " ".join(cmd))
-    print(f"open http://{args.host}:{args.port} (experiment '{tracking.experiment_name(_params())}')")
-    from motionhint.tracking_server import server_env
+    print(f"open http://{args.host}:{args.port} (experiment '{runs.experiment_name(_params())}')")
+    from motionhint.tracking.server import server_env
 
     return subprocess.call(cmd, env=server_env(os.environ))      # MLflow's GenAI job runner off: 8 idle workers
 
@@ -51,7 +51,7 @@ def run_ui(args: argparse.Namespace) -> int:
 def _params() -> dict:
     from motionhint.config import load_params
 
-    p = tracking.project_root() / "params.yaml"
+    p = runs.project_root() / "params.yaml"
     try:
         return load_params(p) if p.exists() else {}
     except Exception:

@@ -80,7 +80,7 @@ TRAIN_DEFAULTS: dict[str, Any] = {"epochs": 1, "batch_size": 4, "lr": 1e-5, "lr_
 class FinetuneConfig:
     """``finetune:`` shared by every row (same optimiser, length, learning rate and seed for all of them).
 
-    ``train`` holds the shared trainer's settings, the keys of :class:`motionhint.ssmvo.trainer.TrainConfig`
+    ``train`` holds the shared trainer's settings, the keys of :class:`motionhint.ssmvo.train_params.TrainConfig`
     as in ``pretrain.common.train``, over the fine-tuning defaults :data:`TRAIN_DEFAULTS` (one short epoch,
     batch 4, lr 1e-5); the seed is the top-level ``seed``. ``baseline_train`` overrides ``train`` key by key
     for the baseline rows (``motion_loss: false``): the paper's baseline is the published model trained on
@@ -159,10 +159,10 @@ class FinetuneConfig:
         return [int(default_seed)] if self.seeds is None else [int(v) for v in self.seeds]
 
     def train_config(self, seed: int, where: str = "finetune", baseline: bool = False) -> Any:
-        """The shared trainer's :class:`~motionhint.ssmvo.trainer.TrainConfig`: ``train`` over
+        """The shared trainer's :class:`~motionhint.ssmvo.train_params.TrainConfig`: ``train`` over
         :data:`TRAIN_DEFAULTS`, with ``seed``; for a baseline row (``baseline``) ``baseline_train`` over that."""
         from motionhint.config import from_dict
-        from motionhint.ssmvo.trainer import TrainConfig
+        from motionhint.ssmvo.train_params import TrainConfig
 
         over = {**self.train, **self.baseline_train} if baseline else self.train
         return from_dict(TrainConfig, {**TRAIN_DEFAULTS, **over, "seed": int(seed)},

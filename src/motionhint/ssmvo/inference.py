@@ -213,10 +213,10 @@ def step_scale(system: Any, kitti: Any, sequences: Sequence[str], height: int, w
 
 def sequence_depth_metrics(pred: np.ndarray, sequence: Any, frames: Sequence[int] | None = None,
                            **kwargs: Any) -> dict[str, Any] | None:
-    """Depth metrics (:func:`motionhint.evaluation.depth_metrics`, median scaling by default) of predictions
+    """Depth metrics (:func:`motionhint.evaluation.depth.depth_metrics`, median scaling by default) of predictions
     ``[N, h, w]`` against the sequence's ground-truth depth (predictions resized to its size), or None when the
     sequence has no depth."""
-    from motionhint.evaluation import depth_metrics, resize_depth
+    from motionhint.evaluation.depth import depth_metrics, resize_depth
 
     frames = list(range(len(pred))) if frames is None else [int(f) for f in frames]
     if len(frames) != len(pred):

@@ -36,251 +36,49 @@ group (gloo on the CPU, NCCL on CUDA), wraps the whole System in ``DistributedDa
 ``System.forward`` is what DDP runs), gives every rank its own ``batch_size`` slice of each global batch of
 the same deterministic permutation, averages logged losses over the ranks, and lets only rank 0 write
 checkpoints, logs, progress bars and the final model.
+
+The loop is this module (:func:`train`, its named steps in ``_Trainer``); what it draws on lives beside it:
+:mod:`.train_params` (:class:`~.train_params.TrainConfig`, the ``pretrain`` section), :mod:`.sampling` (the data
+order and the step seeds), :mod:`.distributed` (torchrun's ranks, the process group) and :mod:`.resume` (the
+checkpoint, the RNG states, the run's fingerprint, the stop on SIGTERM / SIGINT).
 """
 
 from __future__ import annotations
 
 import collections
-import contextlib
 import gc
 import logging
 import math
-import os
-import random
 import signal
 import sys
-import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Literal, Union
+from typing import Any, Callable
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader
 
-from motionhint.config import from_dict, params_hash, require, to_dict
+from motionhint.config import to_dict
 from motionhint.errors import CheckpointError, DatasetError, MotionHintError
-from motionhint.fileio import atomic_path, write_json
+from motionhint.fileio import write_json
 from motionhint.optim import Adam
+from motionhint.ssmvo.distributed import dist_info, init_distributed
+from motionhint.ssmvo.resume import (CHECKPOINT_NAME, CHECKPOINT_VERSION, StopFlag, TrainingInterrupted,
+                                     load_checkpoint, rng_state, run_fingerprint, save_checkpoint, set_rng_state)
+from motionhint.ssmvo.sampling import EpochBatchSampler, step_seed
+from motionhint.ssmvo.train_params import TrainConfig, lr_at
 
-__all__ = ["TrainConfig", "train", "TrainingInterrupted", "DistInfo", "dist_info", "is_main_process",
-           "EpochBatchSampler", "lr_at", "step_seed", "CHECKPOINT_NAME", "HISTORY_NAME", "to_device",
-           "disparity_image", "PretrainCommon", "PretrainSystemParams", "PretrainSettings",
-           "load_pretrain_settings"]
+__all__ = ["train", "to_device", "disparity_image", "HISTORY_NAME"]
 
 logger = logging.getLogger(__name__)
 
-CHECKPOINT_NAME = "last.pt"
 HISTORY_NAME = "train_history.json"
-CHECKPOINT_VERSION = 1
-# configuration fields that do not change the numbers (a run may resume with other values)
-_NEUTRAL_FIELDS = ("epochs", "num_workers", "log_every", "disp_image_every", "checkpoint_every")
-
-
-@dataclass
-class TrainConfig:
-    """Training settings (``pretrain.common.train`` merged with ``pretrain.<system>.train``)."""
-
-    epochs: int = 20
-    batch_size: int = 12                 # per process
-    lr: float = 1e-4
-    lr_milestones: list[int] = field(default_factory=lambda: [15])   # epochs where lr *= lr_gamma
-    lr_gamma: float = 0.1
-    weight_decay: float = 0.0
-    num_workers: int = 2
-    max_steps_per_epoch: int | None = None   # a cap for small profiles; None = the whole epoch
-    log_every: int = 10                  # steps between metric logs
-    disp_image_every: int = 250          # steps between disparity images (0 = never)
-    seed: int = 0
-    grad_clip: float = 0.0               # max gradient norm; 0 = no clipping
-    checkpoint_every: int = 0            # steps between checkpoints; 0 = at the end of every epoch only
-
-    def validate(self, where: str) -> None:
-        require(self.epochs >= 0, f"{where}.epochs", "must be >= 0")
-        require(self.batch_size >= 1, f"{where}.batch_size", "must be >= 1")
-        require(self.lr > 0, f"{where}.lr", "must be > 0")
-        require(all(m >= 1 for m in self.lr_milestones), f"{where}.lr_milestones", "epochs must be >= 1")
-        require(list(self.lr_milestones) == sorted(set(self.lr_milestones)), f"{where}.lr_milestones",
-                "must be increasing")
-        require(0 < self.lr_gamma <= 1, f"{where}.lr_gamma", "must be in (0, 1]")
-        require(self.weight_decay >= 0, f"{where}.weight_decay", "must be >= 0")
-        require(self.num_workers >= 0, f"{where}.num_workers", "must be >= 0")
-        require(self.max_steps_per_epoch is None or self.max_steps_per_epoch >= 1,
-                f"{where}.max_steps_per_epoch", "must be >= 1 or null")
-        require(self.log_every >= 1, f"{where}.log_every", "must be >= 1")
-        require(self.disp_image_every >= 0, f"{where}.disp_image_every", "must be >= 0")
-        require(self.grad_clip >= 0, f"{where}.grad_clip", "must be >= 0")
-        require(self.checkpoint_every >= 0, f"{where}.checkpoint_every", "must be >= 0")
-
-
-class TrainingInterrupted(MotionHintError):
-    """Training stopped on SIGTERM or SIGINT after saving its state; running again resumes.
-
-    ``exit_code`` is the shell's for the signal: 143 (SIGTERM, also the class default) or 130 (SIGINT)."""
-
-    exit_code = 128 + int(signal.SIGTERM)
-
-    def __init__(self, message: str, signum: int = int(signal.SIGTERM)):
-        super().__init__(message)
-        self.signum = int(signum)
-        self.exit_code = 128 + self.signum
-
-
-@dataclass
-class PretrainCommon:
-    """``pretrain.common``: what both systems share (the fine-tuner reads it too)."""
-
-    height: int = 96
-    width: int = 320
-    augment: bool = True
-    cache: Union[bool, Literal["memory"]] = "memory"   # false | true (per worker) | memory (built once)
-    inference_batch_size: int = 16
-    step_stride: int = 1           # median_step_m uses the motions k -> k + 1 for k = 0, stride, 2 stride, ...
-    train: dict[str, Any] = field(default_factory=dict)   # TrainConfig keys
-    # epochs of a system started from init_from (null: train.epochs); 0 imports the published weights unchanged
-    init_epochs: int | None = None
-
-    def validate(self, where: str) -> None:
-        require(self.init_epochs is None or self.init_epochs >= 0, f"{where}.init_epochs", "must be >= 0 or null")
-        for k in ("height", "width"):
-            v = getattr(self, k)
-            require(v >= 64 and v % 32 == 0, f"{where}.{k}", f"must be a multiple of 32 and at least 64 (the "
-                    f"encoders' stride-32 features need 2 pixels for their reflection padding), got {v}")
-        require(self.inference_batch_size >= 1, f"{where}.inference_batch_size", "must be >= 1")
-        require(self.step_stride >= 1, f"{where}.step_stride", "must be >= 1")
-        from_dict(TrainConfig, self.train, f"{where}.train")
-
-
-@dataclass
-class PretrainSystemParams:
-    """``pretrain.<system>``: the model configuration, training overrides, an optional starting checkpoint."""
-
-    init_from: str = ""            # a published checkpoint folder (MonoDepth2 / SC-Depth format); "" = scratch
-    height: int | None = None      # this system's resolution; null = pretrain.common's
-    width: int | None = None
-    model: dict[str, Any] = field(default_factory=dict)   # SystemConfig keys (height/width: see above)
-    train: dict[str, Any] = field(default_factory=dict)   # TrainConfig keys, over pretrain.common.train
-
-    def validate(self, where: str) -> None:
-        for k in ("height", "width"):
-            v = getattr(self, k)
-            require(v is None or (v >= 64 and v % 32 == 0), f"{where}.{k}",
-                    f"must be null or a multiple of 32 and at least 64, got {v}")
-
-
-@dataclass
-class PretrainSettings:
-    """Everything a stage needs about one system, resolved from params.yaml."""
-
-    system: str
-    height: int
-    width: int
-    augment: bool
-    cache: Any
-    inference_batch_size: int
-    step_stride: int
-    init_from: str
-    model: Any                     # motionhint.ssmvo.systems.SystemConfig
-    train: TrainConfig
-
-
-def load_pretrain_settings(params: dict[str, Any], system: str) -> PretrainSettings:
-    """Resolve ``pretrain.common`` + ``pretrain.<system>`` (strictly) for ``system``.
-
-    The training seed defaults to the top-level ``seed``; the model's height and width are
-    ``pretrain.<system>.height/width`` when set, else ``pretrain.common``'s (setting them under ``model`` is
-    an error). A system with ``init_from`` trains ``pretrain.common.init_epochs`` epochs when that is set (0:
-    the published weights are imported unchanged, as the authors fine-tune the published model directly).
-    The fine-tuner reads the same settings.
-    """
-    from motionhint.config import get_section
-    from motionhint.errors import ParamsError
-    from motionhint.ssmvo.systems import SYSTEMS, SystemConfig
-
-    if system not in SYSTEMS:
-        raise ParamsError(f"unknown system '{system}' (known: {', '.join(sorted(SYSTEMS))})", "params.yaml")
-    common = from_dict(PretrainCommon, get_section(params, "pretrain.common"), "pretrain.common")
-    own = from_dict(PretrainSystemParams, get_section(params, f"pretrain.{system}"), f"pretrain.{system}")
-    for key in ("height", "width"):
-        if key in own.model:
-            raise ParamsError(f"pretrain.{system}.model.{key}: set pretrain.common.{key} (or "
-                              f"pretrain.{system}.{key}) instead", "params.yaml")
-    height = own.height if own.height is not None else common.height
-    width = own.width if own.width is not None else common.width
-    model = from_dict(SystemConfig, {**own.model, "height": height, "width": width}, f"pretrain.{system}.model")
-    seed = params.get("seed", 0)
-    train_over = {"seed": seed, **common.train, **own.train}
-    if own.init_from and common.init_epochs is not None:
-        train_over["epochs"] = common.init_epochs
-    train_cfg = from_dict(TrainConfig, train_over, f"pretrain.{system}.train")
-    return PretrainSettings(system=system, height=height, width=width, augment=common.augment,
-                            cache=common.cache, inference_batch_size=common.inference_batch_size,
-                            step_stride=common.step_stride, init_from=own.init_from, model=model,
-                            train=train_cfg)
 
 
 # --------------------------------------------------------------------------------------------------------------
-# pure helpers
+# batch helpers
 # --------------------------------------------------------------------------------------------------------------
-
-def lr_at(cfg: TrainConfig, epoch: int) -> float:
-    """The learning rate of ``epoch`` (0-based): ``lr * gamma ** (number of milestones <= epoch)``."""
-    return cfg.lr * cfg.lr_gamma ** sum(1 for m in cfg.lr_milestones if epoch >= m)
-
-
-def step_seed(seed: int, epoch: int, step: int, rank: int = 0) -> int:
-    """The seed of the global torch generator for one step (a 63-bit integer)."""
-    ss = np.random.SeedSequence([int(seed), int(epoch), int(step), int(rank)], spawn_key=(2,))
-    hi, lo = (int(v) for v in ss.generate_state(2, np.uint32))
-    return ((hi << 32) | lo) & ((1 << 63) - 1)
-
-
-def epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
-    """The sample order of one epoch: a permutation of ``range(n)`` seeded by ``(seed, epoch)``."""
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(epoch)], spawn_key=(1,)))
-    return rng.permutation(n)
-
-
-class EpochBatchSampler(Sampler):
-    """Batches of ``(epoch, index)`` pairs: rank ``r`` of ``W`` takes slice ``r`` of each global batch.
-
-    Every rank computes the same permutation, so the shards are disjoint and deterministic; incomplete
-    global batches at the end of an epoch are dropped. ``set_epoch(e, start_step)`` selects the epoch and
-    skips the first ``start_step`` steps (a resumed epoch).
-    """
-
-    def __init__(self, num_samples: int, batch_size: int, seed: int, world_size: int = 1, rank: int = 0,
-                 max_steps: int | None = None):
-        self.num_samples = int(num_samples)
-        self.batch_size = int(batch_size)
-        self.seed = int(seed)
-        self.world_size = int(world_size)
-        self.rank = int(rank)
-        full = self.num_samples // (self.batch_size * self.world_size)
-        self.steps_per_epoch = full if max_steps is None else min(full, int(max_steps))
-        self.epoch = 0
-        self.start_step = 0
-
-    def set_epoch(self, epoch: int, start_step: int = 0) -> None:
-        self.epoch = int(epoch)
-        self.start_step = int(start_step)
-
-    def batch_indices(self, epoch: int, step: int) -> np.ndarray:
-        perm = epoch_permutation(self.seed, epoch, self.num_samples)
-        g = self.batch_size * self.world_size
-        return perm[step * g + self.rank * self.batch_size: step * g + (self.rank + 1) * self.batch_size]
-
-    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
-        perm = epoch_permutation(self.seed, self.epoch, self.num_samples)
-        g = self.batch_size * self.world_size
-        for step in range(self.start_step, self.steps_per_epoch):
-            lo = step * g + self.rank * self.batch_size
-            yield [(self.epoch, int(i)) for i in perm[lo: lo + self.batch_size]]
-
-    def __len__(self) -> int:
-        return max(0, self.steps_per_epoch - self.start_step)
-
 
 def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
     """Tensors of a batch moved to ``device``; everything else kept."""
@@ -299,157 +97,6 @@ def disparity_image(disp: torch.Tensor) -> np.ndarray:
         hi = lo + 1e-6
     u8 = (np.clip((d - lo) / (hi - lo), 0, 1) * 255).astype(np.uint8)
     return cv2.cvtColor(cv2.applyColorMap(u8, cv2.COLORMAP_MAGMA), cv2.COLOR_BGR2RGB)
-
-
-# --------------------------------------------------------------------------------------------------------------
-# distributed
-# --------------------------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class DistInfo:
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def distributed(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def dist_info() -> DistInfo:
-    """Rank and world size from torchrun's environment (``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``)."""
-    try:
-        ws = int(os.environ.get("WORLD_SIZE", "1"))
-        rank = int(os.environ.get("RANK", "0"))
-        local = int(os.environ.get("LOCAL_RANK", str(rank)))
-    except ValueError:
-        raise MotionHintError("WORLD_SIZE / RANK / LOCAL_RANK must be integers") from None
-    return DistInfo(rank=rank, world_size=max(1, ws), local_rank=local)
-
-
-def is_main_process() -> bool:
-    return dist_info().is_main
-
-
-def _init_distributed(info: DistInfo, device: torch.device) -> tuple[torch.device, bool]:
-    """Join the process group when launched by torchrun; returns (device of this rank, whether we created it)."""
-    import torch.distributed as dist
-
-    if not info.distributed:
-        return device, False
-    if device.type == "cuda":
-        device = torch.device("cuda", info.local_rank % max(1, torch.cuda.device_count()))
-        torch.cuda.set_device(device)
-    if dist.is_initialized():
-        return device, False
-    # on CUDA the small CPU collectives (logged losses, the fine-tuner's Pose Manager exchange) go through gloo
-    backend = "cpu:gloo,cuda:nccl" if device.type == "cuda" else "gloo"
-    dist.init_process_group(backend=backend, init_method="env://", rank=info.rank, world_size=info.world_size)
-    return device, True
-
-
-# --------------------------------------------------------------------------------------------------------------
-# RNG states and checkpoints
-# --------------------------------------------------------------------------------------------------------------
-
-def _rng_state() -> dict[str, Any]:
-    np_state = np.random.get_state()
-    state = {
-        "torch": torch.get_rng_state(),
-        "numpy": {"keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)), "pos": int(np_state[2]),
-                  "has_gauss": int(np_state[3]), "gauss": float(np_state[4])},
-        "python": [int(random.getstate()[0]), [int(v) for v in random.getstate()[1]]],
-    }
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def _set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    n = state["numpy"]
-    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
-    py = state["python"]
-    random.setstate((py[0], tuple(py[1]), None))
-    if "cuda" in state and torch.cuda.is_available():
-        with contextlib.suppress(Exception):
-            torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _fingerprint(cfg: TrainConfig, system: torch.nn.Module, n_samples: int, world_size: int) -> str:
-    """What a resume state must match: the settings that change the numbers, the dataset size, the world size,
-    the starting weights (a checksum: another seed or ``init_from`` is another run) and the library's source
-    (:func:`motionhint.runtime.source_digest`: a state saved by other code is not resumed)."""
-    from motionhint.runtime import source_digest
-
-    c = to_dict(cfg)
-    for k in _NEUTRAL_FIELDS:
-        c.pop(k, None)
-    with torch.no_grad():
-        state = system.state_dict()
-        shapes = [[k, list(v.shape)] for k, v in state.items()]
-        sums = [[float(v.double().sum()), float(v.double().square().sum())] for v in state.values()
-                if v.is_floating_point()]
-    return params_hash({"cfg": c, "system": type(system).__name__, "shapes": shapes, "start": sums,
-                        "samples": int(n_samples), "world_size": int(world_size), "code": source_digest()})
-
-
-def _load_checkpoint(path: Path) -> dict[str, Any]:
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise CheckpointError(f"cannot read the training checkpoint ({type(e).__name__}: {str(e)[:200]}); "
-                              "delete it to start afresh", path) from None
-    if not isinstance(ck, dict) or ck.get("version") != CHECKPOINT_VERSION:
-        raise CheckpointError("not a training checkpoint of this version; delete it to start afresh", path)
-    return ck
-
-
-def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-
-
-# --------------------------------------------------------------------------------------------------------------
-# SIGTERM and SIGINT
-# --------------------------------------------------------------------------------------------------------------
-
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
-
-
-class _StopFlag:
-    """Sets itself on SIGTERM or SIGINT (main thread only; the first signal wins, a repeated one changes
-    nothing); restores the previous handlers on exit."""
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-        self._previous: dict[int, Any] = {}
-
-    def __enter__(self) -> "_StopFlag":
-        if threading.current_thread() is threading.main_thread():
-            for sig in STOP_SIGNALS:
-                self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum: int, _frame: Any) -> None:
-        if self.signum is None:
-            self.signum = signum
-
-    @property
-    def name(self) -> str:
-        return signal.Signals(self.signum).name if self.signum is not None else "a signal on another rank"
-
-    def __exit__(self, *exc: Any) -> None:
-        for sig, previous in self._previous.items():
-            signal.signal(sig, previous if previous is not None else signal.SIG_DFL)
-
-    @property
-    def set(self) -> bool:
-        return self.signum is not None
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -506,7 +153,7 @@ class _Trainer:
 
         cfg = self.cfg
         self.info = info = dist_info()
-        self.device, self.created_group = _init_distributed(info, _resolve(self.device))
+        self.device, self.created_group = init_distributed(info, _resolve(self.device))
         seed_everything(cfg.seed)
 
         n = len(self.dataset)
@@ -523,7 +170,7 @@ class _Trainer:
             raise MotionHintError("the system has no trainable parameters")
         self.optimizer = Adam(self.params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay)
 
-        fingerprint = _fingerprint(cfg, self.system, n, info.world_size)
+        fingerprint = run_fingerprint(cfg, self.system, n, info.world_size)
         if info.distributed:      # every rank follows rank 0's weights (DDP broadcasts them), so its fingerprint
             shared = [fingerprint]
             dist.broadcast_object_list(shared, src=0)
@@ -570,13 +217,13 @@ class _Trainer:
         if self.ckpt_path is None or not self.main:
             return
         cfg = self.cfg
-        _save_checkpoint(self.ckpt_path, {
+        save_checkpoint(self.ckpt_path, {
             "version": CHECKPOINT_VERSION, "fingerprint": self.fingerprint,
             "model": self.system.state_dict(), "optimizer": self.optimizer.state_dict(),
             "scheduler": {"epoch": epoch, "lr": lr_at(cfg, epoch), "milestones": list(cfg.lr_milestones),
                           "gamma": cfg.lr_gamma},
             "epoch": epoch, "step_in_epoch": step_in_epoch, "global_step": self.global_step,
-            "rng": _rng_state(), "history": self.history, "epoch_acc": self.acc,
+            "rng": rng_state(), "history": self.history, "epoch_acc": self.acc,
             "extra": self.extra_state.state_dict() if self.extra_state is not None else None,
             "config": to_dict(cfg),
         })
@@ -586,7 +233,7 @@ class _Trainer:
         path = self.ckpt_path
         if path is None or not path.exists():
             return
-        ck = _load_checkpoint(path)
+        ck = load_checkpoint(path)
         if ck.get("fingerprint") != self.fingerprint:
             if self.main:
                 logger.warning("warning: %s: saved by a run with other settings or starting weights; "
@@ -599,7 +246,7 @@ class _Trainer:
             raise CheckpointError(f"does not fit this system: {str(e)[:300]}", path) from None
         if self.extra_state is not None and ck.get("extra") is not None:
             self.extra_state.load_state_dict(ck["extra"])
-        _set_rng_state(ck["rng"])
+        set_rng_state(ck["rng"])
         self.history = ck["history"]
         self.start_epoch, self.start_step = int(ck["epoch"]), int(ck["step_in_epoch"])
         self.global_step = int(ck["global_step"])
@@ -611,7 +258,7 @@ class _Trainer:
                            self.start_step, self.global_step)
 
     # -- one epoch ---------------------------------------------------------------------------------------------
-    def run_epoch(self, epoch: int, stop: "_StopFlag") -> None:
+    def run_epoch(self, epoch: int, stop: "StopFlag") -> None:
         from tqdm import tqdm
 
         cfg = self.cfg
@@ -686,7 +333,7 @@ class _Trainer:
         return batch, output, total, hook_logs, skip
 
     def record_step(self, output: Any, total: Any, hook_logs: Any, skip: bool, epoch: int, lr: float,
-                    timed: bool, stop: "_StopFlag") -> tuple[dict[str, float], bool]:
+                    timed: bool, stop: "StopFlag") -> tuple[dict[str, float], bool]:
         """One collective per step (the losses averaged over ranks, and the stop flag), the epoch's sums, the
         history and the tracker's step metrics; advances the global step. Returns the averaged values and
         whether any rank was asked to stop. ``timed``: the step counts towards the epoch's speed (not the
@@ -824,7 +471,7 @@ def train(system: torch.nn.Module, dataset: Any, cfg: TrainConfig, out_dir: str 
     run.set_up()
     run.resume()
     run.make_loader()
-    with _StopFlag() as stop:
+    with StopFlag() as stop:
         try:
             for epoch in range(run.start_epoch, cfg.epochs):
                 run.run_epoch(epoch, stop)

@@ -1,4 +1,4 @@
-"""``python -m motionhint.dvc_cli ARGS``: DVC's command line (``python -m dvc ARGS``) with dvc.lock read faster.
+"""``python -m motionhint.repro.dvc_command ARGS``: DVC's command line (``python -m dvc ARGS``) with dvc.lock read faster.
 
 After every stage DVC rewrites the whole dvc.lock: it reads the file with ruamel.yaml's round-trip loader (pure
 Python; it keeps comments and layout so that a hand-written YAML file survives an update), updates the stage's

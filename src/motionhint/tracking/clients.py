@@ -1,4 +1,4 @@
-"""The two ways a stage talks to an MLflow store, behind one small interface (used by :mod:`motionhint.tracking`).
+"""The two ways a stage talks to an MLflow store, behind one small interface (used by :mod:`motionhint.tracking.runs`).
 
 - :class:`RestClient`: MLflow's public REST API (``/api/2.0/mlflow/...``) over ``urllib``, for ``http(s)://``
   tracking URIs. It imports nothing of MLflow, so a stage that logs to a server starts in a fraction of a second
@@ -11,7 +11,7 @@
 
 Both take plain data: metrics as ``(key, value, timestamp_ms, step)``, params as ``(key, value)``, a dataset as
 name, digest and source URI; both record the same run (tests/test_tracking.py compares them field by
-field on a real server). Errors raise; :class:`motionhint.tracking.StageRun` turns them into one warning.
+field on a real server). Errors raise; :class:`motionhint.tracking.runs.StageRun` turns them into one warning.
 
 Server settings are MLflow's documented environment variables: ``MLFLOW_HTTP_REQUEST_TIMEOUT`` (seconds),
 ``MLFLOW_TRACKING_TOKEN`` (bearer), ``MLFLOW_TRACKING_USERNAME`` / ``MLFLOW_TRACKING_PASSWORD`` (basic),

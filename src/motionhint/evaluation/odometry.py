@@ -1,4 +1,4 @@
-"""KITTI odometry metrics with the semantics of the kitti-odom-eval toolbox, and monocular depth metrics.
+"""KITTI odometry metrics with the semantics of the kitti-odom-eval toolbox (depth metrics: :mod:`.depth`).
 
 Pure numerics: arrays in, numbers out, no I/O (the ``motionhint evaluate`` command and
 ``stages/evaluate.py`` read and write the files).
@@ -49,62 +49,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Iterable, Literal, Sequence
 
 import numpy as np
 
-from motionhint.config import require
 from motionhint.errors import MotionHintError
 
 __all__ = [
-    "ALIGN_MODES", "DEFAULT_SEGMENT_LENGTHS", "DEPTH_KEYS", "DepthParams", "EvaluateParams",
-    "SegmentErrors", "OdometryResult", "as_pose_array", "common_frames", "inv_affine", "rebase", "alignment",
-    "apply_alignment", "trajectory_distances", "segment_errors", "summarize_segments", "ate", "rpe",
-    "rotation_error", "translation_error", "evaluate_odometry", "evaluate_pooled", "pooled_summary",
-    "mean_of_sequences", "length_key", "depth_errors", "depth_image_metrics", "aggregate_depth_metrics",
-    "depth_metrics", "resize_depth",
+    "ALIGN_MODES", "DEFAULT_SEGMENT_LENGTHS", "SegmentErrors", "OdometryResult", "as_pose_array", "common_frames",
+    "inv_affine", "rebase", "alignment", "apply_alignment", "trajectory_distances", "segment_errors",
+    "summarize_segments", "ate", "rpe", "rotation_error", "translation_error", "evaluate_odometry",
+    "evaluate_pooled", "pooled_summary", "mean_of_sequences", "length_key",
 ]
 
 Align = Literal["none", "scale", "6dof", "7dof"]
 ALIGN_MODES: tuple[str, ...] = ("none", "scale", "6dof", "7dof")
 DEFAULT_SEGMENT_LENGTHS: tuple[float, ...] = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
-DEPTH_KEYS: tuple[str, ...] = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
-
-
-# --------------------------------------------------------------------------------------------------------------
-# params
-# --------------------------------------------------------------------------------------------------------------
-
-@dataclass
-class DepthParams:
-    """``evaluate.depth``: the Eigen / MonoDepth2 depth evaluation."""
-
-    min_depth: float = 1e-3         # metres; ground truth outside (min_depth, max_depth) is ignored
-    max_depth: float = 80.0         # metres; predictions are clamped to [min_depth, max_depth]
-    median_scaling: bool = True     # per-image scale median(gt) / median(pred) (monocular models)
-
-    def validate(self, where: str) -> None:
-        require(self.min_depth > 0, f"{where}.min_depth", "must be > 0")
-        require(self.max_depth > self.min_depth, f"{where}.max_depth", "must be > min_depth")
-
-
-@dataclass
-class EvaluateParams:
-    """``evaluate``: KITTI odometry metrics on the test sequences."""
-
-    align: Align = "7dof"
-    segment_lengths: list[float] = field(default_factory=lambda: list(DEFAULT_SEGMENT_LENGTHS))
-    step_size: int = 10
-    depth: DepthParams = field(default_factory=DepthParams)
-
-    def validate(self, where: str) -> None:
-        require(len(self.segment_lengths) > 0, f"{where}.segment_lengths", "must not be empty")
-        require(all(L > 0 and math.isfinite(L) for L in self.segment_lengths), f"{where}.segment_lengths",
-                "every length must be a finite number > 0")
-        require(len(set(self.segment_lengths)) == len(self.segment_lengths), f"{where}.segment_lengths",
-                "lengths must be distinct")
-        require(self.step_size >= 1, f"{where}.step_size", "must be >= 1")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -559,116 +520,3 @@ def mean_of_sequences(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
         out[k] = None if not vals or any(v is None for v in vals) else float(np.mean(vals))
     out["n_sequences"] = len(summaries)
     return out
-
-
-# --------------------------------------------------------------------------------------------------------------
-# depth
-# --------------------------------------------------------------------------------------------------------------
-
-def depth_errors(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
-    """Eigen et al.'s error measures of matching 1-D arrays of positive depths (MonoDepth2 definitions)."""
-    gt = np.asarray(gt, dtype=np.float64)
-    pred = np.asarray(pred, dtype=np.float64)
-    thresh = np.maximum(gt / pred, pred / gt)
-    diff = gt - pred
-    return {
-        "abs_rel": float(np.mean(np.abs(diff) / gt)),
-        "sq_rel": float(np.mean(diff ** 2 / gt)),
-        "rmse": float(np.sqrt(np.mean(diff ** 2))),
-        "rmse_log": float(np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2))),
-        "a1": float(np.mean(thresh < 1.25)),
-        "a2": float(np.mean(thresh < 1.25 ** 2)),
-        "a3": float(np.mean(thresh < 1.25 ** 3)),
-    }
-
-
-def depth_image_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3, max_depth: float = 80.0,
-                        median_scaling: bool = True) -> dict[str, float] | None:
-    """The errors of one depth map ``[H, W]`` (see :func:`depth_metrics`); ``None`` without valid pixels.
-
-    With ``median_scaling`` the record also holds the image's ``scale_ratio``.
-    """
-    pred = np.asarray(pred, dtype=np.float64)
-    gt = np.asarray(gt, dtype=np.float64)
-    if pred.shape != gt.shape or pred.ndim != 2:
-        raise ValueError(f"depth_image_metrics: expected two [H, W] maps of one shape, got {list(pred.shape)} "
-                         f"and {list(gt.shape)}")
-    mask = np.isfinite(gt) & (gt > min_depth) & (gt < max_depth)
-    if not mask.any():
-        return None
-    p = pred[mask]
-    g = gt[mask]
-    if not np.all(np.isfinite(p)):
-        raise MotionHintError("depth: the predicted depth is not finite")
-    ratio = None
-    if median_scaling:
-        mp = float(np.median(p))
-        if not mp > 0:
-            raise MotionHintError("depth: the median predicted depth is not positive")
-        ratio = float(np.median(g)) / mp
-        p = p * ratio
-    p = np.clip(p, min_depth, max_depth)
-    out = depth_errors(g, p)
-    if ratio is not None:
-        out["scale_ratio"] = ratio
-    return out
-
-
-def aggregate_depth_metrics(rows: Sequence[dict[str, float]]) -> dict[str, Any]:
-    """Mean of per-image records over images, ``n_images``, and (with ratios) ``scale_ratio_median`` and
-    ``scale_ratio_std`` (of the ratios divided by their median, as MonoDepth2 prints them)."""
-    if not rows:
-        raise MotionHintError("depth: no image has valid ground-truth depth")
-    out: dict[str, Any] = {k: float(np.mean([r[k] for r in rows])) for k in DEPTH_KEYS}
-    out["n_images"] = len(rows)
-    ratios = np.asarray([r["scale_ratio"] for r in rows if "scale_ratio" in r])
-    if len(ratios):
-        med = float(np.median(ratios))
-        out["scale_ratio_median"] = med
-        out["scale_ratio_std"] = float(np.std(ratios / med))
-    return out
-
-
-def depth_metrics(pred: np.ndarray, gt: np.ndarray, min_depth: float = 1e-3, max_depth: float = 80.0,
-                  median_scaling: bool = True) -> dict[str, Any]:
-    """Depth metrics of predictions ``[H, W]`` or ``[N, H, W]`` against ground truth of the same shape.
-
-    Per image (MonoDepth2's ``evaluate_depth``): valid pixels are those with finite ground truth in
-    ``(min_depth, max_depth)`` (so ``gt == 0`` marks no depth); with ``median_scaling`` the prediction is
-    multiplied by ``median(gt) / median(pred)`` over the valid pixels; predictions are clamped to
-    ``[min_depth, max_depth]``; the errors of :func:`depth_errors` are computed. The result is the mean
-    over the images that have valid pixels, with ``n_images`` and, with median scaling, the median and
-    spread of the per-image ratios (``scale_ratio_median``, ``scale_ratio_std``).
-    """
-    pred = np.asarray(pred)
-    gt = np.asarray(gt)
-    if pred.shape != gt.shape:
-        raise ValueError(f"depth_metrics: pred {list(pred.shape)} and gt {list(gt.shape)} differ in shape")
-    if pred.ndim == 2:
-        pred, gt = pred[None], gt[None]
-    if pred.ndim != 3:
-        raise ValueError(f"depth_metrics: expected [H, W] or [N, H, W], got {list(pred.shape)}")
-    rows = []
-    for k in range(len(pred)):
-        try:
-            r = depth_image_metrics(pred[k], gt[k], min_depth, max_depth, median_scaling)
-        except MotionHintError as e:
-            raise MotionHintError(f"image {k}: {e}") from None
-        if r is not None:
-            rows.append(r)
-    return aggregate_depth_metrics(rows)
-
-
-def resize_depth(depth: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Bilinear resize of depth maps ``[H, W]`` or ``[N, H, W]`` to ``shape = (H', W')`` (float32)."""
-    import cv2
-
-    d = np.asarray(depth, dtype=np.float32)
-    h, w = int(shape[0]), int(shape[1])
-    if d.ndim == 2:
-        if d.shape == (h, w):
-            return d.copy()
-        return cv2.resize(d, (w, h), interpolation=cv2.INTER_LINEAR)
-    if d.ndim != 3:
-        raise ValueError(f"resize_depth: expected [H, W] or [N, H, W], got {list(d.shape)}")
-    return np.stack([resize_depth(x, (h, w)) for x in d]) if len(d) else np.zeros((0, h, w), np.float32)

@@ -7,7 +7,7 @@ module walks DVC's own stage graph and keeps up to N ``dvc --wait-for-lock repro
 processes running, starting a stage once every stage it depends on has finished. Each stage is therefore run,
 skipped when up to date, hashed and recorded in dvc.lock by DVC exactly as ``dvc repro`` does; only the order of
 independent stages differs, and every stage's numbers are its own (none reads another's partial output).
-The DVC processes run through :mod:`motionhint.dvc_cli`, DVC's own command line with dvc.lock read by its C YAML
+The DVC processes run through :mod:`motionhint.repro.dvc_command`, DVC's own command line with dvc.lock read by its C YAML
 loader when DVC rewrites it after a stage (the same bytes written, ~2 CPU-s a stage less once the lock is full).
 
 On a laptop most stages of the smoke and default profiles spend their time starting Python, DVC, torch and
@@ -187,7 +187,7 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
     further stage starts; the ones running finish (their results are kept, as DVC keeps those of finished
     stages). Returns the outcomes in the order the stages ended; a stage never started has none.
     ``tracking_server``: where the stages log to a SQLite store, run a private MLflow server on it meanwhile
-    (:mod:`motionhint.tracking_server`) and give its URL to each stage that starts once it answers.
+    (:mod:`motionhint.tracking.server`) and give its URL to each stage that starts once it answers.
     Without ``force``, the stages that :func:`up_to_date_stages` finds up to date are not started: each ends at
     once as skipped (its log says so), as ``dvc repro`` would have skipped it.
     SIGINT / SIGTERM while waiting are passed to the running stages (which save their resume state), then this
@@ -218,7 +218,7 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
             if on_event:
                 on_event("end", name, outcome)
     if tracking_server and len(done) < len(deps):
-        from motionhint.tracking_server import LocalServer, store_to_serve
+        from motionhint.tracking.server import LocalServer, store_to_serve
 
         store = store_to_serve(root, run_env)
         if store is not None:
@@ -236,8 +236,8 @@ def run_stages(root: str | Path, jobs: int = 1, targets: Sequence[str] = (), for
                 run_env["MLFLOW_TRACKING_URI"] = store_env
         log = log_path(root, name)
         log.parent.mkdir(parents=True, exist_ok=True)
-        # DVC's command line, reading dvc.lock with its C loader when it rewrites the lock (motionhint.dvc_cli)
-        cmd = [sys.executable, "-m", "motionhint.dvc_cli", "--wait-for-lock", "repro", "--single-item",
+        # DVC's command line, reading dvc.lock with its C loader when it rewrites the lock (motionhint.repro.dvc_command)
+        cmd = [sys.executable, "-m", "motionhint.repro.dvc_command", "--wait-for-lock", "repro", "--single-item",
                *(["-f"] if force else []), name]
         fh = open(log, "w", encoding="utf-8")
         t0 = time.perf_counter()

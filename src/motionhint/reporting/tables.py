@@ -16,7 +16,7 @@ shown after the paper's rows, labelled from :data:`ADDED_ROWS` and marked as an 
 Paired verdicts. With several seeds the tables also carry, under the paper's block, each row's paired change of
 the ATE against the same seed's baseline (and each PPnet row's against the same seed's constant-velocity hint row,
 where the table holds it), with its 95 % Student-t interval over seeds and the verdict word the interval supports
-(:mod:`motionhint.verdict`; :func:`verdict_markdown`, :func:`verdict_latex`). The per-seed ATEs come from the
+(:mod:`motionhint.reporting.verdict`; :func:`verdict_markdown`, :func:`verdict_latex`). The per-seed ATEs come from the
 evaluation records' ``seeds`` (:func:`load_seed_ates`).
 """
 
@@ -401,7 +401,7 @@ def reports_index(tables: dict[str, list[str]], figures: dict[str, str], data_no
     return "\n".join(lines) + "\n"
 
 
-# ---- paired verdicts over seeds (motionhint.verdict) ----------------------------------------------------------------
+# ---- paired verdicts over seeds (motionhint.reporting.verdict) ----------------------------------------------------------------
 
 def row_label(key: str, paper: dict[str, Any] | None = None) -> str:
     """A row's label: the paper's (from whichever of its tables lists the row), else :data:`ADDED_ROWS`'s."""
@@ -444,10 +444,10 @@ def load_seed_ates(metrics_dir: Path, row_keys: Sequence[str]) -> dict[str, dict
 
 
 def record_roles(records: dict[str, dict[str, Any] | None], path: Path | None = None) -> dict[str, Any]:
-    """Each row's :class:`motionhint.verdict.RowRole` from its fine-tune record's ``row`` (system, ppnet,
+    """Each row's :class:`motionhint.reporting.verdict.RowRole` from its fine-tune record's ``row`` (system, ppnet,
     motion_loss, label_source; what the finetune stage writes); a row without a record or without ``row`` (a
     record from before it) gets none, and so no comparison."""
-    from motionhint.verdict import row_roles
+    from motionhint.reporting.verdict import row_roles
 
     blocks = {k: rec["row"] for k, rec in records.items() if isinstance(rec, dict) and rec.get("row") is not None}
     for key, block in blocks.items():
@@ -487,7 +487,7 @@ VERDICT_NOTE_TEX = (r"Paired: for every seed the row's ATE against the same seed
 def verdict_rows(comps: Sequence[dict[str, Any]], sequences: Sequence[str],
                  labels: dict[str, str] | None = None) -> list[list[str]]:
     """One row of cells per comparison: method, reference, seeds, the change per sequence and summed, verdict."""
-    from motionhint.verdict import HIGHER, LOWER, SUM
+    from motionhint.reporting.verdict import HIGHER, LOWER, SUM
 
     labels = labels or {}
     rows = []
@@ -502,7 +502,7 @@ def verdict_rows(comps: Sequence[dict[str, Any]], sequences: Sequence[str],
 
 def verdict_markdown(comps: Sequence[dict[str, Any]], sequences: Sequence[str],
                      labels: dict[str, str] | None = None, heading: str = "####") -> str:
-    """The Markdown block of paired changes (:func:`motionhint.verdict.comparisons`); empty for none."""
+    """The Markdown block of paired changes (:func:`motionhint.reporting.verdict.comparisons`); empty for none."""
     if not comps:
         return ""
     head = ["Method", "against", "seeds"] + [f"{q} ΔATE" for q in sequences] + ["summed ΔATE", "verdict"]
@@ -540,7 +540,7 @@ def verdict_latex(comps: Sequence[dict[str, Any]], sequences: Sequence[str], nam
 
 def verdict_record(comps: Sequence[dict[str, Any]], sequences: Sequence[str]) -> dict[str, Any]:
     """``reports/verdict.json``: every comparison's per-seed changes, interval and verdict per quantity."""
-    from motionhint.verdict import LEVEL, SUM
+    from motionhint.reporting.verdict import LEVEL, SUM
 
     return {"level": LEVEL, "interval": "student-t over seeds", "sequences": list(sequences),
             "comparisons": [{q: c[q].record() for q in (SUM, *sequences)} for c in comps]}
@@ -553,7 +553,7 @@ def forest_panels(comps: Sequence[dict[str, Any]], roles: dict[str, Any], labels
                   ) -> list[tuple[str, list[dict[str, Any]]]]:
     """The forest plot's panels (:func:`motionhint.plots.forest_figure`): every row against its baseline, then
     (where any) every PPnet row against the constant-velocity hint; the summed ATE's paired change."""
-    from motionhint.verdict import SUM
+    from motionhint.reporting.verdict import SUM
 
     labels = labels or {}
     panels: dict[str, list[dict[str, Any]]] = {}
@@ -576,7 +576,7 @@ def gain_points(comps: Sequence[dict[str, Any]], roles: dict[str, Any],
     (translation; ``records[row]``: the fine-tune record, one seed's at its top level, every seed's under
     ``seeds``) and its paired change of the summed ATE against the same seed's baseline. A seed without the
     ratio is left out; so are the rows with metric ground-truth labels (their ratio compares two scales)."""
-    from motionhint.verdict import SUM
+    from motionhint.reporting.verdict import SUM
 
     out = []
     for c in comps:

@@ -1,5 +1,5 @@
 """The evaluate stage's files: a model folder's predictions in, the plots folder out (the records themselves:
-motionhint.evaluation_records, pure).
+motionhint.evaluation.records, pure).
 
 A model folder holds ``trajectories/NN.txt`` (KITTI, every frame; written by the pretrain / finetune stages) and,
 optionally, ``depth/NN.npz`` (``depth``: float16 ``[N, H, W]`` predicted depth at the network resolution,
@@ -54,7 +54,7 @@ def load_depth_npz(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def evaluate_depth(npz: Path, sequence: Any, depth_cfg: Any) -> dict[str, Any] | None:
     """Depth metrics of one sequence's predictions, or None when the dataset has no depth for them."""
-    from motionhint.evaluation_records import depth_summary
+    from motionhint.evaluation.records import depth_summary
 
     depth, frames = load_depth_npz(npz)
     n = sequence.num_frames
@@ -72,7 +72,7 @@ def evaluate_sequence(dataset: Any, model_dir: Path, seq: str, cfg: Any, name: s
     """``(odometry result, summary)`` of one test sequence of a model folder; the summary has ``depth`` where the
     folder has depth predictions and the dataset ground-truth depth for them. A prediction that covers only part
     of the ground truth is evaluated on the common frames (kitti-odom-eval does so) and said in a warning."""
-    from motionhint.evaluation import evaluate_odometry
+    from motionhint.evaluation.odometry import evaluate_odometry
 
     pred_path = model_dir / "trajectories" / f"{seq}.txt"
     pred = read_prediction(pred_path)
@@ -97,7 +97,7 @@ def evaluate_sequence(dataset: Any, model_dir: Path, seq: str, cfg: Any, name: s
 def write_plots(folder: Path, name: str, align: str, results: dict[str, Any], summaries: dict[str, dict[str, Any]]) \
         -> None:
     """The plots of one evaluation into ``folder`` (a temporary folder of motionhint.fileio.atomic_dir)."""
-    from motionhint.evaluation_records import segment_errors_csv, trajectory_csv, trajectory_title
+    from motionhint.evaluation.records import segment_errors_csv, trajectory_csv, trajectory_title
     from motionhint.plots import save_figure, trajectory_figure
 
     for seq, res in results.items():

@@ -1,4 +1,4 @@
-"""What the evaluate stage records of one model: pure functions, no I/O (the files: motionhint.evaluation_files).
+"""What the evaluate stage records of one model: pure functions, no I/O (the files: motionhint.evaluation.files).
 
 - :func:`model_record`: ``metrics/eval/<name>.json`` from the per-sequence summaries (``sequences``, ``mean`` with
   the depth mean where every sequence has depth, ``pooled``); :func:`with_seeds` adds ``seeds`` / ``over_seeds``.
@@ -59,7 +59,7 @@ def depth_summary(images: Iterable[tuple[int, np.ndarray, np.ndarray | None]], d
     """Depth metrics over ``(frame, predicted depth, ground-truth depth or None)`` of one sequence (predictions
     resized bilinearly to the ground truth), or None when no frame has ground truth. A bad frame raises a
     MotionHintError ``frame <f>: <reason>``."""
-    from motionhint.evaluation import aggregate_depth_metrics, depth_image_metrics, resize_depth
+    from motionhint.evaluation.depth import aggregate_depth_metrics, depth_image_metrics, resize_depth
 
     rows = []
     for f, pred, gt in images:
@@ -80,7 +80,7 @@ def depth_summary(images: Iterable[tuple[int, np.ndarray, np.ndarray | None]], d
 def model_record(name: str, model_dir: str, align: str, summaries: dict[str, dict[str, Any]],
                  results: list[Any]) -> dict[str, Any]:
     """One model's ``metrics/eval/<name>.json`` from its sequences' summaries and odometry results."""
-    from motionhint.evaluation import mean_of_sequences, pooled_summary
+    from motionhint.evaluation.odometry import mean_of_sequences, pooled_summary
 
     record: dict[str, Any] = {
         "name": name,

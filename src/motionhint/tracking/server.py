@@ -2,7 +2,7 @@
 
 A stage that logs to the SQLite store directly imports MLflow, opens its SQLAlchemy store and logs through them:
 3-5.6 CPU-s a stage of the smoke profile (measured side by side, docs/performance.md), in each of the pipeline's
-50 stages. A stage that logs to a server goes through :class:`motionhint.tracking_clients.RestClient` and imports
+50 stages. A stage that logs to a server goes through :class:`motionhint.tracking.clients.RestClient` and imports
 nothing of MLflow. So the runner starts one ``mlflow server`` for the whole run (~10 CPU-s, once; ~0.2-0.4 CPU-s
 of requests a stage) and hands its URL to the stages
 that start once it answers; the stages started before log to the store directly, as ``dvc repro`` does. Either
@@ -10,8 +10,8 @@ way the runs land in the same store with the same content, and their artifacts i
 ``<project root>/mlartifacts`` folder (the server does not proxy artifacts: ``--no-serve-artifacts`` with that
 folder as its default root, the location the stages give the experiment they create).
 
-The server is started as ``python -m motionhint.tracking_server ...``, which first creates or upgrades the store
-and the experiment (:func:`motionhint.tracking.init_store`, under the store's lock, so that a stage starting
+The server is started as ``python -m motionhint.tracking.server ...``, which first creates or upgrades the store
+and the experiment (:func:`motionhint.tracking.runs.init_store`, under the store's lock, so that a stage starting
 beside it does not race the migration) and then becomes ``mlflow server`` (``os.execv``). It binds a free port on
 127.0.0.1, runs one worker, and has MLflow's job runner off (``MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false``: it
 would start eight worker processes for GenAI jobs, ~28 CPU-s, that this project never submits). Its output goes
@@ -76,14 +76,14 @@ def store_to_serve(root: Path, env: Mapping[str, str]) -> str | None:
 
 
 def _experiment(root: Path, env: Mapping[str, str]) -> str:
-    from motionhint import tracking
+    from motionhint.tracking import runs
     from motionhint.config import load_params
 
     params: dict = {}
     with contextlib.suppress(Exception):
         params = load_params(root / "params.yaml")
     return env.get("MLFLOW_EXPERIMENT_NAME") or ((params.get("tracking") or {}).get("experiment")) or \
-        tracking.experiment_name({})
+        runs.experiment_name({})
 
 
 def _stop_with_parent():
@@ -120,7 +120,7 @@ class LocalServer:
         self.ready_after_s: float | None = None
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "w", encoding="utf-8")
-        cmd = [sys.executable, "-m", "motionhint.tracking_server", "--root", str(self.root),
+        cmd = [sys.executable, "-m", "motionhint.tracking.server", "--root", str(self.root),
                "--backend-uri", backend_uri, "--experiment", _experiment(self.root, env), "--port", str(self.port)]
         self.proc = subprocess.Popen(cmd, cwd=self.root, env=server_env(env), stdout=self._log,
                                      stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
@@ -159,7 +159,7 @@ class LocalServer:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m motionhint.tracking_server",
+    p = argparse.ArgumentParser(prog="python -m motionhint.tracking.server",
                                 description="Create or upgrade the MLflow store and its experiment, then run "
                                             "`mlflow server` on it (127.0.0.1, artifacts in <root>/mlartifacts).")
     p.add_argument("--root", required=True, help="project root (its mlartifacts folder holds the artifacts)")
@@ -167,10 +167,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--experiment", default="motionhint")
     p.add_argument("--port", type=int, required=True)
     args = p.parse_args(argv)
-    from motionhint import tracking
+    from motionhint.tracking import runs
 
     root = Path(args.root).resolve()
-    tracking.init_store(args.backend_uri, args.experiment, root)
+    runs.init_store(args.backend_uri, args.experiment, root)
     cmd = server_command(args.backend_uri, (root / "mlartifacts").as_uri(), args.port)
     sys.stdout.flush()
     os.execv(cmd[0], cmd)

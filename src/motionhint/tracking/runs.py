@@ -24,10 +24,10 @@
   a ``.`` in a name becomes ``/``. Metrics are sent in batches (``log_batch``, at most 1000 a request) every
   10 s, when 1000 are pending, and when the run ends; images with a step go through ``log_image(key, step)``
   (the UI's image slider).
-- Clients (:mod:`motionhint.tracking_clients`): a stage talks to an ``http(s)://`` server through MLflow's REST
+- Clients (:mod:`motionhint.tracking.clients`): a stage talks to an ``http(s)://`` server through MLflow's REST
   API without importing MLflow (3-5 CPU-s less a stage), and to every other store through MLflow's own client.
   ``motionhint repro`` starts such a server on 127.0.0.1 for the project's SQLite store while it runs
-  (:mod:`motionhint.tracking_server`), so its stages start as fast as with tracking off but for DVC.
+  (:mod:`motionhint.tracking.server`), so its stages start as fast as with tracking off but for DVC.
 - Tracking is never fatal: when the store is unreachable or locked, a warning is printed once and the stage goes on
   (its outputs are the DVC outputs; MLflow is the place to compare them).
 """
@@ -264,7 +264,7 @@ def init_store(uri: str | None = None, experiment: str | None = None, root: Path
     caller does it under ``<root>/.dvc/tmp/mlflow.lock`` (or a temp-dir lock) and the others wait.
     """
     _quiet_env()
-    from motionhint.tracking_clients import open_client
+    from motionhint.tracking.clients import open_client
 
     root = root or project_root()
     uri = uri or tracking_uri(root=root)
@@ -505,7 +505,7 @@ def stage_run(stage: str, params: Any = None, tags: dict[str, Any] | None = None
         return
     parent = None
     try:
-        from motionhint.tracking_clients import open_client
+        from motionhint.tracking.clients import open_client
 
         uri = tracking_uri(all_params, root)
         exp_id = init_store(uri, experiment_name(all_params), root)
