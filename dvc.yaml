@@ -12,8 +12,13 @@ stages:
       - src/motionhint/synthetic/orbslam_sim.py
       - src/motionhint/synthetic/params.py
       - src/motionhint/synthetic/render.py
+      - src/motionhint/synthetic/shading.py
+      - src/motionhint/synthetic/textures.py
       - src/motionhint/synthetic/raster.py
-      - src/motionhint/synthetic/world.py
+      - src/motionhint/synthetic/roads.py
+      - src/motionhint/synthetic/layout.py
+      - src/motionhint/synthetic/ground.py
+      - src/motionhint/synthetic/scene.py
       - src/motionhint/kitti.py
       - src/motionhint/trajectory.py
       - src/motionhint/geometry.py
@@ -205,12 +210,24 @@ stages:
         - src/motionhint/finetune/objective.py
         - src/motionhint/finetune/fill.py
         - src/motionhint/finetune/run.py
+        - src/motionhint/finetune/records.py
         - src/motionhint/finetune/files.py
         - src/motionhint/seeds.py
         - src/motionhint/ppnet/model.py
         - src/motionhint/ppnet/labels.py
         - src/motionhint/ppnet/checkpoints.py
-        - src/motionhint/ssmvo
+        - src/motionhint/ssmvo/checkpoints.py
+        - src/motionhint/ssmvo/data.py
+        - src/motionhint/ssmvo/distributed.py
+        - src/motionhint/ssmvo/inference.py
+        - src/motionhint/ssmvo/layers.py
+        - src/motionhint/ssmvo/losses.py
+        - src/motionhint/ssmvo/networks.py
+        - src/motionhint/ssmvo/resume.py
+        - src/motionhint/ssmvo/sampling.py
+        - src/motionhint/ssmvo/systems.py
+        - src/motionhint/ssmvo/train_params.py
+        - src/motionhint/ssmvo/trainer.py
         - src/motionhint/splits.py
         - src/motionhint/evaluation/depth.py
         - src/motionhint/geometry.py
@@ -368,6 +385,7 @@ stages:
       - src/motionhint/plots.py
       - src/motionhint/seeds.py
       - src/motionhint/reporting/tables.py
+      - src/motionhint/reporting/figures.py
       - src/motionhint/reporting/verdict.py
       - src/motionhint/evaluation/odometry.py
       - src/motionhint/geometry.py

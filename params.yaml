@@ -38,7 +38,7 @@ synthesize:
   png_compression: 1
   workers: 1               # processes rendering and PNG-encoding frames (1: the stage's own; 0: one per core; the frames are the same)
   vehicle: {}              # kinematic bicycle model, controller, driver errors, suspension, road surface (motionhint.synthetic.motion)
-  world: {}                # densities of the procedural world (motionhint.synthetic.world)
+  world: {}                # densities of the procedural world (motionhint.synthetic.scene)
   render: {}               # ray casting and texture settings (motionhint.synthetic.render)
   orbslam2:                # the error model of the simulated monocular ORB-SLAM2 keyframe trajectories
     bad_sequences: ["01", "08", "14", "21"]   # high drift, like the runs the paper dropped

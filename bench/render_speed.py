@@ -47,7 +47,7 @@ def _default_size() -> tuple[int, int]:
 def _scenes(frames: int):
     from motionhint.synthetic.benchmark import SequencePlan, _trim, plan_sequence
     from motionhint.synthetic.params import synthesize_params
-    from motionhint.synthetic.world import build_scene
+    from motionhint.synthetic.scene import build_scene
 
     p = synthesize_params({})
     out = []

@@ -1,23 +1,9 @@
 """DVC stages evaluate@<ablation> and evaluate_pretrain@<system>: KITTI odometry (and depth) metrics.
 
-For every test sequence NN (params ``dataset.test_sequences``) this reads the predicted trajectory
-``<model dir>/trajectories/NN.txt`` (KITTI format, written by the pretrain / finetune stages) and the
-ground truth of the dataset (``dataset.root``), and evaluates it with the kitti-odom-eval semantics
-(params ``evaluate``). Where ``<model dir>/depth/NN.npz`` exists (``depth``: float16 ``[N, H, W]`` predicted
-depth at the network resolution, ``frames``: ``[N]`` frame indices) and the dataset has ground-truth depth
-for those frames, the depth metrics are added (predictions resized bilinearly to the ground truth).
-
-Outputs (each written atomically):
-  metrics/eval/<name>.json       {"sequences": {"09": {...}, ...}, "mean": {...}, "pooled": {...}, ...}
-  plots/eval/<name>/             trajectory_NN.csv (source, frame, x, z: aligned ground truth and prediction),
-                                 trajectory_NN.png (x-z view), segment_errors.csv (errors per length)
-Metrics and both outputs are also logged to MLflow (tag ``ablation=<name>``).
-
-Several seeds: where the model folder holds ``seeds.json`` (finetune.seeds with more than one seed), every
-seed's folder is evaluated (one MLflow run each, tag ``seed``). The record keeps the first seed's figures where a
-single-seed record has them and adds ``seeds`` (each seed's ``sequences``, ``mean``, ``pooled``) and
-``over_seeds`` (mean, sample std and count over the seeds, :func:`motionhint.reporting.tables.over_seeds`), which the
-reports show as mean +- std; the plots folder has the first seed's plots and a ``seed-<s>/`` folder for each other.
+Reads params.yaml (evaluate, dataset.root, dataset.test_sequences), the model folder's trajectories/NN.txt and
+depth/NN.npz of every test sequence (and seeds.json with the seed folders of a several-seed row) and the
+dataset's ground truth. Writes metrics/eval/<name>.json (motionhint.evaluation.records) and plots/eval/<name>/
+(motionhint.evaluation.files), each atomically, and logs both to MLflow (tag ablation=<name>; one run per seed).
 """
 
 from __future__ import annotations
@@ -49,11 +35,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
-    from motionhint.evaluation import records
     from motionhint.config import from_dict, load_params, require
     from motionhint.errors import DatasetError
-    from motionhint.evaluation.params import EvaluateParams
+    from motionhint.evaluation import records
     from motionhint.evaluation.files import evaluate_sequence, write_plots
+    from motionhint.evaluation.params import EvaluateParams
     from motionhint.fileio import atomic_dir, write_json
     from motionhint.kitti import KittiOdometry
     from motionhint.shared_params import shared_params

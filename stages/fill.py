@@ -46,10 +46,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
-    from motionhint.finetune.fill import FILL_INFO, FillConfig, fill_identity, folder_digest, make_fill, write_fill
-    from motionhint.finetune.pose_manager import PoseManager
     from motionhint.config import load_params, to_dict
     from motionhint.fileio import atomic_dir
+    from motionhint.finetune.fill import FILL_INFO, FillConfig, fill_identity, folder_digest, make_fill, write_fill
+    from motionhint.finetune.pose_manager import PoseManager
     from motionhint.runtime import configure_threads, resolve_device, seed_everything
     from motionhint.shared_params import shared_params
     from motionhint.ssmvo.data import training_dataset

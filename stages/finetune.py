@@ -1,34 +1,10 @@
 """DVC stage finetune@<ablation>: MotionHint phase 3 (or the baseline's continued training) for one table row.
 
-Reads params.yaml (seed, device, num_threads, dataset, finetune, ablations.<ablation>), the pre-trained system
-models/pretrain/<system>/ and the PPnet models/ppnet/<ppnet>/ (its ppnet.json says whether it centralizes) where
-the row's labels come from PPnet. A row that uses none says ``ppnet: none`` (its dvc.yaml dep is then the
-unchanging marker models/ppnet/none); a row naming a PPnet it does not load, or loading one it does not name, is
-refused before anything runs (:class:`motionhint.finetune.options.AblationConfig`).
-Fills the Pose Manager with one pass of the pre-trained system, fine-tunes with the shared trainer (motion loss
-+ MLRA as its loss hook, the Pose Manager update as its step callback), predicts the test sequences and writes
-models/finetune/<ablation>/ atomically: the native checkpoint (+ system.json, train_history.json),
-trajectories/NN.txt (KITTI, every frame), depth/NN.npz ("depth" float16 [N, H, W], "frames"),
-history.json (per-step curves, MLRA weights and events) and summary.json; metrics/finetune/<ablation>.json holds
-the labelled share and the label diagnostics (:class:`motionhint.finetune.diagnostics.LabelDiagnostics`: the
-pseudo labels' and the SSM-VO's own predictions' errors against the ground truth on the same training pairs, after a
-per-sequence least-squares scale alignment), also logged to MLflow as finetune.diag.<subset>.<figure>, and
-what the row is (``row``: system, ppnet, motion_loss, label_source; the reports' paired verdicts read it).
-
-Seeds (finetune.seeds; null = the top-level seed): each seed is one fine-tune from the same pre-trained model,
-with its own MLflow run (tag seed). The first seed writes models/finetune/<ablation>/ exactly as a single-seed
-run does; each further seed s writes the same files under models/finetune/<ablation>/seed-<s>/, and
-models/finetune/<ablation>/seeds.json lists them (only when there are several). metrics/finetune/<ablation>.json
-is the first seed's record, with "seeds" (every seed's) and "over_seeds" (mean, std, n) beside it for several.
-
-Resume state lives outside the DVC output, in models/.resume/finetune-<ablation>-<hash>/ (the hash covers the
-row, the finetune settings, the dataset, the seed and the pre-trained model's files); an interrupted run
-(SIGTERM or SIGINT) resumes from it (unless the library's source changed since: the trainer then starts
-afresh); the states of all seeds are deleted once every seed has finished. The rows with a motion loss read the
-Pose Manager fill of their system from models/fill/<system>/ (stage fill@<system>; its fill.json must match
-this row's inputs). Under ``torchrun --nproc_per_node N stages/finetune.py --ablation ...`` every rank trains
-its slice of each global batch with an identical Pose Manager (motionhint.finetune, module notes) and rank 0
-writes everything.
+Reads params.yaml (seed, device, num_threads, dataset, finetune, ablations.<ablation>), models/pretrain/<system>/,
+models/ppnet/<ppnet>/ where the row's labels come from PPnet (else the marker models/ppnet/none) and, for a row
+with a motion loss, models/fill/<system>/. Writes models/finetune/<ablation>/ and metrics/finetune/<ablation>.json
+(what they hold, seeds and resume state: motionhint.finetune.records); one MLflow run per seed. Under torchrun
+every rank trains its slice of each global batch and rank 0 writes everything.
 """
 
 from __future__ import annotations
@@ -42,67 +18,10 @@ import argparse
 import shutil
 from pathlib import Path
 
-from motionhint.config import from_dict, get_section, load_params, params_hash, to_dict
+from motionhint.config import from_dict, get_section, load_params, to_dict
 from motionhint.errors import ParamsError
 from motionhint.shared_params import shared_params
 from motionhint.stage import stage_main, stage_process
-
-
-# the summary's figures that metrics/finetune/<ablation>.json carries (DVC metrics; the rest is in summary.json)
-METRIC_KEYS = ("global_step", "labelled_share", "labelled_pair_share", "mean_confidence", "loss_origin",
-               "loss_motion", "motion_loss_share", "mlra_weights", "mlra_updates", "pose_manager_filled",
-               "fill_seconds", "train_seconds", "skipped_batches")
-
-
-# what the row is (the reports pair each row with its system's baseline and constant-velocity hint row by these)
-ROW_KEYS = ("system", "ppnet", "motion_loss", "label_source")
-
-
-def finetune_metrics(ablation: str, seed: int, summary: dict, row: dict | None = None) -> dict:
-    """One fine-tune's metrics record: the labelled share and the label diagnostics beside the loss figures
-    (the per-sequence scales of the diagnostics stay in summary.json), and ``row``: the row's :data:`ROW_KEYS`."""
-    diag = summary.get("label_diagnostics")
-    if diag:
-        diag = {k: ({kk: vv for kk, vv in v.items() if kk != "sequences"} if isinstance(v, dict) else v)
-                for k, v in diag.items()}
-    out = {"ablation": ablation, "seed": seed, **{k: summary.get(k) for k in METRIC_KEYS},
-           "label_diagnostics": diag}
-    if row is not None:
-        out["row"] = {k: row[k] for k in ROW_KEYS}
-    return out
-
-
-def seeds_metrics(records: dict[int, dict]) -> dict:
-    """metrics/finetune/<ablation>.json: the first seed's record as it is (the single-seed file); with several
-    seeds also ``seeds`` (each seed's record) and ``over_seeds`` (mean, std and count of every number)."""
-    from motionhint.config import flatten
-    from motionhint.seeds import seed_statistics
-
-    first = next(iter(records.values()))
-    if len(records) == 1:
-        return first
-    flat = {s: flatten({k: v for k, v in r.items() if k not in ("ablation", "seed", "row")})
-            for s, r in records.items()}
-    keys = [k for k, v in flatten(first).items() if k in flat[next(iter(flat))]
-            and isinstance(v, (int, float)) and not isinstance(v, bool)]
-    return {**first, "seeds": {str(s): r for s, r in records.items()},
-            "over_seeds": {k: seed_statistics([f.get(k) for f in flat.values()]) for k in keys}}
-
-
-def _print_summary(ablation: str, seed: int | None, s: dict) -> None:
-    name = f"finetune@{ablation}" + ("" if seed is None else f" (seed {seed})")
-    share = s["labelled_share"]
-    conf = s["mean_confidence"]
-    print(f"{name}: {s['global_step']} steps, samples with a motion loss "
-          f"{'-' if share is None else f'{share:.3f}'}, mean confidence "
-          f"{'-' if conf is None else f'{conf:.3f}'}, MLRA weights "
-          f"{', '.join(f'{w:.4g}' for w in s['mlra_weights'])} ({s['mlra_updates']} update(s)); "
-          f"fill {s['fill_seconds']:.1f} s, training {s['train_seconds']:.1f} s")
-    lab = (s.get("label_diagnostics") or {}).get("labelled") or {}
-    if lab.get("pairs"):
-        print(f"{name}: on {lab['pairs']} labelled pairs, after scale alignment: labels "
-              f"{lab['label_t_rmse_m']:.4g} m / {lab['label_r_rmse_deg']:.4g} deg, predictions "
-              f"{lab['pred_t_rmse_m']:.4g} m / {lab['pred_r_rmse_deg']:.4g} deg (RMSE against the ground truth)")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -120,13 +39,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
+    from motionhint.fileio import atomic_dir, write_json
     from motionhint.finetune.files import ground_truth_poses, write_predictions
     from motionhint.finetune.fill import FillConfig, fill_identity, folder_digest
     from motionhint.finetune.options import AblationConfig, FinetuneConfig
+    from motionhint.finetune.records import finetune_metrics, resume_key, seeds_metrics, summary_lines
     from motionhint.finetune.run import run_finetune
-    from motionhint.seeds import seed_folder, write_seed_index
-    from motionhint.fileio import atomic_dir, write_json
     from motionhint.runtime import configure_threads, resolve_device
+    from motionhint.seeds import seed_folder, write_seed_index
 
     params = load_params(args.params)
     ablations = params.get("ablations")
@@ -182,11 +102,7 @@ def run(args: argparse.Namespace) -> int:
         dataset = training_dataset(shared.dataset, row.system, height, width, augment=cfg.augment,
                                    cache=cfg.cache, seed=seed)
         settings = cfg.resolved(seed, baseline=not row.motion_loss)   # train resolved over the defaults
-        samples = [root, train_seqs]
-        if dataset.split is not None or dataset.intrinsics_mode != "calib":   # the default keeps its key
-            samples += [None if dataset.split is None else dataset.split.digest, dataset.intrinsics_mode]
-        key = params_hash({"row": to_dict(row), "finetune": settings, "dataset": samples,
-                           "seed": seed, "pretrain": pre_digest, "device": device.type})
+        key = resume_key(row, settings, dataset, root, train_seqs, seed, pre_digest, device)
         resume = Path(args.resume_root) / f"finetune-{args.ablation}-{key}"
         fill_expect = fill_identity(row.system, dataset, FillConfig(cfg.fill, cfg.predict_batch), device,
                                        pre_digest)
@@ -241,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
                 # one seed: the folder is complete here (its hash is dvc.lock's); several: this seed's part
                 final = seed_folder(out_dir, index, seed)
                 tracker.tag_output(sub, kind="output" if len(seeds) == 1 else "seed_output", as_path=final)
-            _print_summary(args.ablation, seed if len(seeds) > 1 else None, res.summary)
+            print("\n".join(summary_lines(args.ablation, seed if len(seeds) > 1 else None, res.summary)))
         write_seed_index(tmp, seeds)
     write_json(Path(args.metrics) / f"{args.ablation}.json", seeds_metrics(records))
     for resume in resumes:

@@ -1,11 +1,9 @@
 """DVC stage report@<table>: rebuild one of the paper's tables (Markdown + LaTeX) from the evaluation metrics.
 
-The Markdown table also shows, under the paper's numbers, what each row's fine-tune recorded about its labels
-(``report.finetune_metrics_dir``/<row>.json: labelled share, label / prediction error, MLRA's motion weight).
-With several fine-tuning seeds it also shows each row's paired change of the ATE against the same seed's baseline
-(and each PPnet row's against the constant-velocity hint row, where the table has one), its 95 % Student-t
-interval over seeds and the verdict (motionhint.reporting.verdict); which row is which comes from each fine-tune record's
-``row`` (system, ppnet, motion_loss, label_source). The stage's MLflow run logs the paired changes as metrics.
+Reads params.yaml (report, dataset.root, dataset.test_sequences, evaluate.align), report.metrics_dir/<row>.json
+and report.finetune_metrics_dir/<row>.json of the table's rows. Writes report.out/<table>.md and <table>.tex
+(what they show: motionhint.reporting.tables; the paired verdict over seeds: motionhint.reporting.verdict); the
+stage's MLflow run logs the table's numbers and the paired changes as metrics.
 """
 
 from __future__ import annotations
@@ -37,8 +35,8 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.reporting.tables import (build_table, diagnostics_markdown, load_finetune_records, load_seed_ates,
                                              load_table_inputs, record_roles, several_seeds, to_latex, to_markdown,
                                              verdict_latex, verdict_markdown)
-    from motionhint.tracking.runs import stage_run
     from motionhint.reporting.verdict import SUM, comparisons
+    from motionhint.tracking.runs import stage_run
 
     params = load_params(args.params)
     shared = shared_params(params, "report", "dataset.root", "dataset.test_sequences")

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import yaml
 
-from motionhint.evaluation import odometry as ev
 from motionhint import geometry
 from motionhint.cli import main as cli_main
+from motionhint.evaluation import odometry as ev
 from motionhint.trajectory import Trajectory, read_trajectory, write_trajectory
 
 REPO = Path(__file__).resolve().parents[1]

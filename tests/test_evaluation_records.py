@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from motionhint.errors import FormatError, MotionHintError
-from motionhint.evaluation.params import DepthParams
 from motionhint.evaluation.files import evaluate_depth, load_depth_npz
+from motionhint.evaluation.params import DepthParams
 from motionhint.evaluation.records import csv_text, depth_summary, segment_errors_csv, sequence_line
 
 

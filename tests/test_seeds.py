@@ -14,9 +14,9 @@ import yaml
 from motionhint.config import from_dict
 from motionhint.errors import FormatError, ParamsError
 from motionhint.finetune.options import FinetuneConfig
-from motionhint.seeds import read_seed_folders, seed_folder, write_seed_index
 from motionhint.reporting.tables import (build_table, load_table_inputs, over_seeds, seed_statistics, to_latex,
                                          to_markdown)
+from motionhint.seeds import read_seed_folders, seed_folder, write_seed_index
 
 ROOT = Path(__file__).resolve().parents[1]
 H, W = 64, 64

@@ -11,11 +11,16 @@ import yaml
 
 from motionhint import geometry
 from motionhint.errors import ParamsError
-from motionhint.synthetic import motion, world
+from motionhint.synthetic import motion
 from motionhint.synthetic.benchmark import SequencePlan, _trim, camera_offset, intrinsics, plan_sequence, sequence_plans
+from motionhint.synthetic.ground import FIELD_D
+from motionhint.synthetic.layout import CHARACTERS
 from motionhint.synthetic.orbslam_sim import OrbSlamParams, simulate_orbslam
 from motionhint.synthetic.params import synthesize_params
-from motionhint.synthetic.render import MipAtlas, Renderer, noise_tile
+from motionhint.synthetic.render import Renderer
+from motionhint.synthetic.roads import STYLES
+from motionhint.synthetic.scene import MAT_FACADE, MAT_HOUSE, build_scene
+from motionhint.synthetic.textures import MipAtlas, noise_tile
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -87,7 +92,7 @@ def test_smoke_test_sequences_are_long_enough_for_segment_metrics():
 
 # --- vehicle motion -------------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("character", world.CHARACTERS)
+@pytest.mark.parametrize("character", CHARACTERS)
 def test_drives_respect_the_vehicle_model(character):
     p = synthesize_params({})
     plan = SequencePlan("05", character, 250, 0.0, 250)
@@ -144,7 +149,7 @@ def street():
     p = synthesize_params({})
     plan = SequencePlan("07", "urban", 60, 0.0, 60)
     layout, drive, (rng_scene, _) = plan_sequence(plan, p, seed=4)
-    scene = world.build_scene(_trim(layout, drive.route_progress, 120.0), rng_scene, p.world)
+    scene = build_scene(_trim(layout, drive.route_progress, 120.0), rng_scene, p.world)
     H, W = 96, 320
     K = intrinsics(H, W)
     return scene, drive, Renderer(scene, K, H, W, p.render), K
@@ -233,9 +238,9 @@ def test_objects_keep_off_the_roads():
     p = synthesize_params({})
     _, drive, _ = plan_sequence(SequencePlan("00", "residential", 120, 0.0, 120), p, seed=9)
     layout = plan_sequence(SequencePlan("00", "residential", 120, 0.0, 120), p, seed=9)[0]
-    scene = world.build_scene(_trim(layout, drive.route_progress, 150.0), np.random.default_rng(1), p.world)
+    scene = build_scene(_trim(layout, drive.route_progress, 150.0), np.random.default_rng(1), p.world)
     b = scene.boxes
-    buildings = np.isin(b["mat"], [world.MAT_FACADE, world.MAT_HOUSE])
+    buildings = np.isin(b["mat"], [MAT_FACADE, MAT_HOUSE])
     assert buildings.sum() > 10
     # corners of the buildings are outside every road's asphalt and sidewalk
     corners = []
@@ -244,12 +249,12 @@ def test_objects_keep_off_the_roads():
             corners.append(np.stack([b["x"] + sa * b["ha"] * b["cos"] - sb * b["hb"] * b["sin"],
                                      b["y"] + sa * b["ha"] * b["sin"] + sb * b["hb"] * b["cos"]], 1)[buildings])
     vals, rid = scene.field.sample(np.concatenate(corners))
-    clear = np.array([world.STYLES[s].half_width + world.STYLES[s].sidewalk for s in scene.road_styles])
-    assert np.all(vals[:, world.FIELD_D] >= clear[rid])
+    clear = np.array([STYLES[s].half_width + STYLES[s].sidewalk for s in scene.road_styles])
+    assert np.all(vals[:, FIELD_D] >= clear[rid])
     # the drive stays on asphalt
     vals, rid = scene.field.sample(drive.position)
-    half = np.array([world.STYLES[s].half_width for s in scene.road_styles])
-    assert np.all(vals[:, world.FIELD_D] < half[rid])
+    half = np.array([STYLES[s].half_width for s in scene.road_styles])
+    assert np.all(vals[:, FIELD_D] < half[rid])
 
 
 # --- simulated ORB-SLAM2 --------------------------------------------------------------------------------------------

@@ -12,8 +12,8 @@ import time
 import pytest
 
 from mlflow_server import mlflow_server
-from motionhint.tracking.runs import stage_runs
 from motionhint.tracking.clients import MlflowClientBackend, RestClient, RestError, open_client, uses_rest
+from motionhint.tracking.runs import stage_runs
 
 SCRIPT = textwrap.dedent("""
     from motionhint.tracking.runs import stage_run

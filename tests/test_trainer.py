@@ -14,11 +14,11 @@ from motionhint.config import from_dict
 from motionhint.errors import CheckpointError, DatasetError, MotionHintError, ParamsError
 from motionhint.runtime import seed_everything
 from motionhint.ssmvo.data import TripletDataset
-from motionhint.ssmvo.systems import SystemConfig, build_system
 from motionhint.ssmvo.resume import CHECKPOINT_NAME, TrainingInterrupted
-from motionhint.ssmvo.trainer import HISTORY_NAME, disparity_image, train
 from motionhint.ssmvo.sampling import EpochBatchSampler
+from motionhint.ssmvo.systems import SystemConfig, build_system
 from motionhint.ssmvo.train_params import TrainConfig, load_pretrain_settings, lr_at
+from motionhint.ssmvo.trainer import HISTORY_NAME, disparity_image, train
 
 S = 64          # the smallest size the ResNet encoders take (a 2x2 map at stride 32)
 
@@ -255,8 +255,8 @@ from pathlib import Path
 import torch
 from motionhint.runtime import seed_everything
 from motionhint.ssmvo.data import TripletDataset
-from motionhint.ssmvo.systems import SystemConfig, build_system
 from motionhint.ssmvo.resume import TrainingInterrupted
+from motionhint.ssmvo.systems import SystemConfig, build_system
 from motionhint.ssmvo.train_params import TrainConfig
 from motionhint.ssmvo.trainer import train
 

@@ -5,6 +5,8 @@ A model folder holds ``trajectories/NN.txt`` (KITTI, every frame; written by the
 optionally, ``depth/NN.npz`` (``depth``: float16 ``[N, H, W]`` predicted depth at the network resolution,
 ``frames``: ``[N]`` distinct frame indices). The plots folder gets ``trajectory_NN.csv`` (source, frame, x, z of
 the aligned ground truth and prediction), ``trajectory_NN.png`` (x-z view) and ``segment_errors.csv``.
+With several seeds (the model folder's ``seeds.json``, :mod:`motionhint.seeds`) every seed's folder is evaluated;
+the plots folder holds the first seed's plots and a ``seed-<s>/`` folder of each other seed's.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ each, so that a DVC stage depends on what it uses: ``fill@<system>`` imports ``f
 * :mod:`~motionhint.finetune.objective`: :class:`~motionhint.finetune.objective.MotionHint`, the loss hook.
 * :mod:`~motionhint.finetune.fill`: the Pose Manager fill (stage ``fill@<system>``) and its files.
 * :mod:`~motionhint.finetune.run`: :func:`~motionhint.finetune.run.run_finetune`, one fine-tune on loaded objects.
+* :mod:`~motionhint.finetune.records`: what a fine-tune row records (its metrics, over seeds), its resume key.
 * :mod:`~motionhint.finetune.files`: the file edges of ``stages/finetune.py`` (ground truth in, predictions out).
 
 The Pose Manager, the labels, the motion loss and MLRA are numerics without file I/O. Seed folders of a

@@ -60,8 +60,8 @@ def run_finetune(system: Any, dataset: Any, ablation: AblationConfig, cfg: Finet
     if ppnet is not None:
         ppnet.cpu()          # tiny: on the CPU it costs less than the kernel launches it would need on a GPU
     train_cfg = cfg.train_config(seed, baseline=not ablation.motion_loss)
-    from motionhint.ssmvo.sampling import EpochBatchSampler
     from motionhint.ssmvo.distributed import dist_info
+    from motionhint.ssmvo.sampling import EpochBatchSampler
 
     info = dist_info()
     steps_per_epoch = EpochBatchSampler(len(dataset), train_cfg.batch_size, seed, info.world_size, info.rank,

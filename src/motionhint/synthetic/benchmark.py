@@ -33,11 +33,12 @@ import numpy as np
 
 from motionhint.config import to_dict
 from motionhint.fileio import atomic_dir, atomic_path, write_json
+from motionhint.synthetic.layout import Layout, plan_layout, top_speed
 from motionhint.synthetic.motion import Drive, kitti_poses, simulate_drive
 from motionhint.synthetic.orbslam_sim import simulate_orbslam, write_keyframe_trajectory
 from motionhint.synthetic.params import SynthesizeParams, writes_depth
 from motionhint.synthetic.render import Renderer
-from motionhint.synthetic.world import Layout, build_scene, plan_layout, top_speed
+from motionhint.synthetic.scene import build_scene
 
 # (name, KITTI frame count, character)
 KITTI_SEQUENCES: tuple[tuple[str, int, str], ...] = (

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from motionhint.synthetic.world import Layout
+from motionhint.synthetic.layout import Layout
 
 # camera axes expressed in the body frame (columns: camera x, y, z)
 R_BODY_CAM = np.array([[0.0, 0.0, 1.0],

@@ -9,7 +9,7 @@ from motionhint.config import from_dict, require
 from motionhint.synthetic.motion import VehicleParams
 from motionhint.synthetic.orbslam_sim import OrbSlamParams
 from motionhint.synthetic.render import RenderParams
-from motionhint.synthetic.world import WorldParams
+from motionhint.synthetic.scene import WorldParams
 
 MAX_SEQUENCES = 22
 

@@ -10,8 +10,8 @@ are chosen; every pixel then intersects those candidates exactly (slabs for boxe
 cylinders, an interval test for the heights, which also gives roofs and crown bottoms) and keeps the
 nearest hit, or the ground plane, or the sky.
 
-Shading is Lambertian with a fixed sun and ambient term and a light haze, so a surface looks the same
-from every frame. Textures are procedural: a tileable multi-scale noise tile with its mip pyramid,
+Shading (:mod:`.shading`) is Lambertian with a fixed sun and ambient term and a light haze, so a surface looks the same
+from every frame. Textures (:mod:`.textures`) are procedural: a tileable multi-scale noise tile with its mip pyramid,
 sampled trilinearly at the level that matches each pixel's footprint (no aliasing at a distance), two
 octaves at unrelated scales and angles; markings, windows and paving joints are box-filtered analytic
 patterns. A 0.5 px Gaussian (the optics) softens the geometric edges.
@@ -19,17 +19,16 @@ patterns. A 0.5 px Gaussian (the optics) softens the geometric edges.
 
 from __future__ import annotations
 
-import functools
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from motionhint.synthetic import world as W
-from motionhint.synthetic.raster import remap_flat
-from motionhint.synthetic.world import Scene
+from motionhint.synthetic.roads import STYLES
+from motionhint.synthetic.scene import Scene
+from motionhint.synthetic.shading import MAT_TEX, VERGES, SurfaceShading
+from motionhint.synthetic.textures import F32, mip_atlas
 
-F32 = np.float32
+__all__ = ["RenderParams", "Renderer"]
 
 
 @dataclass(frozen=True)
@@ -65,177 +64,10 @@ class RenderParams:
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# textures
+# the renderer: set-up, candidate selection, ray casting (shading: motionhint.synthetic.shading)
 # ---------------------------------------------------------------------------------------------------------------
 
-def noise_tile(n: int, seed: int, beta: float = 1.0) -> np.ndarray:
-    """A tileable ``n x n`` noise with a ``1/f^beta`` amplitude spectrum (equal contrast per octave), std 1."""
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x7E47]))
-    white = rng.standard_normal((n, n))
-    f = np.fft.fftfreq(n) * n
-    r = np.sqrt(f[None, :] ** 2 + f[:, None] ** 2)
-    amp = np.where(r > 0, np.maximum(r, 1.0) ** (-beta), 0.0)
-    tile = np.real(np.fft.ifft2(np.fft.fft2(white) * amp))
-    tile -= tile.mean()
-    tile /= tile.std()
-    return tile
-
-
-@functools.lru_cache(maxsize=4)
-def mip_atlas(size: int, seed: int) -> "MipAtlas":
-    """The (cached, read-only) texture atlas of a noise tile."""
-    return MipAtlas(noise_tile(size, seed))
-
-
-class MipAtlas:
-    """A noise tile and its mip pyramid packed side by side for trilinear sampling with one ``cv2.remap``.
-
-    Each level ``L`` is stored with a texel of wrap-around padding, in two channels: level ``L`` itself and
-    level ``L + 1`` magnified (bilinearly, periodically) to level ``L``'s grid; one bilinear lookup at
-    level ``L`` then gives both levels, blended by the fractional level of detail.
-    """
-
-    PAD = 1
-
-    def __init__(self, tile: np.ndarray):
-        n = tile.shape[0]
-        levels = [tile.astype(np.float64)]
-        while levels[-1].shape[0] > 1:
-            t = levels[-1]
-            levels.append(0.25 * (t[0::2, 0::2] + t[1::2, 0::2] + t[0::2, 1::2] + t[1::2, 1::2]))
-        p = self.PAD
-        width = sum(lv.shape[0] + 2 * p for lv in levels)
-        atlas = np.zeros((n + 2 * p, width, 2), dtype=F32)
-        offs, sizes = [], []
-        x = 0
-        for k, lv in enumerate(levels):
-            s = lv.shape[0]
-            nxt = levels[k + 1] if k + 1 < len(levels) else lv
-            up = self._magnify(nxt, s)
-            atlas[:s + 2 * p, x:x + s + 2 * p, 0] = np.pad(lv, p, mode="wrap")
-            atlas[:s + 2 * p, x:x + s + 2 * p, 1] = np.pad(up, p, mode="wrap")
-            offs.append(x + p)
-            sizes.append(s)
-            x += s + 2 * p
-        self.atlas = atlas
-        self.size = n
-        self.levels = len(levels)
-        self.off = np.array(offs, dtype=F32)
-        self.sizes = np.array(sizes, dtype=F32)
-        self.inv_scale = np.array([2.0 ** -k for k in range(len(levels))], dtype=F32)
-
-    @staticmethod
-    def _magnify(t: np.ndarray, s: int) -> np.ndarray:
-        """Periodic bilinear magnification of the square ``t`` to ``s x s`` (texel centres aligned)."""
-        m = t.shape[0]
-        if m == s:
-            return t.copy()
-        pos = (np.arange(s) + 0.5) * (m / s) - 0.5
-        i0 = np.floor(pos).astype(np.int64)
-        w = pos - i0
-        i0 %= m
-        i1 = (i0 + 1) % m
-        rows = t[i0] * (1 - w)[:, None] + t[i1] * w[:, None]
-        return rows[:, i0] * (1 - w)[None, :] + rows[:, i1] * w[None, :]
-
-    def sample(self, u: np.ndarray, v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
-        """Trilinear sample at texel coordinates ``(u, v)`` with a footprint of ``footprint`` texels."""
-        import cv2
-
-        lod = np.log2(np.maximum(footprint, F32(1.0)))
-        np.minimum(lod, F32(self.levels - 1.001), out=lod)
-        l0 = lod.astype(np.int32)
-        w = lod - l0
-        sc = self.inv_scale[l0]
-        size = self.sizes[l0]
-        x = u * sc
-        y = v * sc
-        x -= np.floor(x / size) * size
-        y -= np.floor(y / size) * size
-        x += self.off[l0] - F32(0.5)
-        y += F32(self.PAD - 0.5)
-        ab = remap_flat(self.atlas, x, y, cv2.INTER_LINEAR, border=cv2.BORDER_REPLICATE)
-        a = ab[:, 0]
-        return a + (ab[:, 1] - a) * w
-
-    def sample_level(self, u: np.ndarray, v: np.ndarray, level: int) -> np.ndarray:
-        """Bilinear sample of one mip level at level-0 texel coordinates."""
-        import cv2
-
-        sc = F32(2.0 ** -level)
-        size = F32(self.sizes[level])
-        x = u * sc
-        y = v * sc
-        x -= np.floor(x / size) * size
-        y -= np.floor(y / size) * size
-        x += self.off[level] - F32(0.5)
-        y += F32(self.PAD - 0.5)
-        return remap_flat(self.atlas, x, y, cv2.INTER_LINEAR, border=cv2.BORDER_REPLICATE)[:, 0]
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# small vectorised helpers
-# ---------------------------------------------------------------------------------------------------------------
-
-def _pulse(x, c, w, fp):
-    """Box-filtered indicator of ``[c - w, c + w]`` seen through a filter of width ``fp``."""
-    h = 0.5 * fp
-    return np.clip(np.minimum(x + h, c + w) - np.maximum(x - h, c - w), 0.0, None) / fp
-
-
-def _periodic(x, period, on, fp):
-    """Box-filtered periodic pulse train: ``on`` metres lit at the start of every ``period``."""
-    xm = x - np.floor(x / period) * period
-    half = 0.5 * on
-    cov = _pulse(xm, half, half, fp) + _pulse(xm - period, half, half, fp)
-    avg = on / period
-    t = np.clip(fp / period - 0.5, 0.0, 1.0)
-    return cov + (avg - cov) * t
-
-
-def _dashed(lateral, s, period, on, fp):
-    """``lateral`` times the periodic pulse of ``s``, evaluated only where ``lateral`` is not zero."""
-    k = np.flatnonzero(lateral > 0)
-    if k.size:
-        lateral[k] *= _periodic(s[k], F32(period), F32(on), fp[k])
-    return lateral
-
-
-def _step(x, fp):
-    """Box-filtered step: 0 for x << 0, 1 for x >> 0."""
-    return np.clip(x / fp + 0.5, 0.0, 1.0)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# the renderer
-# ---------------------------------------------------------------------------------------------------------------
-
-_MAT_TEX = {   # material -> (texel size m, unused, contrast of the noise)
-    W.MAT_FACADE: (0.02, 0.0, 0.24),
-    W.MAT_HOUSE: (0.02, 0.0, 0.2),
-    W.MAT_CAR: (0.012, 0.0, 0.07),
-    W.MAT_CONCRETE: (0.015, 0.0, 0.25),
-    W.MAT_METAL: (0.01, 0.0, 0.1),
-    W.MAT_BARK: (0.006, 0.0, 0.45),
-    W.MAT_FOLIAGE: (0.012, 0.0, 0.55),
-    W.MAT_SIGN: (0.01, 0.0, 0.05),
-    W.MAT_HEDGE: (0.014, 0.0, 0.55),
-    W.MAT_WOOD: (0.01, 0.0, 0.32),
-}
-
-SKY_ZENITH = np.array([0.33, 0.52, 0.82], dtype=F32)
-SKY_HORIZON = np.array([0.74, 0.80, 0.88], dtype=F32)
-HAZE = np.array([0.72, 0.77, 0.83], dtype=F32)
-PAINT = np.array([0.86, 0.86, 0.82], dtype=F32)
-ASPHALT = np.array([0.30, 0.30, 0.31], dtype=F32)
-CURB = np.array([0.62, 0.61, 0.58], dtype=F32)
-PAVING = np.array([0.60, 0.57, 0.53], dtype=F32)
-VERGES = np.array([[0.55, 0.53, 0.50], [0.24, 0.36, 0.13], [0.47, 0.43, 0.37]], dtype=F32)
-GLASS = np.array([0.10, 0.12, 0.16], dtype=F32)
-AMBIENT, SUN = 0.58, 0.62
-
-
-class Renderer:
+class Renderer(SurfaceShading):
     """Renders one camera of a :class:`Scene` at ``height x width`` with intrinsics ``K``."""
 
     def __init__(self, scene: Scene, K: np.ndarray, height: int, width: int,
@@ -253,7 +85,7 @@ class Renderer:
         b, c = scene.boxes, scene.cylinders
         self.b = {k: np.asarray(v) for k, v in b.items()}
         self.c = {k: np.asarray(v) for k, v in c.items()}
-        st = [W.STYLES[s] for s in scene.road_styles] or [W.STYLES[0]]
+        st = [STYLES[s] for s in scene.road_styles] or [STYLES[0]]
         self.road_tab = {
             "hw": np.array([s.half_width for s in st], dtype=F32),
             "lanes": np.array([s.lanes for s in st], dtype=F32),
@@ -291,7 +123,7 @@ class Renderer:
         self.verge_col = VERGES
         cw = max(64, -(-self.W // params.column_chunks))
         self.chunks = [(c, min(c + cw, self.W)) for c in range(0, self.W, cw)]
-        self.mat_tex = np.array([_MAT_TEX.get(m, (0.02, 0.0, 0.2)) for m in range(12)], dtype=F32)
+        self.mat_tex = np.array([MAT_TEX.get(m, (0.02, 0.0, 0.2)) for m in range(12)], dtype=F32)
         self.mat_itx = (1.0 / self.mat_tex[:, 0]).astype(F32)
         self.mat_con = np.ascontiguousarray(self.mat_tex[:, 2])
 
@@ -591,214 +423,3 @@ class Renderer:
         if ci.size:
             solid[ci] = cid
         return rgb, depth.reshape(H, Wd), kind.reshape(H, Wd), solid.reshape(H, Wd)
-
-    # --- shading of each kind of surface ------------------------------------------------------------------------
-    def _hits(self, ii, lam_f, tau_f, g_f, invf_f, frame):
-        C, rh, fh, cz, stack = frame
-        lam, tu, gg, ivf = np.take(stack, ii, axis=1)
-        dx = tu * F32(rh[0])
-        dx += F32(fh[0])
-        dy = tu * F32(rh[1])
-        dy += F32(fh[1])
-        X = lam * dx
-        X += F32(C[0])
-        Y = lam * dy
-        Y += F32(C[1])
-        Z = lam * gg
-        Z += F32(cz)
-        t = lam * ivf
-        norm = np.sqrt(tu * tu + gg * gg + F32(1.0))
-        return lam, gg, X, Y, Z, t, norm, dx, dy
-
-    def _finish(self, col, light, dist):
-        """``col * light`` with the haze of ``dist`` metres of air (``col [n, 3]``, ``light``, ``dist`` ``[n]``)."""
-        f = np.exp(dist * F32(-1.0 / self.p.haze_distance))
-        col *= (light * f)[:, None]
-        col += HAZE[None, :] * (F32(1.0) - f)[:, None]
-        return col
-
-    def _noise(self, u, v, fp, texel):
-        inv = F32(1.0 / texel)
-        return self.tex.sample(u * inv, v * inv, fp * inv)
-
-    def _sky(self, tu, gg, fh):
-        norm = np.sqrt(tu * tu + F32(1.0) + gg * gg)
-        el = np.sqrt(np.clip(gg / norm, 0.0, 1.0))
-        # the horizontal direction of each ray in the map frame: a seamless cloud coordinate
-        psi = math.atan2(fh[1], fh[0])
-        az = F32(psi) - np.arctan(tu)
-        n = self.tex_period
-        u = az * F32(n * 3 / (2 * math.pi))
-        v = el * F32(n * 0.8)
-        level = int(np.clip(round(math.log2(max(6.0 * n / (2 * math.pi) / self.f_mean, 1.0))), 0,
-                            self.tex.levels - 1))
-        cloud = self.tex.sample_level(u, v, level)
-        w = el[:, None]
-        col = SKY_HORIZON[None, :] + (SKY_ZENITH - SKY_HORIZON)[None, :] * w
-        c = (np.clip(cloud * F32(0.5) + F32(0.1), 0.0, 1.0) * (F32(0.25) + F32(0.5) * el))[:, None]
-        col += (F32(0.93) - col) * c
-        return col
-
-    def _ground(self, ii, lam_f, tau_f, g_f, invf_f, frame):
-        import cv2
-
-        lam, gg, X, Y, Z, t, norm, _, _ = self._hits(ii, lam_f, tau_f, g_f, invf_f, frame)
-        dist = lam * norm
-        fp = np.maximum(t * F32(1.0 / self.f_mean) / np.sqrt(np.maximum(np.abs(gg) / norm, F32(0.02))), F32(1e-3))
-        fld = self.scene.field
-        mx = (X - F32(fld.origin[0])) * F32(1.0 / fld.cell)
-        my = (Y - F32(fld.origin[1])) * F32(1.0 / fld.cell)
-        vals = remap_flat(fld.data, mx, my, cv2.INTER_LINEAR, (W.FAR, W.FAR, 0.0, W.FAR))
-        rid = remap_flat(fld.road, mx, my, cv2.INTER_NEAREST, 0.0).astype(np.int64)
-        fl, fd, fs, fj = vals[:, 0], vals[:, 1], vals[:, 2], vals[:, 3]
-        hw, lanes, lw, sw, curb_w, verge, center, cross = np.take(self.road_cols, rid, axis=1)
-        # zones across the road: asphalt | curb | sidewalk | verge, box-filtered
-        e1 = _step(hw - fd, fp)
-        e2 = _step(hw + curb_w - fd, fp)
-        e3 = _step(hw + sw - fd, fp)
-        n1 = self._noise(X, Y, fp, 0.02)
-        tone = F32(1.0) + F32(0.3) * n1
-        grass = verge == W.VERGE_GRASS
-        col = self.verge_col[verge.astype(np.int64)] * (tone + grass * (F32(0.25) * n1))[:, None]
-        jf = np.ones_like(tone)
-        paving = np.flatnonzero((e3 > e1) | (verge == W.VERGE_PAVING) & (e3 < 1))
-        if paving.size:
-            j = paving
-            in_side = e3[j] > e1[j]
-            per = np.where(in_side, F32(0.6), F32(1.2))
-            fpj = fp[j]
-            a = np.where(in_side, fs[j], X[j])
-            b = np.where(in_side, fl[j], Y[j])
-            jf[j] = F32(1.0) - F32(0.35) * np.maximum(_periodic(a, per, F32(0.025), fpj),
-                                                      _periodic(b, per, F32(0.025), fpj))
-            col[j] *= np.where(grass[j], F32(1.0), jf[j])[:, None]
-        side = np.flatnonzero(e3 > e1)
-        if side.size:
-            j = side
-            tj = tone[j]
-            col[j] = (col[j] * (F32(1.0) - e3[j])[:, None] + PAVING[None, :] * (tj * jf[j] * (e3[j] - e2[j]))[:, None]
-                      + CURB[None, :] * (tj * (e2[j] - e1[j]))[:, None])
-        road = np.flatnonzero(e1 > 0)
-        if road.size:
-            j = road
-            fpj = fp[j]
-            al = np.abs(fl[j])
-            lw_j, lanes_j, hw_j = lw[j], lanes[j], hw[j]
-            fs_j, fj_j, c_j = fs[j], fj[j], center[j]
-            edge = lanes_j * lw_j
-            m = _dashed((c_j == W.CENTER_DASHED) * _pulse(al, F32(0.0), F32(0.06), fpj), fs_j, 9.0, 3.0, fpj)
-            np.maximum(m, (c_j == W.CENTER_DOUBLE) * _pulse(al, F32(0.17), F32(0.06), fpj), out=m)
-            np.maximum(m, _dashed((lanes_j > 1) * _pulse(al, lw_j, F32(0.07), fpj), fs_j, 12.0, 4.0, fpj), out=m)
-            np.maximum(m, (c_j != W.CENTER_NONE) * _pulse(al, edge + F32(0.12), F32(0.08), fpj), out=m)
-            m *= np.clip((fj_j - hw_j - F32(1.0)) * F32(0.5), 0.0, 1.0)
-            zebra = _dashed(cross[j] * _pulse(fj_j, hw_j + sw[j] + F32(2.2), F32(1.5), fpj) * _step(edge - al, fpj),
-                            fl[j], 1.0, 0.5, fpj)
-            m = np.clip(np.maximum(m, zebra), 0.0, 1.0)
-            tj = tone[j] * np.where(al > edge + F32(0.2), F32(0.93), F32(1.0))
-            asph = ASPHALT[None, :] * tj[:, None]
-            asph += (PAINT[None, :] * (F32(0.9) + F32(0.1) * tone[j])[:, None] - asph) * m[:, None]
-            e = e1[j][:, None]
-            col[j] = col[j] * (F32(1.0) - e) + asph * e
-        col = self._finish(col, F32(AMBIENT + SUN * max(self.sun[2], 0.0)), dist)
-        return col, t
-
-    def _boxes(self, ii, bid, lam_f, tau_f, g_f, invf_f, frame):
-        lam, gg, X, Y, Z, t, norm, dx, dy = self._hits(ii, lam_f, tau_f, g_f, invf_f, frame)
-        dist = lam * norm
-        bt = np.take(self.box_cols, bid, axis=1)
-        bx, by, cb, sb, ha, hb, z0, z1 = bt[:8]
-        mat = self.b_mat[bid]
-        rx, ry = X - bx, Y - by
-        pa = rx * cb + ry * sb
-        pb = ry * cb - rx * sb
-        ea = ha - np.abs(pa)
-        eb = hb - np.abs(pb)
-        et = z1 - Z
-        eo = Z - z0
-        fa = (ea <= eb) & (ea <= et) & (ea <= eo)                 # the face of normal +-a
-        fb = ~fa & (eb <= et) & (eb <= eo)                        # the face of normal +-b
-        cap = ~(fa | fb)
-        ft = cap & (et <= eo)                                     # roof (else bottom)
-        sa_ = np.sign(pa) + (pa == 0)
-        sb_ = np.sign(pb) + (pb == 0)
-        nx = fa * sa_ * cb - fb * sb_ * sb
-        ny = fa * sa_ * sb + fb * sb_ * cb
-        nz = ft.astype(F32) - (cap & ~ft)
-        u = np.where(fa, hb + sa_ * pb, np.where(fb, ha - sb_ * pa, pa))
-        v = np.where(cap, pb, Z)
-        dn = np.abs(nx * dx + ny * dy + nz * gg) / norm
-        fp = np.maximum(t * F32(1.0 / self.f_mean) / np.sqrt(np.maximum(dn, F32(0.03))), F32(1e-3))
-        off = bt[15]
-        itx = self.mat_itx[mat]
-        n1 = self.tex.sample((u + off) * itx, (v + F32(3.0) * off) * itx, fp * itx)
-        col = bt[8:11].T * (F32(1.0) + self.mat_con[mat] * n1)[:, None]
-        # windows on facades and houses, glass and wheels on cars
-        sub = np.flatnonzero(((mat == W.MAT_FACADE) | (mat == W.MAT_HOUSE)) & ~cap)
-        if sub.size:
-            wf = np.where(fa[sub], hb[sub], ha[sub]) * F32(2.0)
-            col[sub] = self._windows(col[sub], u[sub], Z[sub], wf, fp[sub], z1[sub], bt[11:15, sub], mat[sub],
-                                     n1[sub])
-        sub = np.flatnonzero(mat == W.MAT_CAR)
-        if sub.size:
-            h = (z1 - z0)[sub]
-            Zs, fps = Z[sub], fp[sub]
-            band = _pulse(Zs, z0[sub] + F32(0.78) * h, F32(0.14) * h, fps) * ~cap[sub]
-            dark = np.clip(np.maximum(band, _step(F32(0.3) - Zs, fps)), 0.0, 1.0)
-            cs = col[sub]
-            col[sub] = cs + (GLASS[None, :] * F32(0.7) - cs) * dark[:, None]
-        sub = np.flatnonzero(cap & ((mat == W.MAT_FACADE) | (mat == W.MAT_HOUSE)))
-        if sub.size:
-            col[sub] *= F32(0.55)
-        ndl = np.maximum(nx * F32(self.sun[0]) + ny * F32(self.sun[1]) + nz * F32(self.sun[2]), F32(0.0))
-        light = (F32(AMBIENT) + F32(SUN) * ndl) * (F32(1.0) - F32(0.25) * np.exp(np.maximum(Z, F32(0.0)) * F32(-2.0)))
-        return self._finish(col, light, dist), t
-
-    def _windows(self, col, u, Z, wf, fp, z1, prm, mat, n1):
-        period, floor_h, frac, ground_h = prm
-        ncol = np.maximum(np.floor(wf / period), F32(1.0))
-        pp = wf / ncol
-        um = u - np.floor(u / pp) * pp
-        wx = _pulse(um, F32(0.5) * pp, F32(0.5) * frac * pp, fp)
-        zz = Z - ground_h
-        zm = zz - np.floor(zz / floor_h) * floor_h
-        wz = _pulse(zm, F32(0.55) * floor_h, F32(0.25) * floor_h, fp) * _step(zz, fp) * _step(z1 - F32(0.7) - Z, fp)
-        facade = mat == W.MAT_FACADE
-        sx = _pulse(um, F32(0.5) * pp, F32(0.4) * pp, fp)
-        sz = _pulse(Z, F32(0.5) * (ground_h - F32(0.3)) + F32(0.3), F32(0.5) * (ground_h - F32(0.9)), fp)
-        door = _pulse(u, F32(0.5) * wf, F32(0.5), fp) * _pulse(Z, F32(1.05), F32(1.05), fp)
-        extra = np.where(facade, sx * sz, door)
-        win = np.clip(np.maximum(wx * wz, extra), 0.0, 1.0)
-        glass = GLASS[None, :] * (F32(1.0) + F32(0.25) * n1)[:, None]
-        return col + (glass - col) * win[:, None]
-
-    def _cylinders(self, ii, cid, lam_f, tau_f, g_f, invf_f, frame):
-        lam, gg, X, Y, Z, t, norm, dx, dy = self._hits(ii, lam_f, tau_f, g_f, invf_f, frame)
-        dist = lam * norm
-        ct = np.take(self.cyl_cols, cid, axis=1)
-        cx, cy, r, z0, z1 = ct[:5]
-        mat = self.c_mat[cid]
-        rx, ry = (X - cx) / r, (Y - cy) / r
-        rad = np.sqrt(rx * rx + ry * ry)
-        dtop, dbot = np.abs(Z - z1), np.abs(Z - z0)
-        side = np.abs(rad - F32(1.0)) * r < np.minimum(dtop, dbot)
-        irad = side / np.maximum(rad, F32(1e-6))
-        nx = rx * irad
-        ny = ry * irad
-        nz = (~side) * np.where(dtop < dbot, F32(1.0), F32(-1.0))
-        dn = np.abs(nx * dx + ny * dy + nz * gg) / norm
-        fp = np.maximum(t * F32(1.0 / self.f_mean) / np.sqrt(np.maximum(dn, F32(0.05))), F32(1e-3))
-        off = ct[8]
-        u = X * F32(0.8) + Y * F32(0.6) + off
-        v = Z + (Y * F32(0.8) - X * F32(0.6)) * F32(0.5)
-        itx = self.mat_itx[mat]
-        bark = (mat == W.MAT_BARK).astype(F32)
-        n1 = self.tex.sample(u * (F32(1.0) + F32(2.0) * bark) * itx, v * (F32(1.0) - F32(0.6) * bark) * itx, fp * itx)
-        col = ct[5:8].T * (F32(1.0) + self.mat_con[mat] * n1)[:, None]
-        ndl = np.maximum(nx * F32(self.sun[0]) + ny * F32(self.sun[1]) + nz * F32(self.sun[2]), F32(0.0))
-        light = F32(AMBIENT) + F32(SUN) * ndl
-        fol = mat == W.MAT_FOLIAGE
-        light = light * (F32(1.0) - fol * (F32(0.25) - F32(0.25) * np.clip((Z - z0) / (z1 - z0), 0, 1)))
-        return self._finish(col, light, dist), t
-
-
-__all__ = ["RenderParams", "Renderer", "MipAtlas", "noise_tile"]

@@ -76,8 +76,8 @@ def store_to_serve(root: Path, env: Mapping[str, str]) -> str | None:
 
 
 def _experiment(root: Path, env: Mapping[str, str]) -> str:
-    from motionhint.tracking import runs
     from motionhint.config import load_params
+    from motionhint.tracking import runs
 
     params: dict = {}
     with contextlib.suppress(Exception):
