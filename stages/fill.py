@@ -1,21 +1,9 @@
 """DVC stage fill@<system>: the Pose Manager fill shared by the motion-loss fine-tunes of one system.
 
 Reads params.yaml (``device``, ``num_threads``, ``dataset.root``, ``dataset.train_sequences``,
-``dataset.split_file``, ``dataset.intrinsics``, ``finetune.fill``, ``finetune.predict_batch``) and the pre-trained
-system models/pretrain/<system>/, runs one pass of it over the training samples (``fill: pose``: the pose network
-over every consecutive pair the samples cover; ``forward``: the full forward pass, each entry with its photometric
-loss) and writes models/fill/<system>/ atomically:
-
-- ``pose_manager.npz``: the Pose Manager's arrays (``<seq>_<side>_rel|loss|filled``) and the fill's statistics;
-- ``fill.json``: what the fill was made from (system, pre-trained files' digest, sequences, image size, fill
-  settings, device type) and its statistics. ``finetune@<row>`` checks it against its own inputs, so a fill
-  made from other inputs (the stage script run by hand) is an error rather than a silently wrong label.
-
-The fill involves no random draw (eval mode, no augmentation; tests/test_finetune.py checks that two seeds give
-the same arrays), so it does not read ``seed``: a seed that changes only the fine-tuning reruns the fine-tunes,
-not the fill. The baselines (``motion_loss: false``) do not read the fill; every row of a system still depends
-on it in dvc.yaml (a foreach cannot vary its deps by row), which costs no extra rerun: the fill changes only
-with the pre-trained model, the dataset or ``finetune.*`` params that every row declares anyway.
+``dataset.split_file``, ``dataset.intrinsics``, ``finetune.fill``, ``finetune.predict_batch``; no ``seed``) and the
+pre-trained system models/pretrain/<system>/; writes models/fill/<system>/ atomically (what it holds and why it
+reads no seed: motionhint.finetune.fill).
 """
 
 from __future__ import annotations

@@ -1,5 +1,22 @@
 """The Pose Manager fill of stage ``fill@<system>``: its settings, the pass, and its files (``pose_manager.npz``,
-``fill.json``) with what they were made from."""
+``fill.json``) with what they were made from.
+
+The pass (:func:`make_fill`) runs the pre-trained system once over the training samples (``fill: pose``: the pose
+network over every consecutive pair the samples cover; ``forward``: the full forward pass, each entry with its
+photometric loss). ``models/fill/<system>/`` holds
+
+- ``pose_manager.npz``: the Pose Manager's arrays (``<seq>_<side>_rel|loss|filled``) and the fill's statistics;
+- ``fill.json``: what the fill was made from (:func:`fill_identity`: system, pre-trained files' digest, sequences,
+  image size, fill settings, device type) and its statistics. ``finetune@<row>`` checks it against its own inputs
+  (:func:`read_fill`), so a fill made from other inputs (the stage script run by hand) is an error rather than a
+  silently wrong label.
+
+The fill involves no random draw (eval mode, no augmentation; tests/test_finetune.py checks that two seeds give
+the same arrays), so it does not read ``seed``: a seed that changes only the fine-tuning reruns the fine-tunes,
+not the fill. The baselines (``motion_loss: false``) do not read the fill; every row of a system still depends
+on it in dvc.yaml (a foreach cannot vary its deps by row), which costs no extra rerun: the fill changes only
+with the pre-trained model, the dataset or ``finetune.*`` params that every row declares anyway.
+"""
 
 from __future__ import annotations
 
