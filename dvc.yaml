@@ -64,8 +64,10 @@ stages:
       deps:
         - stages/import_trajectories.py
         - src/motionhint/stage.py
-        - src/motionhint/importer.py
-        - src/motionhint/importer_io.py
+        - src/motionhint/importer/params.py
+        - src/motionhint/importer/segments.py
+        - src/motionhint/importer/quality.py
+        - src/motionhint/importer/files.py
         - src/motionhint/slam/__init__.py
         - src/motionhint/slam/params.py
         - src/motionhint/slam/orbslam3.py

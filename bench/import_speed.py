@@ -6,7 +6,7 @@ Measured, each as the median of ``--repeat`` runs (seconds):
   reading, association, segmentation, interpolation (nothing to fill: every frame is a pose);
 * ``tum_keyframes_s``: ``import_file`` of the same trajectory as TUM keyframes (every ``--every``-th frame,
   7 decimals) with KITTI 00's times.txt: timestamp association, segmentation, slerp/lerp onto every frame;
-* ``segment_and_interpolate_s``: the pure part alone (:func:`motionhint.importer.import_poses`) on those keyframes;
+* ``segment_and_interpolate_s``: the pure part alone (:func:`motionhint.importer.segments.import_poses`) on those keyframes;
 * ``errors_s``: the report's per-segment 7-DoF t_err / r_err / ATE against the ground truth;
 * the interpolation error of the TUM keyframes against the per-frame original (max / RMS metres, max degrees).
 
@@ -28,8 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from motionhint import geometry as g
-from motionhint import importer
-from motionhint.importer_io import import_file, segment_errors
+from motionhint.importer.files import import_file, segment_errors
+from motionhint.importer.params import ImportParams, QualityParams
+from motionhint.importer.segments import import_poses
 from motionhint.kitti import read_times
 from motionhint.trajectory import Trajectory, read_trajectory, write_trajectory
 
@@ -60,7 +61,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--every", type=int, default=5, help="keyframe stride of the TUM conversion (default 5)")
     args = ap.parse_args()
-    params, q = importer.ImportParams(), importer.QualityParams()
+    params, q = ImportParams(), QualityParams()
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -92,7 +93,7 @@ def main() -> None:
                               args.repeat)
         t_tum, fi_t = timed(lambda: import_file(tum, "tum", times, params, q.min_segment_frames), args.repeat)
         kf = fi_t.keyframes
-        t_pure, res = timed(lambda: importer.import_poses(kf.frames, kf.poses, kf.n_frames, params,
+        t_pure, res = timed(lambda: import_poses(kf.frames, kf.poses, kf.n_frames, params,
                                                           q.min_segment_frames, times), args.repeat)
         segment_errors(fi_k.result, gt, q)                                               # warm-up (imports)
         t_err, errs = timed(lambda: segment_errors(fi_t.result, gt, q), args.repeat)

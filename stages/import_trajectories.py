@@ -32,8 +32,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def run(args: argparse.Namespace) -> int:
     from motionhint.config import load_params
     from motionhint.errors import MotionHintError
-    from motionhint.importer import trajectories_params
-    from motionhint.importer_io import import_source, source_metrics
+    from motionhint.importer.files import import_source, source_metrics
+    from motionhint.importer.params import trajectories_params
     from motionhint.tracking.runs import stage_run
 
     params = load_params(args.params)
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _hint() -> str:
-    from motionhint.importer_io import README_SECTION
+    from motionhint.importer.files import README_SECTION
 
     return f"(how to point a source at your own SLAM trajectories: {README_SECTION})"
 

@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from motionhint.errors import MotionHintError
     from motionhint.slam.params import Orbslam3Params
     from motionhint.slam.vocabulary_io import build_from_dataset
-    from motionhint.tracking import stage_run
+    from motionhint.tracking.runs import stage_run
 
     params = load_params(args.params)
     section = params.get("trajectories")

@@ -26,6 +26,7 @@ EXEMPT: dict[str, str] = {
     "src/motionhint/synthetic/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/errors.py": "exception classes: a failing stage writes nothing, so only error messages change",
     "src/motionhint/evaluation/__init__.py": "package docstring only (checked: no other statement)",
+    "src/motionhint/importer/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/reporting/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/tracking/__init__.py": "package docstring only (checked: no other statement)",
     "src/motionhint/tracking/runs.py": "MLflow runs, params, metrics and artifacts (never fatal, never a stage output)",

@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 
 from motionhint import geometry as g
-from motionhint import importer
 from motionhint.cli import main as cli_main
 from motionhint.errors import FormatError, MotionHintError, ParamsError
-from motionhint.importer import ImportParams, SourceParams, TrajectoriesParams
-from motionhint.importer_io import import_file, import_source, read_keyframes
+from motionhint.importer.files import import_file, import_source, read_keyframes
+from motionhint.importer.params import trajectories_params
+from motionhint.importer.params import ImportParams, SourceParams, TrajectoriesParams
+from motionhint.importer.segments import associate_stamps, import_poses, interpolate_segment
 from motionhint.kitti import read_times, write_times
 from motionhint.trajectory import Trajectory, read_trajectory, write_trajectory
 
@@ -71,7 +72,7 @@ def similarity(poses: np.ndarray, anchor: int, scale: float) -> np.ndarray:
 
 def tparams(tmp: Path, sources: dict[str, dict], quality: dict | None = None, imp: dict | None = None
             ) -> TrajectoriesParams:
-    return importer.trajectories_params({"out": str(tmp / "out"), "sources": sources, "import": imp or {},
+    return trajectories_params({"out": str(tmp / "out"), "sources": sources, "import": imp or {},
                                          "quality": {"min_coverage": 0.3, **(quality or {})}})
 
 
@@ -98,7 +99,7 @@ def test_params_are_strict(tmp_path: Path) -> None:
     with pytest.raises(ParamsError, match=r"format: must be one of"):
         tparams(tmp_path, {"a": {**good, "format": "g2o"}})
     with pytest.raises(ParamsError, match=r"trajectories: unknown key 'qualty'"):
-        importer.trajectories_params({"out": "x", "sources": {"a": good}, "qualty": {}})
+        trajectories_params({"out": "x", "sources": {"a": good}, "qualty": {}})
     with pytest.raises(ParamsError, match=r"no source named 'b'"):
         tp.source("b")
     with pytest.raises(ParamsError, match=r"run: missing required key 'vocabulary'"):
@@ -111,7 +112,7 @@ def test_project_params_build() -> None:
     from motionhint.config import load_params
 
     root = Path(__file__).resolve().parents[1]
-    tp = importer.trajectories_params(load_params(root / "params.yaml")["trajectories"])
+    tp = trajectories_params(load_params(root / "params.yaml")["trajectories"])
     assert {"orbslam2_paired", "orbslam2_unpaired"} <= set(tp.sources)
     assert tp.quality.min_segment_frames == 21
 
@@ -121,7 +122,7 @@ def test_project_params_build() -> None:
 def test_associate_stamps() -> None:
     times = DT * np.arange(10)
     stamps = np.array([0.0, 0.2072, 0.25, 0.9324 + 0.004, 5.0, -0.5])
-    a = importer.associate_stamps(stamps, times, 0.01)
+    a = associate_stamps(stamps, times, 0.01)
     np.testing.assert_array_equal(a.frames, [0, 2, -1, 9, -1, -1])
     np.testing.assert_array_equal(a.outside, [False, False, False, False, True, True])
     assert a.n_unmatched == 1
@@ -132,7 +133,7 @@ def test_associate_stamps() -> None:
 def test_interpolate_segment_slerp_and_lerp() -> None:
     R90 = g.axis_angle_to_matrix([0, 0, np.pi / 2])
     kf = np.stack([np.eye(4), g.make_se3(R90, [4.0, 0, 0])])
-    frames, poses = importer.interpolate_segment(np.array([10, 14]), kf)
+    frames, poses = interpolate_segment(np.array([10, 14]), kf)
     np.testing.assert_array_equal(frames, [10, 11, 12, 13, 14])        # never beyond the keyframes
     np.testing.assert_allclose(poses[2, :3, 3], [2.0, 0, 0])
     np.testing.assert_allclose(g.rotation_angle(poses[:, :3, :3]), np.radians([0, 22.5, 45, 67.5, 90]), atol=1e-12)
@@ -141,7 +142,7 @@ def test_interpolate_segment_slerp_and_lerp() -> None:
     # with frame times, the fraction follows time, not the index
     times = np.array([0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1.0, 1.1, 1.2, 1.3, 2.0])
     times[:10] = np.arange(10) * 0.1 - 1.0
-    _, p2 = importer.interpolate_segment(np.array([10, 14]), kf, times)
+    _, p2 = interpolate_segment(np.array([10, 14]), kf, times)
     np.testing.assert_allclose(p2[1, :3, 3], [0.4, 0, 0])
 
 
@@ -231,7 +232,7 @@ def test_no_false_splits_on_kitti_ground_truth(shared_data: Path) -> None:
         gt = read_trajectory(shared_data / "kitti_odometry" / "poses" / f"{s:02d}.txt", "kitti")
         for k in (1, 3, 5, 10):
             idx = np.arange(0, len(gt), k)
-            res = importer.import_poses(idx, gt.poses[idx], len(gt), ImportParams(), 21)
+            res = import_poses(idx, gt.poses[idx], len(gt), ImportParams(), 21)
             assert res.breaks == [], (s, k, [b.as_dict() for b in res.breaks])
 
 
@@ -302,7 +303,7 @@ def test_simulated_monocular_maps_on_real_drives(shared_data: Path) -> None:
 
         A, B = keyframes(start, loss), keyframes(loss + gap, n - 1)
         sa, sb = np.exp(rng.uniform(np.log(0.02), np.log(5), 2))
-        res = importer.import_poses(np.concatenate([A, B]), np.concatenate([one_map(A, sa), one_map(B, sb)]), n,
+        res = import_poses(np.concatenate([A, B]), np.concatenate([one_map(A, sa), one_map(B, sb)]), n,
                                     ImportParams(), 21)
         found = [(b.after_frame, b.before_frame) for b in res.breaks]
         assert (int(A[-1]), int(B[0])) in found, (trial, [b.as_dict() for b in res.breaks])
@@ -315,7 +316,7 @@ def test_outlier_keyframe_is_cut_out() -> None:
     frames = np.arange(0, 200, 2)
     poses = truth[frames].copy()
     poses[50, :3, 3] += [0, 0, 40.0]             # one wild keyframe at frame 100
-    res = importer.import_poses(frames, poses, 200, ImportParams(), 21)
+    res = import_poses(frames, poses, 200, ImportParams(), 21)
     assert res.segments == [(0, 98), (102, 198)]
     assert res.dropped_segments[0]["frames"] == [100, 100]
 

@@ -93,7 +93,7 @@ def test_built_wheel_carries_package_data_and_imports(tmp_path):
         meta = z.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
     assert "motionhint/paper_numbers.yaml" in names and "motionhint/ssmvo/trainer.py" in names
     assert "motionhint/ppnet/checkpoints.py" in names
-    assert {"motionhint/finetune/run.py", "motionhint/cli/__init__.py", "motionhint/importer_io.py"} <= names
+    assert {"motionhint/finetune/run.py", "motionhint/cli/__init__.py", "motionhint/importer/files.py"} <= names
     requires = {canonicalize_name(Requirement(line.split(":", 1)[1].strip()).name)
                 for line in meta.splitlines() if line.startswith("Requires-Dist:") and "extra ==" not in line}
     assert requires == set(_declared(extras=False))

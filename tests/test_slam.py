@@ -189,9 +189,9 @@ def test_built_vocabulary_loads_in_orbslam3_which_initialises_and_tracks(rendere
 @needs_orbslam3
 def test_engine_files_import_through_the_importer_as_a_users(rendered: Path, vocabulary: Path,
                                                               tmp_path: Path) -> None:
-    from motionhint.importer import trajectories_params
-    from motionhint.importer_io import import_file, import_source, sequence_times
-    from motionhint.importer import ImportParams
+    from motionhint.importer.files import import_file, import_source, sequence_times
+    from motionhint.importer.params import trajectories_params
+    from motionhint.importer.params import ImportParams
 
     section = {"out": str(tmp_path / "traj"),
                "sources": {"real": {"path": str(vocabulary.parent), "pattern": "{seq}/KeyFrameTrajectory.txt",
@@ -338,8 +338,8 @@ def test_keyframes_of_every_saved_map_in_frame_order_the_latest_save_winning() -
 
 def test_a_source_with_the_engine_stops_without_pyorbslam3_and_writes_nothing(tmp_path: Path,
                                                                               monkeypatch: pytest.MonkeyPatch) -> None:
-    from motionhint.importer import trajectories_params
-    from motionhint.importer_io import import_source
+    from motionhint.importer.files import import_source
+    from motionhint.importer.params import trajectories_params
     from motionhint.kitti import write_calib, write_times
 
     _tiny_sequence(tmp_path / "ds" / "sequences" / "00")

@@ -57,7 +57,7 @@ def _synthesize(params: dict[str, Any]) -> None:
 
 
 def _trajectories(params: dict[str, Any]) -> None:
-    from motionhint.importer import trajectories_params
+    from motionhint.importer.params import trajectories_params
 
     trajectories_params(get_section(params, "trajectories"))
 

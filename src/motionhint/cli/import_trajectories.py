@@ -1,6 +1,6 @@
 """``motionhint import-trajectories``: one SLAM trajectory file to a per-frame KITTI file.
 
-Argument parsing only; the reading, import and report are :mod:`motionhint.importer_io`.
+Argument parsing only; the reading, import and report are :mod:`motionhint.importer.files`.
 """
 
 from __future__ import annotations
@@ -8,11 +8,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from motionhint import importer
 from motionhint.errors import FormatError, MotionHintError
 from motionhint.fileio import write_json
-from motionhint.importer import ImportParams, QualityParams
-from motionhint.importer_io import README_SECTION, errors_text, import_file, segment_errors
+from motionhint.importer.files import README_SECTION, errors_text, import_file, segment_errors
+from motionhint.importer.params import FORMATS
+from motionhint.importer.params import ImportParams, QualityParams
 from motionhint.trajectory import read_trajectory, write_trajectory
 
 
@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = (f"To train the pipeline's PPnets on your own SLAM runs (a folder of KeyFrameTrajectory.txt, a "
                      f"KITTI file per sequence, or a SLAM executable), see {README_SECTION}.")
     parser.add_argument("--input", required=True, help="the trajectory file (e.g. KeyFrameTrajectory.txt)")
-    parser.add_argument("--format", default="auto", choices=importer.FORMATS,
+    parser.add_argument("--format", default="auto", choices=FORMATS,
                         help="input format (default: auto, from the first data line)")
     parser.add_argument("--times", help="the sequence's times.txt: needed for tum / euroc-ns timestamps; for kitti "
                                         "formats it fixes the number of frames")

@@ -4,7 +4,7 @@
 * :mod:`motionhint.slam.orbslam3`: the engine (settings from the dataset's calibration, one run per sequence,
   the files ORB-SLAM users know).
 
-Running a SLAM is not importing one: :mod:`motionhint.importer_io` reads what the engine wrote exactly as it
+Running a SLAM is not importing one: :mod:`motionhint.importer.files` reads what the engine wrote exactly as it
 reads a user's files.
 """
 

@@ -1,8 +1,9 @@
 """The I/O edges of trajectory import: one file (``motionhint import-trajectories``) or a whole named source.
 
-Pure logic (association, segmentation, interpolation, the quality gate) is :mod:`motionhint.importer`; this
-module reads trajectory files and datasets, runs an optional SLAM executable, computes the report's errors
-through :mod:`motionhint.evaluation`, and writes results atomically:
+Pure logic (association, segmentation, interpolation: :mod:`motionhint.importer.segments`; the quality gate:
+:mod:`motionhint.importer.quality`) needs no files; this module reads trajectory files and datasets, runs an
+optional SLAM executable, computes the report's errors through :mod:`motionhint.evaluation.odometry`, and writes
+results atomically:
 
 * :func:`import_file` - one trajectory file -> :class:`FileImport` (the per-frame result and its report);
 * :func:`import_source` - every sequence of a named source of params ``trajectories.sources`` ->
@@ -27,10 +28,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from motionhint import importer
 from motionhint.errors import DatasetError, FormatError, MotionHintError
 from motionhint.fileio import atomic_dir, write_json
-from motionhint.importer import ImportParams, QualityParams, TrajectoriesParams
+from motionhint.importer.params import FORMATS, ImportParams, QualityParams, RunParams, TrajectoriesParams
+from motionhint.importer.quality import (QualityDecision, combine_segment_metrics, is_excluded, quality_gate,
+                                         segment_path_length)
+from motionhint.importer.segments import ImportResult, associate_stamps, import_poses
 from motionhint.trajectory import Trajectory, detect_format, read_trajectory, write_trajectory
 
 __all__ = ["FileImport", "Keyframes", "read_keyframes", "import_file", "segment_errors", "import_source", "run_slam",
@@ -81,8 +84,8 @@ def read_keyframes(path: str | Path, fmt: str, frame_times: np.ndarray | None,
     unmatched and left out. ``frame_times`` (``times.txt``) may be None for the kitti formats only.
     """
     path = Path(path)
-    if fmt not in importer.FORMATS:
-        raise FormatError(f"unknown trajectory format {fmt!r} (expected one of {', '.join(importer.FORMATS)})",
+    if fmt not in FORMATS:
+        raise FormatError(f"unknown trajectory format {fmt!r} (expected one of {', '.join(FORMATS)})",
                           path)
     resolved = detect_format(path) if fmt == "auto" else fmt
     traj = read_trajectory(path, resolved)
@@ -113,7 +116,7 @@ def read_keyframes(path: str | Path, fmt: str, frame_times: np.ndarray | None,
         raise FormatError(f"{resolved} poses carry timestamps: the sequence's times.txt is needed to find their "
                           "frames (--times)", path)
     assert traj.stamps is not None
-    assoc = importer.associate_stamps(traj.stamps, frame_times, tolerance_s)
+    assoc = associate_stamps(traj.stamps, frame_times, tolerance_s)
     out = np.flatnonzero(assoc.outside)
     if out.size:
         i = int(out[0])
@@ -146,7 +149,7 @@ def _kitti_metrics(gt: Trajectory, pred: Trajectory, quality: QualityParams) -> 
                              step_size=quality.metrics_step_size).summary()
 
 
-def segment_errors(result: importer.ImportResult, gt: Trajectory, quality: QualityParams) -> dict[str, Any]:
+def segment_errors(result: ImportResult, gt: Trajectory, quality: QualityParams) -> dict[str, Any]:
     """t_err, r_err and ATE of every kept segment, each aligned on its own (7-DoF), and their length-weighted
     means (weights: ground-truth path length of each segment)."""
     if gt.frames is None:
@@ -165,7 +168,7 @@ def segment_errors(result: importer.ImportResult, gt: Trajectory, quality: Quali
             continue
         g = gt.poses[[gt_index[int(f)] for f in frames.tolist()]]
         p = result.poses[sel][have]
-        entry["length_m"] = importer.segment_path_length(g)
+        entry["length_m"] = segment_path_length(g)
         try:
             m = _kitti_metrics(Trajectory(g.copy(), frames.copy()), Trajectory(p.copy(), frames.copy()), quality)
         except MotionHintError as e:
@@ -181,7 +184,7 @@ def segment_errors(result: importer.ImportResult, gt: Trajectory, quality: Quali
                     entry[key] = None if v is None or not np.isfinite(float(v)) else float(v)
         per.append(entry)
     out: dict[str, Any] = {"align": "7dof per segment", "per_segment": per}
-    out.update(importer.combine_segment_metrics([s for s in per if "skipped" not in s]))
+    out.update(combine_segment_metrics([s for s in per if "skipped" not in s]))
     return out
 
 
@@ -192,7 +195,7 @@ def segment_errors(result: importer.ImportResult, gt: Trajectory, quality: Quali
 @dataclasses.dataclass
 class FileImport:
     keyframes: Keyframes
-    result: importer.ImportResult
+    result: ImportResult
     report: dict[str, Any]
 
     def trajectory(self) -> Trajectory:
@@ -208,7 +211,7 @@ def import_file(path: str | Path, fmt: str, frame_times: np.ndarray | None, para
     """Associate, segment and interpolate one trajectory file; the report holds the figures of
     ``report.json`` (without errors and the quality decision, which the caller adds)."""
     kf = read_keyframes(path, fmt, frame_times, params.stamp_tolerance_s, times_path)
-    res = importer.import_poses(kf.frames, kf.poses, kf.n_frames, params, min_segment_frames, frame_times)
+    res = import_poses(kf.frames, kf.poses, kf.n_frames, params, min_segment_frames, frame_times)
     dropped = []
     for d in res.dropped_segments:
         a, b = d["keyframes"]
@@ -278,7 +281,7 @@ def _resolve_executable(exe: str) -> str:
     return found
 
 
-def run_slam(run_params: importer.RunParams, dataset: str | Path, seq: str, dest: Path,
+def run_slam(run_params: RunParams, dataset: str | Path, seq: str, dest: Path,
              where: str = "run") -> dict[str, Any]:
     """Run the SLAM executable on one sequence in a fresh temporary folder; copy its output to ``dest``.
 
@@ -321,11 +324,11 @@ def run_slam(run_params: importer.RunParams, dataset: str | Path, seq: str, dest
 # a whole source
 # ----------------------------------------------------------------------------------------------------------
 
-def _decide(entry: dict[str, Any], result: importer.ImportResult | None, tp: TrajectoriesParams, source: str,
-            seq: str, missing: bool = False) -> importer.QualityDecision:
+def _decide(entry: dict[str, Any], result: ImportResult | None, tp: TrajectoriesParams, source: str,
+            seq: str, missing: bool = False) -> QualityDecision:
     errs = entry.get("errors") or {}
     is_gt = errs.get("ground_truth") == "ground_truth"
-    return importer.quality_gate(result, tp.quality, source, seq, n_stamps=int(entry.get("input_poses", 0))
+    return quality_gate(result, tp.quality, source, seq, n_stamps=int(entry.get("input_poses", 0))
                                  if entry.get("format") in ("tum", "euroc-ns") else 0,
                                  n_unmatched=int(entry.get("unmatched_stamps", 0)),
                                  t_err_pct=errs.get("t_err_pct"), t_err_is_ground_truth=is_gt, missing=missing)
@@ -382,9 +385,9 @@ def import_source(tp: TrajectoriesParams, name: str, out_root: str | Path | None
                 entry = {"file": str(traj_path), "frames": int(len(frame_times)), "frames_covered": 0,
                          "coverage": 0.0, "keyframes": 0, "segments": [], "input_poses": 0,
                          "unmatched_stamps": 0, "median_step": None}
-                decision = importer.QualityDecision(False, [f"{why}: {traj_path}"] + (
+                decision = QualityDecision(False, [f"{why}: {traj_path}"] + (
                     [f"excluded by trajectories.quality.exclude ({e!r})"]
-                    if (e := importer.is_excluded(tp.quality.exclude, name, seq)) else []))
+                    if (e := is_excluded(tp.quality.exclude, name, seq)) else []))
                 result = None
             else:
                 fmt = "tum" if produced_by is not None and "engine" in produced_by else src.format

@@ -1,9 +1,5 @@
-"""SLAM trajectories -> per-frame, segmented, quality-gated trajectories (pure logic, no I/O).
+"""Keyframe trajectories -> per-frame, segmented trajectories (pure logic, no I/O): :func:`import_poses`.
 
-The ``import_trajectories`` stage and the ``motionhint import-trajectories`` command read files and write
-results (see :mod:`motionhint.importer_io`); everything they compute lives here:
-
-* **params** of the ``trajectories:`` section as strict dataclasses (:func:`trajectories_params`);
 * **association** of timestamps with the frames of a sequence (nearest ``times.txt`` entry within a
   tolerance, :func:`associate_stamps`), or of KITTI line order / KITTI frame indices with frames;
 * **segmentation** of the keyframes into pieces that one map observed with one scale
@@ -14,247 +10,25 @@ results (see :mod:`motionhint.importer_io`); everything they compute lives here:
   and stand-stills change it gradually or into jitter). The thresholds are calibrated on the real KITTI
   drives (tests/test_importer.py): their largest jump score is 2.8 and rotation 4.8 deg/frame;
 * **interpolation** of keyframes onto every frame inside a segment (:func:`interpolate_segment`: translation
-  linear, rotation slerp, parametrised by the frame times), never beyond the first or last keyframe;
-* **metrics** of a sequence from per-segment alignments (:func:`combine_segment_metrics`), since maps with
-  different scales cannot share one similarity transform;
-* the **quality gate** (:func:`quality_gate`): which sequences are kept, and the reason for every drop.
+  linear, rotation slerp, parametrised by the frame times), never beyond the first or last keyframe.
 
 Poses are 4x4 float64 camera-to-world matrices (docs/architecture.md); frame indices are int64.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import warnings
-from dataclasses import dataclass, field
-from typing import Any, Literal, Sequence
+from dataclasses import dataclass
+from typing import Any, Sequence
 
 import numpy as np
 
-from motionhint.config import from_dict, require
-from motionhint.errors import ParamsError
 from motionhint.geometry import axis_angle_to_matrix, matrix_to_axis_angle, rotation_angle
-from motionhint.slam.params import Orbslam3Params
+from motionhint.importer.params import ImportParams
 
-__all__ = [
-    "FORMATS", "ENGINES", "RunParams", "SourceParams", "ImportParams", "QualityParams", "TrajectoriesParams",
-    "trajectories_params", "Association", "associate_stamps", "Break", "step_features", "find_breaks", "split_at_breaks",
-    "interpolate_segment", "ImportResult", "import_poses", "segment_path_length", "combine_segment_metrics",
-    "QualityDecision", "quality_gate", "is_excluded",
-]
-
-FORMATS = ("auto", "kitti", "kitti-indexed", "tum", "euroc-ns")
-Format = Literal["auto", "kitti", "kitti-indexed", "tum", "euroc-ns"]
-
-
-# ----------------------------------------------------------------------------------------------------------
-# params
-# ----------------------------------------------------------------------------------------------------------
-
-ENGINES = ("executable", "orbslam3", "simulated")
-
-
-@dataclass
-class RunParams:
-    """How a source's trajectories are produced before importing (``engine``).
-
-    ``executable`` (ORB-SLAM2's ``mono_kitti`` contract): the command is ``executable vocabulary settings
-    <dataset>/sequences/NN``, run in a fresh temporary folder; it must leave ``output``
-    (``KeyFrameTrajectory.txt``) there. ``settings`` is one file, or a mapping ``sequence -> file`` (KITTI
-    needs KITTI00-02.yaml, KITTI03.yaml and KITTI04-12.yaml); a ``{seq}`` in a single file name is replaced by
-    the sequence name.
-
-    ``orbslam3``: monocular ORB-SLAM3 (the ``pyorbslam3`` package) over ``<dataset>/sequences/NN/image_2``
-    (:mod:`motionhint.slam`; vocabulary and extractor settings from ``trajectories.orbslam3``); it writes
-    ``KeyFrameTrajectory.txt`` (tum), ``CameraTrajectory.txt`` and ``run.json`` per sequence.
-
-    ``simulated``: nothing runs; the files are ``path``/``pattern`` as the ``synthesize`` stage wrote them
-    (the simulated ORB-SLAM2 of :mod:`motionhint.synthetic.orbslam_sim`), as without ``run``.
-    """
-
-    engine: str = "executable"
-    executable: str = ""
-    vocabulary: str = ""
-    settings: str | dict[str, str] = ""
-    timeout_s: float = 7200.0
-    output: str = "KeyFrameTrajectory.txt"
-
-    def validate(self, where: str) -> None:
-        require(self.engine in ENGINES, f"{where}.engine", f"must be one of {', '.join(ENGINES)}, got {self.engine!r}")
-        if self.engine == "executable":
-            require(bool(self.executable), f"{where}.executable", "must name the executable")
-            for key in ("vocabulary", "settings"):
-                require(bool(getattr(self, key)), where, f"missing required key {key!r} (engine executable)")
-        else:
-            for key in ("executable", "vocabulary", "settings"):
-                require(not getattr(self, key), f"{where}.{key}",
-                        f"belongs to engine executable, not {self.engine} (the orbslam3 engine's vocabulary is "
-                        "trajectories.orbslam3.vocabulary)")
-        require(self.timeout_s > 0, f"{where}.timeout_s", f"must be > 0, got {self.timeout_s}")
-        require(bool(self.output) and "/" not in self.output, f"{where}.output",
-                f"must be a plain file name, got {self.output!r}")
-
-    def settings_for(self, seq: str, where: str = "run") -> str:
-        if isinstance(self.settings, dict):
-            if seq not in self.settings:
-                raise ParamsError(f"{where}.settings: no settings file for sequence {seq} "
-                                  f"(listed: {', '.join(sorted(self.settings))})", "params.yaml")
-            return self.settings[seq]
-        return self.settings.replace("{seq}", seq)
-
-
-@dataclass
-class SourceParams:
-    """One named trajectory source: where its files are, how they are named and read, which dataset."""
-
-    path: str
-    pattern: str
-    format: Format
-    dataset: str
-    sequences: list[str]
-    run: RunParams | None = None
-
-    def validate(self, where: str) -> None:
-        require("{seq}" in self.pattern, f"{where}.pattern", f"must contain {{seq}}, got {self.pattern!r}")
-        try:
-            self.pattern.format(seq="00")
-        except (KeyError, IndexError, ValueError) as e:
-            raise ParamsError(f"{where}.pattern: only {{seq}} may be substituted, got {self.pattern!r} ({e})",
-                              "params.yaml") from None
-        require(len(self.sequences) > 0, f"{where}.sequences", "must list at least one sequence")
-        require(len(set(self.sequences)) == len(self.sequences), f"{where}.sequences",
-                f"has duplicates: {self.sequences}")
-        for s in self.sequences:
-            require(bool(s) and "/" not in s, f"{where}.sequences", f"bad sequence name {s!r}")
-
-    def file_for(self, seq: str) -> str:
-        return self.pattern.format(seq=seq)
-
-
-@dataclass
-class ImportParams:
-    """Association, segmentation and interpolation (shared by every source)."""
-
-    # a timestamp belongs to the nearest frame of times.txt when closer than this (seconds)
-    stamp_tolerance_s: float = 0.01
-    # split where consecutive poses are more than this many frames apart (tracking lost)
-    max_gap_frames: int = 20
-    # split where one step differs from the motion on both its sides by more than jump_factor x that motion
-    # (the step from one map to the origin of the next; KITTI's real drives reach 2.8 at most)
-    jump_factor: float = 4.0
-    # split where the step length changes abruptly by more than this factor (a new map with a new scale)
-    scale_ratio: float = 4.0
-    # split where consecutive poses rotate faster than this (degrees per frame; KITTI's drives reach 4.8)
-    max_rotation_deg_per_frame: float = 8.0
-    # keyframe steps on each side of a step for its local medians (the steadiness test looks 10x as far)
-    window: int = 5
-    # a jump is measured against at least this fraction of the longer-view median step (so that the jitter
-    # of a vehicle at a stand-still is no jump)
-    min_speed_fraction: float = 0.25
-
-    def validate(self, where: str) -> None:
-        require(self.stamp_tolerance_s > 0, f"{where}.stamp_tolerance_s", "must be > 0")
-        require(self.max_gap_frames >= 1, f"{where}.max_gap_frames", "must be >= 1")
-        require(self.jump_factor > 1, f"{where}.jump_factor", "must be > 1")
-        require(self.scale_ratio > 1, f"{where}.scale_ratio", "must be > 1")
-        require(self.max_rotation_deg_per_frame > 0, f"{where}.max_rotation_deg_per_frame", "must be > 0")
-        require(self.window >= 2, f"{where}.window", "must be >= 2")
-        require(0 <= self.min_speed_fraction < 1, f"{where}.min_speed_fraction", "must be in [0, 1)")
-
-
-@dataclass
-class QualityParams:
-    """The quality gate: which imported sequences are kept."""
-
-    # segments shorter than this (frames) are dropped; 21 = PPnet's window (20 inputs + the target)
-    min_segment_frames: int = 21
-    # a sequence is kept only if its kept segments cover at least this fraction of its frames
-    min_coverage: float = 0.5
-    # ... and (where the dataset has poses/NN.txt) its per-segment 7-DoF t_err is at most this (%)
-    max_t_err_pct: float | None = None
-    # ... and at most this fraction of its timestamps matched no frame
-    max_unmatched_fraction: float = 0.05
-    # manual exclusions: "NN" (any source) or "<source>/NN"
-    exclude: list[str] = field(default_factory=list)
-    # a listed sequence without a trajectory file: an error (false) or a reported drop (true)
-    allow_missing: bool = False
-    # the stage fails when fewer sequences than this survive the gate
-    min_kept_sequences: int = 1
-    # segment lengths (m of ground-truth path) and start-frame step of the report's t_err / r_err
-    metrics_segment_lengths: list[float] = field(
-        default_factory=lambda: [100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0])
-    metrics_step_size: int = 10
-
-    def validate(self, where: str) -> None:
-        require(self.min_segment_frames >= 2, f"{where}.min_segment_frames", "must be >= 2")
-        require(0 <= self.min_coverage <= 1, f"{where}.min_coverage", "must be in [0, 1]")
-        require(self.max_t_err_pct is None or self.max_t_err_pct > 0, f"{where}.max_t_err_pct",
-                "must be > 0 (or null: no limit)")
-        require(0 <= self.max_unmatched_fraction <= 1, f"{where}.max_unmatched_fraction", "must be in [0, 1]")
-        require(self.min_kept_sequences >= 0, f"{where}.min_kept_sequences", "must be >= 0")
-        require(len(self.metrics_segment_lengths) > 0 and all(x > 0 for x in self.metrics_segment_lengths),
-                f"{where}.metrics_segment_lengths", "must be a non-empty list of positive lengths")
-        require(self.metrics_step_size >= 1, f"{where}.metrics_step_size", "must be >= 1")
-        for e in self.exclude:
-            require(bool(e) and e.count("/") <= 1 and all(e.split("/")), f"{where}.exclude",
-                    f"entries are 'NN' or 'source/NN', got {e!r}")
-
-
-@dataclass
-class TrajectoriesParams:
-    """The whole ``trajectories:`` section (``import`` is a Python keyword, hence ``import_``)."""
-
-    out: str
-    sources: dict[str, SourceParams]
-    import_: ImportParams
-    quality: QualityParams
-    orbslam3: Orbslam3Params = field(default_factory=Orbslam3Params)
-
-    def source(self, name: str) -> SourceParams:
-        if name not in self.sources:
-            raise ParamsError(f"trajectories.sources: no source named {name!r} "
-                              f"(known: {', '.join(sorted(self.sources))})", "params.yaml")
-        return self.sources[name]
-
-    def as_dict(self) -> dict[str, Any]:
-        from motionhint.config import to_dict
-
-        return {"out": self.out, "sources": to_dict(self.sources), "import": to_dict(self.import_),
-                "quality": to_dict(self.quality), "orbslam3": to_dict(self.orbslam3)}
-
-
-def trajectories_params(section: Any, where: str = "trajectories") -> TrajectoriesParams:
-    """Build :class:`TrajectoriesParams` from the params section (strict: unknown keys are errors)."""
-    if not isinstance(section, dict):
-        raise ParamsError(f"{where}: expected a mapping, got {section!r}", "params.yaml")
-    known = {"out", "sources", "import", "quality", "orbslam3"}
-    unknown = sorted(set(section) - known)
-    if unknown:
-        raise ParamsError(f"{where}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} "
-                          f"(known: {', '.join(sorted(known))})", "params.yaml")
-    out = section.get("out")
-    if not isinstance(out, str) or not out:
-        raise ParamsError(f"{where}.out: expected a folder name, got {out!r}", "params.yaml")
-    sources = section.get("sources")
-    if not isinstance(sources, dict) or not sources:
-        raise ParamsError(f"{where}.sources: expected a non-empty mapping of named sources", "params.yaml")
-    built = {}
-    for name, value in sources.items():
-        if not isinstance(name, str) or not name or "/" in name:
-            raise ParamsError(f"{where}.sources: bad source name {name!r}", "params.yaml")
-        # ``run`` is built on its own so that its messages name the key at fault (a Union hides them)
-        run = value.get("run") if isinstance(value, dict) else None
-        rest = {k: v for k, v in value.items() if k != "run"} if isinstance(value, dict) else value
-        built[name] = from_dict(SourceParams, rest, f"{where}.sources.{name}")
-        if run is not None:
-            built[name].run = from_dict(RunParams, run, f"{where}.sources.{name}.run")
-    return TrajectoriesParams(
-        out=out, sources=built,
-        import_=from_dict(ImportParams, section.get("import"), f"{where}.import"),
-        quality=from_dict(QualityParams, section.get("quality"), f"{where}.quality"),
-        orbslam3=from_dict(Orbslam3Params, section.get("orbslam3"), f"{where}.orbslam3"))
-
+__all__ = ["Association", "Break", "ImportResult", "associate_stamps", "find_breaks", "import_poses",
+           "interpolate_segment", "split_at_breaks", "step_features"]
 
 # ----------------------------------------------------------------------------------------------------------
 # association
@@ -583,89 +357,3 @@ def import_poses(frames: np.ndarray, poses: np.ndarray, n_frames: int, params: I
     return ImportResult(n_frames=int(n_frames), keyframes=int(len(frames)), frames=all_f, poses=all_p,
                         segments=kept, dropped_segments=dropped, breaks=breaks, segment_keyframes=kept_kf,
                         median_step=median, segment_median_steps=medians)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# metrics and the quality gate
-# ----------------------------------------------------------------------------------------------------------
-
-def segment_path_length(poses: np.ndarray) -> float:
-    """Length of the path through the positions of ``poses[N, 4, 4]``."""
-    poses = np.asarray(poses, dtype=np.float64)
-    if len(poses) < 2:
-        return 0.0
-    return float(np.sum(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
-
-
-_COMBINED = ("t_err_pct", "r_err_deg_per_100m", "ate_m")
-
-
-def combine_segment_metrics(per_segment: Sequence[dict[str, Any]]) -> dict[str, float | None]:
-    """Length-weighted means of per-segment ``t_err_pct``, ``r_err_deg_per_100m`` and ``ate_m``.
-
-    Each entry holds ``length_m`` (ground-truth path length of the segment) and the metrics; a metric that
-    is missing, None or NaN in a segment (e.g. t_err of a segment shorter than the shortest evaluation
-    length) is left out of that metric's mean. A metric no segment has is None.
-    """
-    out: dict[str, float | None] = {}
-    for key in _COMBINED:
-        num = den = 0.0
-        for s in per_segment:
-            val, w = s.get(key), float(s.get("length_m", 0.0))
-            if val is None or not math.isfinite(float(val)) or w <= 0:
-                continue
-            num += w * float(val)
-            den += w
-        out[key] = num / den if den > 0 else None
-    out["length_m"] = float(sum(float(s.get("length_m", 0.0)) for s in per_segment))
-    return out
-
-
-def is_excluded(exclude: Sequence[str], source: str, seq: str) -> str | None:
-    """The exclude entry that removes ``seq`` of ``source`` (``"NN"`` or ``"source/NN"``), or None."""
-    for e in exclude:
-        if e == seq or e == f"{source}/{seq}":
-            return e
-    return None
-
-
-@dataclass
-class QualityDecision:
-    kept: bool
-    reasons: list[str] = dataclasses.field(default_factory=list)
-
-    @property
-    def reason(self) -> str:
-        return "; ".join(self.reasons) if self.reasons else "passed the quality gate"
-
-
-def quality_gate(result: ImportResult | None, quality: QualityParams, source: str, seq: str, *,
-                 n_stamps: int = 0, n_unmatched: int = 0, t_err_pct: float | None = None,
-                 t_err_is_ground_truth: bool = False, missing: bool = False) -> QualityDecision:
-    """Keep or drop one sequence; every failed check adds its reason.
-
-    ``t_err_pct`` counts only when it comes from the dataset's ground truth (``t_err_is_ground_truth``):
-    diagnostic poses of sequences without public ground truth are reported, never used to choose data.
-    """
-    reasons: list[str] = []
-    entry = is_excluded(quality.exclude, source, seq)
-    if entry is not None:
-        reasons.append(f"excluded by trajectories.quality.exclude ({entry!r})")
-    if missing:
-        reasons.append("no trajectory file")
-        return QualityDecision(False, reasons)
-    if result is None:
-        reasons.append("nothing imported")
-        return QualityDecision(False, reasons)
-    if not result.segments:
-        longest = max((d["frames"][1] - d["frames"][0] + 1 for d in result.dropped_segments), default=0)
-        reasons.append(f"no segment of at least {quality.min_segment_frames} frames (longest: {longest})")
-    elif result.coverage < quality.min_coverage:
-        reasons.append(f"coverage {result.coverage:.3f} < min_coverage {quality.min_coverage}")
-    if n_stamps > 0 and n_unmatched / n_stamps > quality.max_unmatched_fraction:
-        reasons.append(f"{n_unmatched} of {n_stamps} timestamps match no frame "
-                       f"({n_unmatched / n_stamps:.3f} > max_unmatched_fraction {quality.max_unmatched_fraction})")
-    if (t_err_is_ground_truth and quality.max_t_err_pct is not None and t_err_pct is not None
-            and t_err_pct > quality.max_t_err_pct):
-        reasons.append(f"t_err {t_err_pct:.3f}% > max_t_err_pct {quality.max_t_err_pct}")
-    return QualityDecision(not reasons, reasons)
