@@ -12,8 +12,13 @@ stages:
       - src/motionhint/synthetic/orbslam_sim.py
       - src/motionhint/synthetic/params.py
       - src/motionhint/synthetic/render.py
+      - src/motionhint/synthetic/shading.py
+      - src/motionhint/synthetic/textures.py
       - src/motionhint/synthetic/raster.py
-      - src/motionhint/synthetic/world.py
+      - src/motionhint/synthetic/roads.py
+      - src/motionhint/synthetic/layout.py
+      - src/motionhint/synthetic/ground.py
+      - src/motionhint/synthetic/scene.py
       - src/motionhint/kitti.py
       - src/motionhint/trajectory.py
       - src/motionhint/geometry.py
@@ -59,15 +64,17 @@ stages:
       deps:
         - stages/import_trajectories.py
         - src/motionhint/stage.py
-        - src/motionhint/importer.py
-        - src/motionhint/importer_io.py
+        - src/motionhint/importer/params.py
+        - src/motionhint/importer/segments.py
+        - src/motionhint/importer/quality.py
+        - src/motionhint/importer/files.py
         - src/motionhint/slam/__init__.py
         - src/motionhint/slam/params.py
         - src/motionhint/slam/orbslam3.py
         - src/motionhint/trajectory.py
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py
-        - src/motionhint/evaluation.py
+        - src/motionhint/evaluation/odometry.py
         - src/motionhint/config.py
         - src/motionhint/fileio.py
         - ${item.path}
@@ -92,7 +99,7 @@ stages:
         - src/motionhint/ssmvo
         - src/motionhint/splits.py
         - src/motionhint/kitti.py
-        - src/motionhint/evaluation.py
+        - src/motionhint/evaluation/depth.py
         - src/motionhint/trajectory.py
         - src/motionhint/geometry.py
         - src/motionhint/config.py
@@ -189,7 +196,7 @@ stages:
         - src/motionhint/fileio.py
         - src/motionhint/runtime.py
         - src/motionhint/geometry.py
-        - src/motionhint/evaluation.py
+        - src/motionhint/evaluation/depth.py
         - src/motionhint/kitti.py
         - src/motionhint/trajectory.py
         - src/motionhint/ssmvo/checkpoints.py
@@ -234,14 +241,26 @@ stages:
         - src/motionhint/finetune/objective.py
         - src/motionhint/finetune/fill.py
         - src/motionhint/finetune/run.py
+        - src/motionhint/finetune/records.py
         - src/motionhint/finetune/files.py
         - src/motionhint/seeds.py
         - src/motionhint/ppnet/model.py
         - src/motionhint/ppnet/labels.py
         - src/motionhint/ppnet/checkpoints.py
-        - src/motionhint/ssmvo
+        - src/motionhint/ssmvo/checkpoints.py
+        - src/motionhint/ssmvo/data.py
+        - src/motionhint/ssmvo/distributed.py
+        - src/motionhint/ssmvo/inference.py
+        - src/motionhint/ssmvo/layers.py
+        - src/motionhint/ssmvo/losses.py
+        - src/motionhint/ssmvo/networks.py
+        - src/motionhint/ssmvo/resume.py
+        - src/motionhint/ssmvo/sampling.py
+        - src/motionhint/ssmvo/systems.py
+        - src/motionhint/ssmvo/train_params.py
+        - src/motionhint/ssmvo/trainer.py
         - src/motionhint/splits.py
-        - src/motionhint/evaluation.py
+        - src/motionhint/evaluation/depth.py
         - src/motionhint/geometry.py
         - src/motionhint/kitti.py
         - src/motionhint/trajectory.py
@@ -276,9 +295,11 @@ stages:
         - stages/evaluate.py
         - src/motionhint/stage.py
         - src/motionhint/shared_params.py
-        - src/motionhint/evaluation.py
-        - src/motionhint/evaluation_records.py
-        - src/motionhint/evaluation_files.py
+        - src/motionhint/evaluation/odometry.py
+        - src/motionhint/evaluation/depth.py
+        - src/motionhint/evaluation/params.py
+        - src/motionhint/evaluation/records.py
+        - src/motionhint/evaluation/files.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
@@ -307,9 +328,11 @@ stages:
         - stages/evaluate.py
         - src/motionhint/stage.py
         - src/motionhint/shared_params.py
-        - src/motionhint/evaluation.py
-        - src/motionhint/evaluation_records.py
-        - src/motionhint/evaluation_files.py
+        - src/motionhint/evaluation/odometry.py
+        - src/motionhint/evaluation/depth.py
+        - src/motionhint/evaluation/params.py
+        - src/motionhint/evaluation/records.py
+        - src/motionhint/evaluation/files.py
         - src/motionhint/seeds.py
         - src/motionhint/plots.py
         - src/motionhint/trajectory.py
@@ -349,9 +372,9 @@ stages:
         - stages/report.py
         - src/motionhint/stage.py
         - src/motionhint/shared_params.py
-        - src/motionhint/reporting.py
+        - src/motionhint/reporting/tables.py
         - src/motionhint/seeds.py
-        - src/motionhint/verdict.py
+        - src/motionhint/reporting/verdict.py
         - src/motionhint/paper_numbers.yaml
         - src/motionhint/config.py
         - src/motionhint/fileio.py
@@ -392,15 +415,16 @@ stages:
       - src/motionhint/shared_params.py
       - src/motionhint/plots.py
       - src/motionhint/seeds.py
-      - src/motionhint/reporting.py
-      - src/motionhint/verdict.py
-      - src/motionhint/evaluation.py
+      - src/motionhint/reporting/tables.py
+      - src/motionhint/reporting/figures.py
+      - src/motionhint/reporting/verdict.py
+      - src/motionhint/evaluation/odometry.py
       - src/motionhint/geometry.py
       - src/motionhint/kitti.py
       - src/motionhint/trajectory.py
       - src/motionhint/config.py
       - src/motionhint/fileio.py
-      - src/motionhint/tracking.py
+      - src/motionhint/tracking/runs.py
       - models/finetune/monodepth2-baseline
       - models/finetune/monodepth2-unpaired
       - models/finetune/scdepth-baseline

@@ -44,7 +44,7 @@ def _finetune(params: dict[str, Any]) -> None:
 
 
 def _pretrain(params: dict[str, Any]) -> None:
-    from motionhint.ssmvo.trainer import load_pretrain_settings
+    from motionhint.ssmvo.train_params import load_pretrain_settings
 
     for system in ("monodepth2", "scdepth"):
         load_pretrain_settings(params, system)
@@ -57,7 +57,7 @@ def _synthesize(params: dict[str, Any]) -> None:
 
 
 def _trajectories(params: dict[str, Any]) -> None:
-    from motionhint.importer import trajectories_params
+    from motionhint.importer.params import trajectories_params
 
     trajectories_params(get_section(params, "trajectories"))
 
@@ -69,7 +69,7 @@ def _ppnet(params: dict[str, Any]) -> None:
 
 
 def _evaluate(params: dict[str, Any]) -> None:
-    from motionhint.evaluation import EvaluateParams
+    from motionhint.evaluation.params import EvaluateParams
 
     from_dict(EvaluateParams, params.get("evaluate"), "evaluate")
 
