@@ -32,7 +32,6 @@ stages:
       - reports/figures/synthetic_preview.png:
           cache: false
 
-  # ---- issue 29: ORB-SLAM3 (begin) ----
   # The orbslam3 engine's vocabulary (a DBoW2 tree of training frames' ORB descriptors); builds nothing where
   # trajectories.orbslam3.vocabulary names the official ORBvoc.txt or build.sequences is empty (smoke).
   orb_vocabulary:
@@ -55,7 +54,6 @@ stages:
       - trajectories.orbslam3
     outs:
       - ${trajectories.orbslam3.vocabulary_dir}
-  # ---- issue 29: ORB-SLAM3 (end) ----
 
   import_trajectories:
     foreach: ${trajectories.sources}

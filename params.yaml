@@ -23,7 +23,7 @@ synthesize:
   out: data/synthetic
   preview: reports/figures/synthetic_preview.png
   sequences: 22            # 00..21 (KITTI's frame counts and character: urban, highway, residential, ...)
-  height: 192              # rendered size; the training stages resize (issue 29: ORB-SLAM3 loses
+  height: 192              # rendered size; the training stages resize (ORB-SLAM3 loses
   width: 640               # track within tens of frames at 96x320 and tracks at 192x640, docs/performance.md)
   size_multiple: 32        # height and width must be multiples of this (2 allows KITTI's 370x1226)
   frame_scale: 0.1         # frames = KITTI's count x frame_scale, clipped to [min_frames, max_frames]
@@ -49,7 +49,7 @@ trajectories:
   out: data/trajectories
   sources:
     orbslam2_paired:
-      path: data/orb_vocabulary   # issue 29, engine orbslam3: the orb_vocabulary stage's folder (its vocabulary)
+      path: data/orb_vocabulary   # engine orbslam3: the orb_vocabulary stage's folder (its vocabulary)
       pattern: "{seq}/KeyFrameTrajectory.txt"
       format: tum
       dataset: data/synthetic
@@ -68,7 +68,7 @@ trajectories:
   #         settings: {"00": KITTI00-02.yaml, ...}, timeout_s: 7200}
   # Its outputs are kept under <out>/<source>/raw/; `path` is then not read (point it at the SLAM installation,
   # so that DVC reruns the import when the executable changes).
-  # ---- issue 29: ORB-SLAM3 (begin) ----
+  # ---- the orbslam3 engine ----
   # run: {engine: orbslam3} runs monocular ORB-SLAM3 (pip install ".[orbslam3]", GPL-3.0) over the source's
   # image_2 frames; its KeyFrameTrajectory.txt (every map), CameraTrajectory.txt and run.json go to
   # <out>/<source>/raw/NN/ and are imported as a user's files. run: {engine: simulated} reads the simulated
@@ -95,7 +95,6 @@ trajectories:
       min_level_pixels: 80
       feature_exponent: 0.0         # 0.5 (1026 at 192x640) tracked 76 % of 00-08's frames, 0 (2000) 87 %
     progress: true
-  # ---- issue 29: ORB-SLAM3 (end) ----
   import:               # association, segmentation, interpolation (shared by every source)
     stamp_tolerance_s: 0.01         # a timestamp belongs to the nearest times.txt frame within this (s)
     max_gap_frames: 20              # split where consecutive poses are more than this many frames apart
