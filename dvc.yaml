@@ -50,8 +50,11 @@ stages:
       - src/motionhint/config.py
       - src/motionhint/fileio.py
       - ${trajectories.orbslam3.build.dataset}
-    params:
-      - trajectories.orbslam3
+    params:                   # not relocalisation_frames / progress: they change how the SLAM runs, not the tree
+      - trajectories.orbslam3.vocabulary
+      - trajectories.orbslam3.vocabulary_dir
+      - trajectories.orbslam3.build
+      - trajectories.orbslam3.orb
     outs:
       - ${trajectories.orbslam3.vocabulary_dir}
 

@@ -94,6 +94,8 @@ trajectories:
       min_th_fast: 7
       min_level_pixels: 80
       feature_exponent: 0.0         # 0.5 (1026 at 192x640) tracked 76 % of 00-08's frames, 0 (2000) 87 %
+    relocalisation_frames: null     # frames spent relocalising in a lost map before a new one (null: ORB-SLAM3's
+                                    # 3 s of image time, 30 frames at 10 Hz)
     progress: true
   import:               # association, segmentation, interpolation (shared by every source)
     stamp_tolerance_s: 0.01         # a timestamp belongs to the nearest times.txt frame within this (s)
@@ -108,7 +110,11 @@ trajectories:
     min_coverage: 0.5               # fraction of a sequence's frames in kept segments
     max_t_err_pct: 25.0             # per-segment 7-DoF t_err, where the dataset has ground truth (poses/NN.txt)
     max_unmatched_fraction: 0.05    # timestamps that match no frame of times.txt
-    exclude: ["01", "08", "14", "21"]   # the paper omits these for their visually inaccurate ORB-SLAM2 results
+    # sequences left out whatever their trajectories ("NN" or "source/NN"). None here: ORB-SLAM3's failures on the
+    # benchmark are the gate's to find, as a user's SLAM's would be. The paper left out 01, 08, 14, 21 after
+    # seeing its ORB-SLAM2 runs fail there; the paper and smoke profiles (and the simulated engine, whose
+    # statistical model fails on 01 and 08) keep that list (README, "The simulated engine back").
+    exclude: []
     allow_missing: false            # a listed sequence without its file is an error (true: a reported drop)
     min_kept_sequences: 1
     metrics_segment_lengths: [100, 200, 300, 400, 500, 600, 700, 800]   # report's t_err / r_err (m)

@@ -129,6 +129,24 @@ def test_extractor_settings_are_kittis_at_kittis_size_and_scaled_below() -> None
     assert fewer["n_features"] == round(2000 * np.sqrt(192 * 640 / (1241 * 376))) == 1026
 
 
+def test_slam_clock_gives_orbslam3s_three_seconds_in_the_frames_asked() -> None:
+    from motionhint.slam.orbslam3 import slam_clock
+
+    times = 5.0 + 0.1 * np.arange(50)
+    assert np.array_equal(slam_clock(times, None), times)
+    fast = slam_clock(times, 10)                    # 10 steps of 0.1 s must take 3 s: a clock 3x as fast
+    assert fast[0] == times[0] and np.allclose(np.diff(fast), 0.3)
+    assert fast[10] - fast[0] == pytest.approx(3.0)
+    slow = slam_clock(times, 60)                    # longer than ORB-SLAM3's own 30 frames
+    assert np.allclose(np.diff(slow), 0.05)
+    with pytest.raises(MotionHintError, match=r"relocalisation_frames=3: .*\(use >= 4\)"):
+        slam_clock(times, 3)                        # a 1 s step: an inertial ORB-SLAM3 would see a gap
+    with pytest.raises(MotionHintError, match="do not increase"):
+        slam_clock(np.zeros(5), 10)
+    with pytest.raises(Exception, match="relocalisation_frames"):
+        Orbslam3Params(relocalisation_frames=0).validate("trajectories.orbslam3")
+
+
 def test_missing_pyorbslam3_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
     from motionhint.slam.orbslam3 import require_pyorbslam3
 
@@ -199,7 +217,7 @@ def test_engine_files_import_through_the_importer_as_a_users(rendered: Path, voc
                                     "dataset": str(rendered), "sequences": ["00"], "run": {"engine": "orbslam3"}}},
                "quality": {"min_coverage": 0.3, "max_t_err_pct": None, "metrics_segment_lengths": [2, 5, 10],
                            "metrics_step_size": 2},
-               "orbslam3": {"progress": False}}
+               "orbslam3": {"progress": False, "relocalisation_frames": 10}}   # ORB-SLAM3 on a faster clock
     tp = trajectories_params(section)
     report = import_source(tp, "real", log=lambda s: None)
     raw = tmp_path / "traj" / "real" / "raw" / "00"
@@ -207,6 +225,11 @@ def test_engine_files_import_through_the_importer_as_a_users(rendered: Path, voc
         assert (raw / name).is_file(), name
     e = report["sequences"]["00"]
     assert e["produced_by"]["engine"] == "orbslam3" and e["produced_by"]["maps"] >= 1
+    import json
+
+    run = json.loads((raw / "run.json").read_text())
+    step = float(np.median(np.diff(np.loadtxt(rendered / "sequences" / "00" / "times.txt"))))
+    assert run["relocalisation_frames"] == 10 and run["slam_clock_scale"] == pytest.approx(3.0 / (10 * step))
     assert report["totals"]["frames"] == FRAMES and report["totals"]["frames_tracked"] >= FRAMES // 2
     # the kept file is exactly what importing the engine's KeyFrameTrajectory.txt as a user's file gives
     times, tpath = sequence_times(rendered, "00")

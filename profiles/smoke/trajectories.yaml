@@ -8,6 +8,7 @@ trajectories:
     max_t_err_pct: null
     metrics_segment_lengths: [2, 5, 10, 20]
     metrics_step_size: 2
+    exclude: ["01", "08", "14", "21"]   # the paper's list: the simulated engine fails on 01 and 08
   # The simulated engine: ORB-SLAM3 cannot extract features from 32x96 frames (ORB-SLAM keeps 19 pixels of every
   # border); the engine is tested on its own (tests/test_slam.py). The orb_vocabulary stage still runs its real
   # code, on a tiny tree (k=4, L=2) of every 10th frame of two sequences: a fraction of a second.

@@ -363,6 +363,7 @@ def import_source(tp: TrajectoriesParams, name: str, out_root: str | Path | None
                                "frames_per_second": info["frames_per_second"],
                                "frames_with_pose": info["frames_with_pose"], "tracked_share": info["tracked_share"],
                                "maps": info["maps"], "keyframes": info["keyframes"],
+                               "losses": info.get("losses"), "relocalisations": info.get("relocalisations"),
                                "frames_per_state": info["frames_per_state"],
                                "vocabulary_sha256": info["vocabulary_sha256"],
                                "run_json": str(Path("raw") / seq / "run.json")}

@@ -43,7 +43,7 @@ from motionhint.slam.params import OrbParams
 from motionhint.errors import MotionHintError
 
 __all__ = ["resolve_vocabulary", "extractor_settings", "settings_yaml", "require_pyorbslam3",
-           "run_sequence", "assemble_keyframes", "file_sha256", "INSTALL_HINT", "KITTI_PIXELS"]
+           "run_sequence", "assemble_keyframes", "slam_clock", "file_sha256", "INSTALL_HINT", "KITTI_PIXELS"]
 
 INSTALL_HINT = ('the orbslam3 engine needs the pyorbslam3 package (ORB-SLAM3, GPL-3.0): pip install ".[orbslam3]" '
                 "(or make setup); the simulated engine runs without it")
@@ -132,6 +132,29 @@ def _read_tum_blocks(path: Path) -> list[tuple[float, np.ndarray]]:
     return [(float(t), p) for t, p in zip(traj.stamps, traj.poses)]
 
 
+RECENTLY_LOST_S = 3.0   # ORB-SLAM3 (no IMU) starts a new map after this much image time without relocalising
+MAX_STEP_S = 0.9        # an inertial ORB-SLAM3 treats a step of more than 1 s as a gap: stay below it
+
+
+def slam_clock(times: np.ndarray, relocalisation_frames: int | None) -> np.ndarray:
+    """The timestamps fed to ORB-SLAM3: the frames' own times, or (``relocalisation_frames`` = N) those times
+    sped up so that N frame steps of the median step take ORB-SLAM3's 3 s. Monocular ORB-SLAM3 uses image time
+    only for that rule (and for its output files, which the engine maps back to frames), so this shortens or
+    lengthens the relocalisation window and nothing else. A speed-up whose step would exceed 0.9 s is refused."""
+    times = np.asarray(times, dtype=np.float64)
+    if relocalisation_frames is None or len(times) < 2:
+        return times.copy()
+    step = float(np.median(np.diff(times)))
+    if not step > 0:
+        raise MotionHintError("times.txt: the frame times do not increase")
+    scale = RECENTLY_LOST_S / (relocalisation_frames * step)
+    if scale * step > MAX_STEP_S:
+        raise MotionHintError(f"trajectories.orbslam3.relocalisation_frames={relocalisation_frames}: a frame step "
+                              f"of {scale * step:.2f} s of ORB-SLAM3's clock would exceed {MAX_STEP_S} s (use >= "
+                              f"{int(np.ceil(RECENTLY_LOST_S / MAX_STEP_S))})")
+    return (times - times[0]) * scale + times[0]
+
+
 def assemble_keyframes(saves: list[list[tuple[float, np.ndarray]]], frame_times: np.ndarray,
                        tolerance_s: float = 1e-4) -> list[tuple[int, int, np.ndarray]]:
     """One keyframe list from the maps saved along a run: ``(frame, save index, pose)`` in frame order.
@@ -178,9 +201,13 @@ def resolve_vocabulary(vocabulary_dir: str | Path, p: Any) -> Path:
 
 def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str | Path,
                  orb: OrbParams, progress: bool = True, label: str = "",
-                 log: Callable[[str], None] = print) -> dict[str, Any]:
+                 log: Callable[[str], None] = print,
+                 relocalisation_frames: int | None = None) -> dict[str, Any]:
     """Run monocular ORB-SLAM3 over ``sequence_dir/image_2`` (camera from ``calib.txt`` P2, times from
-    ``times.txt``); write the files of the module docstring into ``out_dir`` (created); return run.json."""
+    ``times.txt``); write the files of the module docstring into ``out_dir`` (created); return run.json.
+
+    ``relocalisation_frames``: how many frames ORB-SLAM3 tries to relocalise in a lost map before it starts a
+    new one (None: its own 3 s of image time); see :func:`slam_clock`."""
     from motionhint.kitti import KittiSequence
     from motionhint.fileio import write_json
 
@@ -194,6 +221,7 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
                               "trajectories.orbslam3.vocabulary to the official ORBvoc.txt)", vocabulary)
     times = seq.times
     n = seq.num_frames
+    clock = slam_clock(times, relocalisation_frames)
     height, width = seq.image_size
     K = seq.intrinsics()
     fps_cam = 1.0 / float(np.median(np.diff(times))) if n > 1 else 10.0
@@ -223,6 +251,8 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
         load_s = time.perf_counter() - t_load
         t0 = time.perf_counter()
         current_map, in_map, prev_ok = -1, False, False
+        losses = relocalisations = 0
+        prev_state = None
         discarded: list[bool] = []
         save_map: list[int] = []
         try:
@@ -231,7 +261,7 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
                 img = cv2.imread(str(seq.image_path(i)), cv2.IMREAD_GRAYSCALE)
                 if img is None:
                     raise MotionHintError("cannot read image (missing, unreadable or corrupt)", seq.image_path(i))
-                r = slam.track_monocular(img, float(times[i]))
+                r = slam.track_monocular(img, float(clock[i]))
                 st = int(r.state)
                 states[i] = st
                 tracked[i] = int(r.num_tracked_points)
@@ -242,6 +272,11 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
                 elif in_map and st not in OK_STATES and st not in (int(TS.RECENTLY_LOST), int(TS.LOST)):
                     in_map = False                           # ORB-SLAM3 reset a map too small to keep
                     discarded[current_map] = True
+                if prev_ok and st not in OK_STATES:
+                    losses += 1                              # tracking lost (relocalised, a new map, or a reset)
+                if in_map and st in OK_STATES and prev_state == int(TS.RECENTLY_LOST):
+                    relocalisations += 1                     # back in the map it lost
+                prev_state = st
                 if in_map and st in OK_STATES and bool(r.pose_valid):
                     valid[i] = True
                     poses[i] = np.asarray(r.pose_wc, dtype=np.float64)
@@ -271,7 +306,7 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
             slam.shutdown()
             if bar is not None:
                 bar.close()
-    kfs = assemble_keyframes(saves, times)
+    kfs = assemble_keyframes(saves, clock)
     kf_lines: list[str] = []
     last = None
     for f, s, p in kfs:
@@ -310,12 +345,16 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
         "frames_with_pose": int(valid.sum()),
         "tracked_share": float(valid.mean()) if n else 0.0,
         "maps": len(maps),
+        "losses": losses,
+        "relocalisations": relocalisations,
         "per_map": maps,
         "keyframes": len(kfs),
         "median_tracked_points": float(np.median(tracked[valid])) if valid.any() else 0.0,
         "seconds": seconds,
         "load_seconds": load_s,
         "frames_per_second": n / seconds if seconds > 0 else None,
+        "relocalisation_frames": relocalisation_frames,
+        "slam_clock_scale": float((clock[-1] - clock[0]) / (times[-1] - times[0])) if n > 1 else 1.0,
         "vocabulary": str(vocabulary),
         "vocabulary_sha256": file_sha256(vocabulary),
         "extractor": ex,

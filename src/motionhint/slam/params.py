@@ -73,10 +73,16 @@ class Orbslam3Params:
     vocabulary_dir: str = "data/orb_vocabulary"
     build: VocabularyBuildParams = dataclasses.field(default_factory=VocabularyBuildParams)
     orb: OrbParams = dataclasses.field(default_factory=OrbParams)
+    # frames ORB-SLAM3 tries to relocalise in a map it lost before it starts a new one (null: its own rule, 3 s
+    # of image time for a camera without IMU, 30 frames at 10 Hz); the engine runs ORB-SLAM3's clock that many
+    # times faster, and writes the frames' own times (times.txt) into every file
+    relocalisation_frames: int | None = None
     progress: bool = True
 
     def validate(self, where: str) -> None:
         require(bool(self.vocabulary_dir), f"{where}.vocabulary_dir", "must name a folder")
+        require(self.relocalisation_frames is None or 1 <= self.relocalisation_frames <= 1000,
+                f"{where}.relocalisation_frames", "must be null or in 1..1000")
 
     def vocabulary_file(self) -> Path:
         """The vocabulary the engine loads."""

@@ -1,0 +1,104 @@
+"""What the orbslam3 engine's sources keep: ORB-SLAM3 over every sequence of the paired and unpaired sources.
+
+    python bench/slam_sources.py [--project DIR] [--relocalisation-frames N ...] [--repeats R] [--sources ...]
+
+Runs the two sources of ``params.yaml`` (``trajectories.sources``, engine orbslam3) on the frames the project
+has rendered (``dvc repro orb_vocabulary`` first: the frames and the vocabulary), once per
+``--relocalisation-frames`` value (``none``: ORB-SLAM3's own 3 s) and repeat, into a temporary folder, and imports
+each run exactly as the ``import_trajectories`` stage does. The same SLAM output is then imported a second time
+as a user's files with the paper's exclude list (01, 08, 14, 21), so that the gate's two settings are compared
+on one run. Per run it reports the share of frames tracked, in segments of at least 21 frames, and kept by the
+gate (with and without the exclude list), the maps, the frames spent ``RECENTLY_LOST`` and the relocalisations
+(a tracked frame after ``RECENTLY_LOST`` in the same map). ORB-SLAM3 runs its mapping in threads: runs differ.
+
+Needs pyorbslam3. The last line is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+PAPER_EXCLUDE = ["01", "08", "14", "21"]
+
+
+def _share(report: dict, key: str) -> float:
+    t = report["totals"]
+    return round(t[key] / t["frames"], 4) if t["frames"] else 0.0
+
+
+def _segments_frames(report: dict) -> int:
+    """Frames in the importer's segments (of at least the window's length), kept by the gate or not."""
+    return sum(sum(b - a + 1 for a, b in e.get("segments") or []) for e in report["sequences"].values())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--project", default=str(ROOT), help="project whose data/ holds the frames and vocabulary")
+    ap.add_argument("--relocalisation-frames", nargs="+", default=["none"],
+                    help="values of trajectories.orbslam3.relocalisation_frames to run ('none': ORB-SLAM3's 3 s)")
+    ap.add_argument("--repeats", type=int, default=1, help="runs of each value (ORB-SLAM3 is nondeterministic)")
+    ap.add_argument("--sources", nargs="+", default=["orbslam2_paired", "orbslam2_unpaired"])
+    args = ap.parse_args()
+
+    import yaml
+
+    from motionhint.importer.files import import_source
+    from motionhint.importer.params import trajectories_params
+
+    os.chdir(args.project)
+    section = yaml.safe_load(Path("params.yaml").read_text())["trajectories"]
+    results = []
+    with tempfile.TemporaryDirectory(prefix="slam-sources-") as tmp:
+        for value in args.relocalisation_frames:
+            frames = None if value == "none" else int(value)
+            for rep in range(args.repeats):
+                for name in args.sources:
+                    s = copy.deepcopy(section)
+                    s["out"] = f"{tmp}/{value}-{rep}"
+                    s["orbslam3"]["relocalisation_frames"] = frames
+                    s["orbslam3"]["progress"] = False
+                    s["quality"]["exclude"] = []
+                    s["quality"]["min_kept_sequences"] = 0
+                    t0 = time.perf_counter()
+                    rep_engine = import_source(trajectories_params(s), name, log=lambda m: None)
+                    wall = time.perf_counter() - t0
+                    # the same SLAM output as a user's files, gated with the paper's exclude list
+                    u = copy.deepcopy(s)
+                    u["out"] = f"{tmp}/{value}-{rep}-user"
+                    u["quality"]["exclude"] = PAPER_EXCLUDE
+                    u["sources"] = {name: {**s["sources"][name], "path": f"{s['out']}/{name}/raw", "run": None}}
+                    rep_user = import_source(trajectories_params(u), name, log=lambda m: None)
+                    lost = losses = reloc = 0
+                    for seq in rep_engine["sequences"]:
+                        run = json.loads(Path(s["out"], name, "raw", seq, "run.json").read_text())
+                        lost += int(run["frames_per_state"].get("RECENTLY_LOST", 0))
+                        losses += int(run["losses"])
+                        reloc += int(run["relocalisations"])
+                    row = {"relocalisation_frames": frames, "repeat": rep, "source": name,
+                           "frames": rep_engine["totals"]["frames"],
+                           "tracked_share": _share(rep_engine, "frames_tracked"),
+                           "in_segments_share": round(_segments_frames(rep_engine) / rep_engine["totals"]["frames"], 4),
+                           "kept_share": _share(rep_engine, "frames_in_kept_segments"),
+                           "kept_share_paper_exclude": _share(rep_user, "frames_in_kept_segments"),
+                           "dropped": rep_engine["dropped"],
+                           "maps": rep_engine["totals"]["maps"], "losses": losses, "relocalisations": reloc,
+                           "recently_lost_frames": lost,
+                           "wall_s": round(wall, 1)}
+                    results.append(row)
+                    print(json.dumps(row), flush=True)
+    print(json.dumps({"runs": results}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
