@@ -94,8 +94,10 @@ trajectories:
       min_th_fast: 7
       min_level_pixels: 80
       feature_exponent: 0.0         # 0.5 (1026 at 192x640) tracked 76 % of 00-08's frames, 0 (2000) 87 %
-    relocalisation_frames: null     # frames spent relocalising in a lost map before a new one (null: ORB-SLAM3's
-                                    # 3 s of image time, 30 frames at 10 Hz)
+    relocalisation_frames: 5        # frames spent relocalising in a lost map before a new one (null: ORB-SLAM3's
+                                    # 3 s of image time, 30 frames at 10 Hz; it seldom relocalises on these drives)
+    pace: 1.0                       # frames fed at the camera's rate (times.txt), as ORB-SLAM's mono_kitti does, so
+                                    # that its mapping thread keeps up (null: as fast as it tracks; docs/performance.md)
     progress: true
   import:               # association, segmentation, interpolation (shared by every source)
     stamp_tolerance_s: 0.01         # a timestamp belongs to the nearest times.txt frame within this (s)

@@ -8,7 +8,8 @@ has rendered (``dvc repro orb_vocabulary`` first: the frames and the vocabulary)
 each run exactly as the ``import_trajectories`` stage does. The same SLAM output is then imported a second time
 as a user's files with the paper's exclude list (01, 08, 14, 21), so that the gate's two settings are compared
 on one run. Per run it reports the share of frames tracked, in segments of at least 21 frames, and kept by the
-gate (with and without the exclude list), the maps, the frames spent ``RECENTLY_LOST`` and the relocalisations
+gate (with and without the exclude list; and if the t_err limit dropped single segments rather than whole
+sequences), the sequences' t_err, the maps, the losses of tracking, the frames spent ``RECENTLY_LOST`` and the relocalisations
 (a tracked frame after ``RECENTLY_LOST`` in the same map). ORB-SLAM3 runs its mapping in threads: runs differ.
 
 Needs pyorbslam3. The last line is one JSON object.
@@ -41,11 +42,30 @@ def _segments_frames(report: dict) -> int:
     return sum(sum(b - a + 1 for a, b in e.get("segments") or []) for e in report["sequences"].values())
 
 
+def _segment_gate_frames(report: dict, max_t_err: float | None, min_coverage: float) -> int:
+    """Frames kept if the t_err limit dropped single segments instead of whole sequences (what-if, same run)."""
+    total = 0
+    for e in report["sequences"].values():
+        errs = e.get("errors") or {}
+        gated = errs.get("ground_truth") == "ground_truth" and max_t_err is not None
+        keep = 0
+        for seg in errs.get("per_segment") or [{"frames": f} for f in e.get("segments") or []]:
+            t = seg.get("t_err_pct")
+            if gated and t is not None and t > max_t_err:
+                continue
+            keep += seg["frames"][1] - seg["frames"][0] + 1
+        if e.get("frames") and keep / e["frames"] >= min_coverage:
+            total += keep
+    return total
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--project", default=str(ROOT), help="project whose data/ holds the frames and vocabulary")
     ap.add_argument("--relocalisation-frames", nargs="+", default=["none"],
                     help="values of trajectories.orbslam3.relocalisation_frames to run ('none': ORB-SLAM3's 3 s)")
+    ap.add_argument("--pace", nargs="+", default=["none"],
+                    help="values of trajectories.orbslam3.pace ('none': as fast as it tracks; 1: the camera's rate)")
     ap.add_argument("--repeats", type=int, default=1, help="runs of each value (ORB-SLAM3 is nondeterministic)")
     ap.add_argument("--sources", nargs="+", default=["orbslam2_paired", "orbslam2_unpaired"])
     args = ap.parse_args()
@@ -59,13 +79,15 @@ def main() -> int:
     section = yaml.safe_load(Path("params.yaml").read_text())["trajectories"]
     results = []
     with tempfile.TemporaryDirectory(prefix="slam-sources-") as tmp:
-        for value in args.relocalisation_frames:
+        for value, pace_v in [(v, pv) for pv in args.pace for v in args.relocalisation_frames]:
             frames = None if value == "none" else int(value)
+            pace = None if pace_v == "none" else float(pace_v)
             for rep in range(args.repeats):
                 for name in args.sources:
                     s = copy.deepcopy(section)
-                    s["out"] = f"{tmp}/{value}-{rep}"
+                    s["out"] = f"{tmp}/{value}-{pace_v}-{rep}"
                     s["orbslam3"]["relocalisation_frames"] = frames
+                    s["orbslam3"]["pace"] = pace
                     s["orbslam3"]["progress"] = False
                     s["quality"]["exclude"] = []
                     s["quality"]["min_kept_sequences"] = 0
@@ -74,7 +96,7 @@ def main() -> int:
                     wall = time.perf_counter() - t0
                     # the same SLAM output as a user's files, gated with the paper's exclude list
                     u = copy.deepcopy(s)
-                    u["out"] = f"{tmp}/{value}-{rep}-user"
+                    u["out"] = f"{tmp}/{value}-{pace_v}-{rep}-user"
                     u["quality"]["exclude"] = PAPER_EXCLUDE
                     u["sources"] = {name: {**s["sources"][name], "path": f"{s['out']}/{name}/raw", "run": None}}
                     rep_user = import_source(trajectories_params(u), name, log=lambda m: None)
@@ -84,12 +106,17 @@ def main() -> int:
                         lost += int(run["frames_per_state"].get("RECENTLY_LOST", 0))
                         losses += int(run["losses"])
                         reloc += int(run["relocalisations"])
-                    row = {"relocalisation_frames": frames, "repeat": rep, "source": name,
+                    row = {"relocalisation_frames": frames, "pace": pace, "repeat": rep, "source": name,
                            "frames": rep_engine["totals"]["frames"],
                            "tracked_share": _share(rep_engine, "frames_tracked"),
                            "in_segments_share": round(_segments_frames(rep_engine) / rep_engine["totals"]["frames"], 4),
                            "kept_share": _share(rep_engine, "frames_in_kept_segments"),
                            "kept_share_paper_exclude": _share(rep_user, "frames_in_kept_segments"),
+                           "kept_share_if_gated_per_segment": round(_segment_gate_frames(
+                               rep_engine, s["quality"]["max_t_err_pct"], s["quality"]["min_coverage"])
+                               / rep_engine["totals"]["frames"], 4),
+                           "t_err_pct": {q: (e.get("errors") or {}).get("t_err_pct")
+                                         for q, e in rep_engine["sequences"].items()},
                            "dropped": rep_engine["dropped"],
                            "maps": rep_engine["totals"]["maps"], "losses": losses, "relocalisations": reloc,
                            "recently_lost_frames": lost,

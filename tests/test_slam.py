@@ -145,6 +145,8 @@ def test_slam_clock_gives_orbslam3s_three_seconds_in_the_frames_asked() -> None:
         slam_clock(np.zeros(5), 10)
     with pytest.raises(Exception, match="relocalisation_frames"):
         Orbslam3Params(relocalisation_frames=0).validate("trajectories.orbslam3")
+    with pytest.raises(Exception, match="pace"):
+        Orbslam3Params(pace=0.0).validate("trajectories.orbslam3")
 
 
 def test_missing_pyorbslam3_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -217,7 +219,8 @@ def test_engine_files_import_through_the_importer_as_a_users(rendered: Path, voc
                                     "dataset": str(rendered), "sequences": ["00"], "run": {"engine": "orbslam3"}}},
                "quality": {"min_coverage": 0.3, "max_t_err_pct": None, "metrics_segment_lengths": [2, 5, 10],
                            "metrics_step_size": 2},
-               "orbslam3": {"progress": False, "relocalisation_frames": 10}}   # ORB-SLAM3 on a faster clock
+               # ORB-SLAM3 on a faster clock, fed at 5x the camera's rate
+               "orbslam3": {"progress": False, "relocalisation_frames": 10, "pace": 5.0}}
     tp = trajectories_params(section)
     report = import_source(tp, "real", log=lambda s: None)
     raw = tmp_path / "traj" / "real" / "raw" / "00"
@@ -230,6 +233,7 @@ def test_engine_files_import_through_the_importer_as_a_users(rendered: Path, voc
     run = json.loads((raw / "run.json").read_text())
     step = float(np.median(np.diff(np.loadtxt(rendered / "sequences" / "00" / "times.txt"))))
     assert run["relocalisation_frames"] == 10 and run["slam_clock_scale"] == pytest.approx(3.0 / (10 * step))
+    assert run["pace"] == 5.0 and run["seconds"] >= (FRAMES - 1) * step / 5.0
     assert report["totals"]["frames"] == FRAMES and report["totals"]["frames_tracked"] >= FRAMES // 2
     # the kept file is exactly what importing the engine's KeyFrameTrajectory.txt as a user's file gives
     times, tpath = sequence_times(rendered, "00")

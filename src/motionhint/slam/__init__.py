@@ -37,5 +37,6 @@ def run_engine(engine: str, orbslam3: Any, dataset: str | Path, seq: str, out_di
         require_pyorbslam3()                       # first: what to install, before anything else is looked at
         vocabulary = resolve_vocabulary(vocabulary_dir, orbslam3)
         return run_sequence(seq_dir, out_dir, vocabulary, orbslam3.orb, progress=orbslam3.progress, label=label,
-                            log=log, relocalisation_frames=orbslam3.relocalisation_frames)
+                            log=log, relocalisation_frames=orbslam3.relocalisation_frames,
+                            pace=orbslam3.pace)
     raise MotionHintError(f"unknown SLAM engine {engine!r}", "params.yaml")

@@ -202,12 +202,14 @@ def resolve_vocabulary(vocabulary_dir: str | Path, p: Any) -> Path:
 def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str | Path,
                  orb: OrbParams, progress: bool = True, label: str = "",
                  log: Callable[[str], None] = print,
-                 relocalisation_frames: int | None = None) -> dict[str, Any]:
+                 relocalisation_frames: int | None = None, pace: float | None = None) -> dict[str, Any]:
     """Run monocular ORB-SLAM3 over ``sequence_dir/image_2`` (camera from ``calib.txt`` P2, times from
     ``times.txt``); write the files of the module docstring into ``out_dir`` (created); return run.json.
 
     ``relocalisation_frames``: how many frames ORB-SLAM3 tries to relocalise in a lost map before it starts a
-    new one (None: its own 3 s of image time); see :func:`slam_clock`."""
+    new one (None: its own 3 s of image time); see :func:`slam_clock`. ``pace``: frames are fed no faster than
+    ``pace`` x the camera's rate (the times of times.txt), as ORB-SLAM's examples do (None: as fast as it
+    tracks)."""
     from motionhint.kitti import KittiSequence
     from motionhint.fileio import write_json
 
@@ -261,6 +263,10 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
                 img = cv2.imread(str(seq.image_path(i)), cv2.IMREAD_GRAYSCALE)
                 if img is None:
                     raise MotionHintError("cannot read image (missing, unreadable or corrupt)", seq.image_path(i))
+                if pace is not None:                         # the frame's time, at pace x the camera's rate
+                    wait = t0 + (times[i] - times[0]) / pace - time.perf_counter()
+                    if wait > 0:
+                        time.sleep(wait)
                 r = slam.track_monocular(img, float(clock[i]))
                 st = int(r.state)
                 states[i] = st
@@ -354,6 +360,7 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
         "load_seconds": load_s,
         "frames_per_second": n / seconds if seconds > 0 else None,
         "relocalisation_frames": relocalisation_frames,
+        "pace": pace,
         "slam_clock_scale": float((clock[-1] - clock[0]) / (times[-1] - times[0])) if n > 1 else 1.0,
         "vocabulary": str(vocabulary),
         "vocabulary_sha256": file_sha256(vocabulary),

@@ -77,12 +77,17 @@ class Orbslam3Params:
     # of image time for a camera without IMU, 30 frames at 10 Hz); the engine runs ORB-SLAM3's clock that many
     # times faster, and writes the frames' own times (times.txt) into every file
     relocalisation_frames: int | None = None
+    # feed the frames no faster than this many times the camera's frame rate, as ORB-SLAM's mono_kitti example
+    # does (it sleeps to the next frame's time), so that the local-mapping thread keeps up with tracking
+    # (null: as fast as tracking runs; the mapping then falls behind and inserts fewer keyframes)
+    pace: float | None = None
     progress: bool = True
 
     def validate(self, where: str) -> None:
         require(bool(self.vocabulary_dir), f"{where}.vocabulary_dir", "must name a folder")
         require(self.relocalisation_frames is None or 1 <= self.relocalisation_frames <= 1000,
                 f"{where}.relocalisation_frames", "must be null or in 1..1000")
+        require(self.pace is None or 0.0 < self.pace <= 100.0, f"{where}.pace", "must be null or in (0, 100]")
 
     def vocabulary_file(self) -> Path:
         """The vocabulary the engine loads."""
