@@ -11,8 +11,10 @@ same code the report and figures stages use), and prints:
 - the gain against label accuracy: Pearson and Spearman correlation of every (row, seed) fine-tune's label /
   prediction error ratio with its paired ATE change, pooled and within each seed (the seed's mean removed).
 
-``--figures DIR`` also writes the forest plot and the gain scatter there. Usage: ``python
-bench/seed_study_verdict.py [--figures DIR] [--target 10]``; prints one JSON object on its last line.
+``--figures DIR`` also writes the forest plot and the gain scatter there. ``--project DIR`` reads a finished run
+instead (its params.yaml, metrics/eval/ and metrics/finetune/, as the figures stage does), e.g. the 5-seed study.
+Usage: ``python bench/seed_study_verdict.py [--project DIR] [--figures DIR] [--target 10]``; prints one JSON object
+on its last line.
 """
 
 from __future__ import annotations
@@ -105,15 +107,32 @@ def main() -> int:
     ap.add_argument("--doc", default=str(REPO / "docs" / "performance.md"))
     ap.add_argument("--figures", default=None, help="folder to write the forest plot and the gain scatter into")
     ap.add_argument("--target", type=float, default=10.0, help="95 %% half-width asked, percentage points")
+    ap.add_argument("--project", default=None,
+                    help="read a finished run's records instead (its params.yaml, metrics/eval and metrics/finetune: "
+                         "the files the figures stage reads), e.g. a copy kept by pipeline_profile.py --keep")
+    ap.add_argument("--title", default="The 3-seed, 20-step study", help="the figures' title prefix")
     args = ap.parse_args()
 
-    from motionhint.reporting.tables import forest_panels, gain_points, verdict_markdown, verdict_record
+    from motionhint.reporting.tables import (forest_panels, gain_points, load_finetune_records, load_seed_ates,
+                                             record_roles, verdict_markdown, verdict_record)
     from motionhint.reporting.verdict import SUM, comparisons, row_roles
 
-    params = yaml.safe_load((REPO / "params.yaml").read_text(encoding="utf-8"))
-    roles = row_roles(params["ablations"])
-    seed_ates, records = read_study(Path(args.doc))
-    rows = list(dict.fromkeys(r for t in params["report"]["tables"].values() for r in t))
+    if args.project:
+        proj = Path(args.project)
+        params = yaml.safe_load((proj / "params.yaml").read_text(encoding="utf-8"))
+        rows = list(dict.fromkeys(r for t in params["report"]["tables"].values() for r in t))
+        records = load_finetune_records(proj / params["report"]["finetune_metrics_dir"], rows)
+        roles = record_roles(records, proj / params["report"]["finetune_metrics_dir"])
+        rows = [r for r in rows if r in roles]
+        seed_ates = load_seed_ates(proj / params["report"]["metrics_dir"], rows)
+        source = str(proj)
+    else:
+        params = yaml.safe_load((REPO / "params.yaml").read_text(encoding="utf-8"))
+        roles = row_roles(params["ablations"])
+        seed_ates, records = read_study(Path(args.doc))
+        rows = list(dict.fromkeys(r for t in params["report"]["tables"].values() for r in t))
+        source = (str(Path(args.doc).relative_to(REPO)) if Path(args.doc).resolve().is_relative_to(REPO)
+                  else args.doc)
     comps = comparisons(rows, roles, seed_ates, ["09", "10"])
     order = {"monodepth2": 0, "scdepth": 1}
     comps.sort(key=lambda c: (roles[c[SUM].reference].kind != "baseline", order.get(roles[c[SUM].row].system, 2)))
@@ -123,19 +142,19 @@ def main() -> int:
         from motionhint.plots import forest_figure, gain_scatter_figure, save_figure
 
         out = Path(args.figures)
-        save_figure(forest_figure(forest_panels(comps, roles), "The 3-seed, 20-step study: paired change of the "
+        stem = "seed_study" if not args.project else "study"
+        save_figure(forest_figure(forest_panels(comps, roles), f"{args.title}: paired change of the "
                                   "summed ATE (09 + 10), mean and 95 % Student-t interval"),
-                    out / "seed_study_forest.png", dpi=100)
-        save_figure(gain_scatter_figure(points, "The 3-seed, 20-step study: gain against label accuracy"),
-                    out / "seed_study_gain.png", dpi=100)
+                    out / f"{stem}_forest.png", dpi=100)
+        save_figure(gain_scatter_figure(points, f"{args.title}: gain against label accuracy"),
+                    out / f"{stem}_gain.png", dpi=100)
     need = {}
     for c in comps:
         s = c[SUM]
         if roles[s.reference].kind == "baseline" and s.row.startswith("monodepth2-") and s.interval.sd is not None:
             need[s.row] = {"sd_pct": s.interval.sd, "half_width_pct": s.interval.half,
                            "seeds_for_target": seeds_needed(s.interval.sd, args.target)}
-    print(json.dumps({"bench": "seed_study_verdict", "source": str(Path(args.doc).relative_to(REPO))
-                      if Path(args.doc).resolve().is_relative_to(REPO) else args.doc,
+    print(json.dumps({"bench": "seed_study_verdict", "source": source,
                       "target_half_width_pct": args.target, "seeds_needed": need,
                       "gain_vs_label_ratio": correlations(points),
                       "verdict": verdict_record(comps, ["09", "10"])}))
