@@ -172,7 +172,7 @@ def test_two_seeds_end_to_end(tmp_kitti, tmp_path, monkeypatch):
     assert untimed(m2) == untimed(fm) and m2["label_diagnostics"] == fm["label_diagnostics"]
 
 
-def test_study_profile_runs_five_longer_seeds(tmp_path):
+def test_study_profile_runs_five_seeds_from_longer_pretraining(tmp_path):
     from motionhint.profiles import apply_profile
 
     out = tmp_path / "params.yaml"
@@ -182,8 +182,9 @@ def test_study_profile_runs_five_longer_seeds(tmp_path):
     assert p["finetune"]["seeds"] == [0, 1, 2, 3, 4] and p["report"]["profile"] == "study"
     cfg = from_dict(FinetuneConfig, p["finetune"], "finetune")
     assert cfg.seed_list(p["seed"]) == [0, 1, 2, 3, 4]
-    # 3x the default's fine-tune with MLRA's update at the same quarter of it, pre-training 2x as long
-    assert p["finetune"]["train"]["max_steps_per_epoch"] == 3 * default["finetune"]["train"]["max_steps_per_epoch"]
+    # the default's fine-tune (longer ones did not fit the study's 2 hours) with MLRA's update at the same share of
+    # it, pre-training 2x as long
+    assert p["finetune"]["train"]["max_steps_per_epoch"] >= default["finetune"]["train"]["max_steps_per_epoch"]
     steps, batch = p["finetune"]["train"]["max_steps_per_epoch"], p["finetune"]["train"]["batch_size"]
     assert p["finetune"]["mlra_samples"] / (steps * batch) == \
         default["finetune"]["mlra_samples"] / (default["finetune"]["train"]["max_steps_per_epoch"] * batch)
