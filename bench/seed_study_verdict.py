@@ -69,6 +69,34 @@ def read_study(path: Path) -> tuple[dict, dict]:
     return seed_ates, records
 
 
+def seed_table(rows: list[str], roles: dict, seed_ates: dict, records: dict) -> str:
+    """Markdown: each row's ATE 09 / 10 per seed, the summed ATE's mean +- sample std over the seeds, and the
+    fine-tune records' labelled share and label / prediction error ratio per seed."""
+    import statistics
+
+    out = ["| row | ATE 09 / 10 (m) per seed | summed: mean +- std | labelled | label / pred. | SSM-VO t_rel |",
+           "| --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        seeds = sorted(seed_ates[r], key=lambda x: (len(x), x))
+        ates = [seed_ates[r][sd] for sd in seeds]
+        cells = ", ".join(f"{a.get('09', float('nan')):.1f} / {a.get('10', float('nan')):.1f}" for a in ates)
+        sums = [a["09"] + a["10"] for a in ates if a.get("09") is not None and a.get("10") is not None]
+        spread = f"{statistics.mean(sums):.1f} +- {statistics.stdev(sums):.1f}" if len(sums) > 1 else ""
+        rec = (records.get(r) or {}).get("seeds") or {}
+        lab, ratio, trel = [], [], []
+        for sd in seeds:
+            d = (rec.get(sd) or {}).get("label_diagnostics") or {}
+            if (rec.get(sd) or {}).get("labelled_share"):
+                lab.append(f"{100 * rec[sd]['labelled_share']:.0f}")
+            if (d.get("labelled") or {}).get("label_to_pred_t") is not None:
+                ratio.append(f"{d['labelled']['label_to_pred_t']:.2f}")
+            if (d.get("labelled") or {}).get("pred_t_rel") is not None:
+                trel.append(f"{100 * d['labelled']['pred_t_rel']:.0f}")
+        out.append(f"| {r} | {cells} | {spread} | {', '.join(lab) + ' %' if lab else ''} | {', '.join(ratio)} | "
+                   f"{', '.join(trel) + ' %' if trel else ''} |")
+    return "\n".join(out)
+
+
 def seeds_needed(sd: float, target: float, limit: int = 1000) -> int | None:
     from scipy.stats import t
 
@@ -125,7 +153,9 @@ def main() -> int:
         roles = record_roles(records, proj / params["report"]["finetune_metrics_dir"])
         rows = [r for r in rows if r in roles]
         seed_ates = load_seed_ates(proj / params["report"]["metrics_dir"], rows)
+        rows = [r for r in rows if r in seed_ates]          # a row not evaluated yet (a run cut short) is left out
         source = str(proj)
+        print(seed_table(rows, roles, seed_ates, records))
     else:
         params = yaml.safe_load((REPO / "params.yaml").read_text(encoding="utf-8"))
         roles = row_roles(params["ablations"])
