@@ -3,8 +3,8 @@
     python docs/mlflow_screenshot.py [--store mlflow.db] [--out docs/mlflow_compare.png] [--seed 0]
 
 Serves the project's MLflow store (``mlflow server`` on 127.0.0.1, a free port), finds the evaluate runs of the
-latest pipeline run (``tags.motionhint.stage = 'evaluate'``, the parent run that holds most of them) for the
-MonoDepth2 rows of Table III, opens MLflow's compare page for them in headless Chromium, closes the assistant
+latest pipeline run (``tags.motionhint.stage = 'evaluate'``, one fine-tuning seed: ``--seed``) for the MonoDepth2
+rows, opens MLflow's compare page for them in headless Chromium, closes the assistant
 panel, puts ``09/ate_m`` and ``10/ate_m`` (or the given ``--metrics``) in the parallel-coordinates plot and
 saves the page as a PNG. A documentation tool, not part of the pipeline: it needs Playwright (``pip install
 playwright``; its own browser download is not needed) and a Chromium (Debian: ``apt-get install chromium``,
@@ -63,6 +63,8 @@ def main() -> int:
     ap.add_argument("--experiment", default="motionhint")
     ap.add_argument("--system", default="monodepth2", help="the rows of this system (Table III: monodepth2)")
     ap.add_argument("--metrics", nargs="+", default=["09/ate_m", "10/ate_m"])
+    ap.add_argument("--seed", default="0", help="each row's evaluate run of this fine-tuning seed (every seed of "
+                    "a row is its own run, tag motionhint.seed)")
     ap.add_argument("--chromium", default="/usr/bin/chromium")
     ap.add_argument("--width", type=int, default=1680)
     ap.add_argument("--height", type=int, default=1050)
@@ -93,7 +95,8 @@ def main() -> int:
         if exp is None:
             raise SystemExit(f"no experiment {args.experiment!r} in {store}")
         runs = _search(base, exp, "tags.`motionhint.stage` = 'evaluate'")
-        runs = [r for r in runs if _tags(r).get("motionhint.system") == args.system]
+        runs = [r for r in runs if _tags(r).get("motionhint.system") == args.system
+                and _tags(r).get("motionhint.seed", args.seed) == args.seed and r["data"].get("metrics")]
         if not runs:
             raise SystemExit(f"no evaluate runs of {args.system} in {store}")
         # the latest pipeline run's evaluate runs, one per row (its last evaluation of each)
