@@ -50,7 +50,7 @@ stages:
       - src/motionhint/config.py
       - src/motionhint/fileio.py
       - ${trajectories.orbslam3.build.dataset}
-    params:                   # not relocalisation_frames / progress: they change how the SLAM runs, not the tree
+    params:                   # not relocalisation_frames / pace / progress: how the SLAM runs, not the tree
       - trajectories.orbslam3.vocabulary
       - trajectories.orbslam3.vocabulary_dir
       - trajectories.orbslam3.build

@@ -184,7 +184,7 @@ def test_study_profile_runs_five_seeds_from_longer_pretraining(tmp_path):
     assert cfg.seed_list(p["seed"]) == [0, 1, 2, 3, 4]
     # the default's fine-tune (longer ones did not fit the study's 2 hours) with MLRA's update at the same share of
     # it, pre-training 2x as long
-    assert p["finetune"]["train"]["max_steps_per_epoch"] >= default["finetune"]["train"]["max_steps_per_epoch"]
+    assert p["finetune"]["train"]["max_steps_per_epoch"] == default["finetune"]["train"]["max_steps_per_epoch"]
     steps, batch = p["finetune"]["train"]["max_steps_per_epoch"], p["finetune"]["train"]["batch_size"]
     assert p["finetune"]["mlra_samples"] / (steps * batch) == \
         default["finetune"]["mlra_samples"] / (default["finetune"]["train"]["max_steps_per_epoch"] * batch)
