@@ -50,11 +50,8 @@ stages:
       - src/motionhint/config.py
       - src/motionhint/fileio.py
       - ${trajectories.orbslam3.build.dataset}
-    params:                   # not relocalisation_frames / pace / progress: how the SLAM runs, not the tree
-      - trajectories.orbslam3.vocabulary
-      - trajectories.orbslam3.vocabulary_dir
-      - trajectories.orbslam3.build
-      - trajectories.orbslam3.orb
+    params:                   # the whole section: the stage reads it whole (tests/test_e2e.py checks the keys)
+      - trajectories.orbslam3
     outs:
       - ${trajectories.orbslam3.vocabulary_dir}
 
