@@ -403,7 +403,7 @@ def test_mismatched_or_corrupt_checkpoint(root, tmp_path, caplog, monkeypatch):
     import motionhint.runtime as rt
 
     train(_system(), ds, _cfg(epochs=1, max_steps_per_epoch=1), resume_dir=res, device="cpu", progress=False)
-    monkeypatch.setattr(rt, "source_digest", lambda: "changed-code")
+    monkeypatch.setattr(rt, "source_digest", lambda *a, **k: "changed-code")
     caplog.clear()
     hist = train(_system(), ds, _cfg(epochs=1, max_steps_per_epoch=1), resume_dir=res, device="cpu", progress=False)
     assert hist["resumed_at"] == [] and "starting afresh" in caplog.text
@@ -411,6 +411,30 @@ def test_mismatched_or_corrupt_checkpoint(root, tmp_path, caplog, monkeypatch):
     (res / CHECKPOINT_NAME).write_bytes(b"truncated")
     with pytest.raises(CheckpointError, match="last.pt"):
         train(_system(), ds, _cfg(epochs=0), resume_dir=res, device="cpu", progress=False)
+
+
+def test_resume_digest_covers_the_code_training_loads_only():
+    """The resume fingerprint hashes the library modules loaded when training starts: the pre-training's own
+    imports load no SLAM engine, importer or benchmark renderer, so a change there does not refuse a resume."""
+    import subprocess
+    import sys
+
+    code = ("import json\n"
+            "from motionhint.ssmvo import inference, trainer, data, systems, train_params, pretrain, distributed\n"
+            "from motionhint.tracking import runs\n"
+            "from motionhint import kitti, fileio, shared_params, config\n"
+            "from motionhint.runtime import loaded_modules, source_digest\n"
+            "mods = loaded_modules()\n"
+            "print(json.dumps({'mods': mods, 'loaded': source_digest(mods), 'again': source_digest(mods),\n"
+            "                  'all': source_digest()}))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    mods = res["mods"]
+    assert "motionhint.ssmvo.trainer" in mods and "motionhint.ssmvo.losses" in mods
+    strays = [m for m in mods if m.split(".")[1:2] and m.split(".")[1] in ("slam", "importer", "synthetic")]
+    assert strays == []
+    assert res["loaded"] == res["again"] and res["loaded"] != res["all"]
 
 
 def test_errors(root):

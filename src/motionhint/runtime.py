@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import random
-from typing import Iterator
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -86,18 +86,38 @@ def torch_threads(num_threads: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def source_digest() -> str:
-    """A short hash of the library's Python source (every ``motionhint/**/*.py``, names and bytes, sorted).
+def source_digest(modules: Iterable[str] | None = None) -> str:
+    """A short hash of the library's Python source (``motionhint/**/*.py``, names and bytes, sorted).
 
     Resume states carry it: a state saved by other code is not resumed (the numbers would mix two versions).
+    ``modules`` (module names, e.g. :func:`loaded_modules`) restricts it to those modules' files, so that a
+    change to code the run never loaded (the SLAM engine, the importer) does not refuse a training's resume.
     """
     import hashlib
     from pathlib import Path
 
     root = Path(__file__).resolve().parent
+    if modules is None:
+        files = sorted(root.rglob("*.py"))
+    else:
+        import sys
+
+        files = set()
+        for name in modules:
+            f = getattr(sys.modules.get(name), "__file__", None)
+            if f and Path(f).resolve().is_relative_to(root):
+                files.add(Path(f).resolve())
+        files = sorted(files)
     h = hashlib.sha256()
-    for p in sorted(root.rglob("*.py")):
+    for p in files:
         h.update(str(p.relative_to(root)).encode())
         h.update(b"\0")
         h.update(p.read_bytes())
     return h.hexdigest()[:12]
+
+
+def loaded_modules() -> list[str]:
+    """The library's modules this process has imported so far (``motionhint`` and ``motionhint.*``), sorted."""
+    import sys
+
+    return sorted(n for n in list(sys.modules) if n == "motionhint" or n.startswith("motionhint."))

@@ -73,9 +73,11 @@ def set_rng_state(state: dict[str, Any]) -> None:
 
 def run_fingerprint(cfg: TrainConfig, system: torch.nn.Module, n_samples: int, world_size: int) -> str:
     """What a resume state must match: the settings that change the numbers, the dataset size, the world size,
-    the starting weights (a checksum: another seed or ``init_from`` is another run) and the library's source
-    (:func:`motionhint.runtime.source_digest`: a state saved by other code is not resumed)."""
-    from motionhint.runtime import source_digest
+    the starting weights (a checksum: another seed or ``init_from`` is another run) and the source of the library
+    modules loaded by then (:func:`motionhint.runtime.source_digest`: a state saved by other code is not resumed;
+    the system, its losses, the dataset and the trainer are loaded when it is taken, and a change to a module the
+    training never imports, such as the SLAM engine, leaves it as it was)."""
+    from motionhint.runtime import loaded_modules, source_digest
 
     c = to_dict(cfg)
     for k in NEUTRAL_FIELDS:
@@ -86,7 +88,7 @@ def run_fingerprint(cfg: TrainConfig, system: torch.nn.Module, n_samples: int, w
         sums = [[float(v.double().sum()), float(v.double().square().sum())] for v in state.values()
                 if v.is_floating_point()]
     return params_hash({"cfg": c, "system": type(system).__name__, "shapes": shapes, "start": sums,
-                        "samples": int(n_samples), "world_size": int(world_size), "code": source_digest()})
+                        "samples": int(n_samples), "world_size": int(world_size), "code": source_digest(loaded_modules())})
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
