@@ -205,6 +205,31 @@ def test_built_vocabulary_loads_in_orbslam3_which_initialises_and_tracks(rendere
     assert vocabulary.read_text().split("\n", 1)[0] == "10 6 0 0"
 
 
+def _rss_mb() -> float:
+    return int(Path("/proc/self/status").read_text().split("VmRSS:")[1].split()[0]) / 1024
+
+
+@pytest.mark.slow
+@needs_orbslam3
+def test_isolated_runs_give_orbslam3s_memory_back_and_raise_the_childs_errors(rendered: Path, vocabulary: Path,
+                                                                             tmp_path: Path) -> None:
+    """An ORB-SLAM3 instance keeps ~235 MB after shutdown() (measured at 192x640): the pipeline runs each
+    sequence in a child process, so the stage's memory does not grow with the number of sequences."""
+    from motionhint.slam.orbslam3 import run_sequence_isolated
+
+    lines: list[str] = []
+    before = _rss_mb()
+    runs = [run_sequence_isolated(rendered / "sequences" / "00", tmp_path / f"run{i}", vocabulary, OrbParams(),
+                                  progress=False, label=f"00/{i}", log=lines.append) for i in range(3)]
+    assert _rss_mb() - before < 40, _rss_mb() - before     # in one process: ~30 MB a run here
+    assert all(r["frames"] == FRAMES and r["maps"] >= 1 for r in runs)
+    assert [ln.split(":")[0] for ln in lines] == ["00/0", "00/1", "00/2"] and "frames with a pose" in lines[0]
+    with pytest.raises(MotionHintError, match="ORB vocabulary not found") as err:
+        run_sequence_isolated(rendered / "sequences" / "00", tmp_path / "x", tmp_path / "none.txt", OrbParams(),
+                              progress=False)
+    assert "none.txt" in str(err.value)
+
+
 @pytest.mark.slow
 @needs_orbslam3
 def test_engine_files_import_through_the_importer_as_a_users(rendered: Path, vocabulary: Path,

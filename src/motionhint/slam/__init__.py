@@ -32,11 +32,11 @@ def run_engine(engine: str, orbslam3: Any, dataset: str | Path, seq: str, out_di
     if not seq_dir.is_dir():
         raise DatasetError(f"sequence {seq} not found", seq_dir)
     if engine == "orbslam3":
-        from motionhint.slam.orbslam3 import require_pyorbslam3, resolve_vocabulary, run_sequence
+        from motionhint.slam.orbslam3 import require_pyorbslam3, resolve_vocabulary, run_sequence_isolated
 
         require_pyorbslam3()                       # first: what to install, before anything else is looked at
         vocabulary = resolve_vocabulary(vocabulary_dir, orbslam3)
-        return run_sequence(seq_dir, out_dir, vocabulary, orbslam3.orb, progress=orbslam3.progress, label=label,
-                            log=log, relocalisation_frames=orbslam3.relocalisation_frames,
-                            pace=orbslam3.pace)
+        return run_sequence_isolated(seq_dir, out_dir, vocabulary, orbslam3.orb, progress=orbslam3.progress,
+                                     label=label, log=log, relocalisation_frames=orbslam3.relocalisation_frames,
+                                     pace=orbslam3.pace)
     raise MotionHintError(f"unknown SLAM engine {engine!r}", "params.yaml")

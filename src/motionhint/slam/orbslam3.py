@@ -20,6 +20,11 @@ what ORB-SLAM users know:
 ORB-SLAM3 runs its local mapping and loop closing in threads, so two runs over the same frames differ:
 SLAM output is data (README, "Reproducibility").
 
+:func:`run_sequence_isolated` (what the pipeline calls) runs each sequence in a process of its own: an ORB-SLAM3
+instance keeps its vocabulary and maps after ``shutdown()`` (~235 MB a sequence at 192x640, measured), which
+only the process's end gives back, and a crash in its C++ code then fails the sequence with a message instead
+of killing the stage without one.
+
 The settings follow ORB-SLAM's KITTI files (2000 features, scale 1.2, 8 levels, FAST 20 / 7) at KITTI's
 size; for a smaller image the pyramid keeps only the levels whose image is at least ``min_level_pixels`` high,
 and the feature count may shrink with a power of the pixel count (``feature_exponent``; 0 by default:
@@ -43,7 +48,7 @@ from motionhint.slam.params import OrbParams
 from motionhint.errors import MotionHintError
 
 __all__ = ["resolve_vocabulary", "extractor_settings", "settings_yaml", "require_pyorbslam3",
-           "run_sequence", "assemble_keyframes", "slam_clock", "file_sha256", "INSTALL_HINT", "KITTI_PIXELS"]
+           "run_sequence", "run_sequence_isolated", "summary_line", "assemble_keyframes", "slam_clock", "file_sha256", "INSTALL_HINT", "KITTI_PIXELS"]
 
 INSTALL_HINT = ('the orbslam3 engine needs the pyorbslam3 package (ORB-SLAM3, GPL-3.0): pip install ".[orbslam3]" '
                 "(or make setup); the simulated engine runs without it")
@@ -267,6 +272,8 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
                     wait = t0 + (times[i] - times[0]) / pace - time.perf_counter()
                     if wait > 0:
                         time.sleep(wait)
+                if _parent_pid is not None and i % 50 == 0 and os.getppid() != _parent_pid:
+                    raise MotionHintError("the stage that started this ORB-SLAM3 run has ended", seq.path)
                 r = slam.track_monocular(img, float(clock[i]))
                 st = int(r.state)
                 states[i] = st
@@ -369,9 +376,53 @@ def run_sequence(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str 
                    "fps": fps_cam},
     }
     write_json(out / "run.json", info)
-    log(f"{label or seq.name}: ORB-SLAM3 {info['frames_with_pose']}/{n} frames with a pose "
-        f"({info['tracked_share']:.1%}) in {len(maps)} map(s), {len(kfs)} keyframes, "
-        f"{info['frames_per_second'] or 0:.1f} frames/s")
+    log(summary_line(info, label or seq.name))
+    return info
+
+
+def summary_line(info: dict[str, Any], label: str) -> str:
+    """The one line a run of :func:`run_sequence` logs."""
+    return (f"{label}: ORB-SLAM3 {info['frames_with_pose']}/{info['frames']} frames with a pose "
+            f"({info['tracked_share']:.1%}) in {info['maps']} map(s), {info['keyframes']} keyframes, "
+            f"{info['frames_per_second'] or 0:.1f} frames/s")
+
+
+_parent_pid: int | None = None       # set in a run_sequence_isolated child: the run stops when its parent ends
+
+
+def _isolated_child(parent_pid: int, reads_log: str | None, args: tuple, kwargs: dict) -> dict[str, Any]:
+    global _parent_pid
+    _parent_pid = parent_pid
+    if reads_log:                        # the stage's record of the files it reads covers its children's too
+        from motionhint.stage import _record_reads
+
+        _record_reads(reads_log)
+    return run_sequence(*args, log=lambda m: None, **kwargs)
+
+
+def run_sequence_isolated(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str | Path,
+                          orb: OrbParams, progress: bool = True, label: str = "",
+                          log: Callable[[str], None] = print, **kwargs: Any) -> dict[str, Any]:
+    """:func:`run_sequence` in a fresh child process (spawned; its errors are raised here as they were raised
+    there); the memory ORB-SLAM3 holds is given back when it ends. Same arguments, same result."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    from motionhint.stage import READS_LOG_ENV
+
+    ctx = multiprocessing.get_context("spawn")
+    args = (str(sequence_dir), str(out_dir), str(vocabulary), orb)
+    kw = {"progress": progress, "label": label, **kwargs}
+    with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+        future = pool.submit(_isolated_child, os.getpid(), os.environ.get(READS_LOG_ENV), args, kw)
+        try:
+            info = future.result()
+        except BrokenProcessPool:
+            raise MotionHintError(f"ORB-SLAM3 ended its process without a result on sequence "
+                                  f"{label or Path(sequence_dir).name} (a crash in its C++ code; its output "
+                                  "is in orbslam3.log)", Path(out_dir) / "orbslam3.log") from None
+    log(summary_line(info, label or Path(sequence_dir).name))
     return info
 
 
