@@ -171,8 +171,9 @@ def stage_main(run: Callable[[argparse.Namespace], int | None], args: argparse.N
             _attach_log(log_file, since)
 
 
-def _record_reads(log: str) -> None:
-    """Install an audit hook that collects what this process reads (see ``READS_LOG_ENV``); written at exit."""
+def record_reads(log: str) -> None:
+    """Install an audit hook that collects what this process reads (see ``READS_LOG_ENV``); written at exit.
+    A stage's child processes that read its inputs call it too (``run_sequence_isolated`` of the SLAM engine)."""
     reads: set[str] = set()
     write_flags = os.O_WRONLY | os.O_RDWR
 
@@ -217,7 +218,7 @@ def stage_process(main: Callable[[], int], short: bool = False) -> NoReturn:
     With ``MOTIONHINT_READS_LOG`` set, the process records the files it reads (``READS_LOG_ENV``)."""
     log = os.environ.get(READS_LOG_ENV)
     if log:
-        _record_reads(log)
+        record_reads(log)
     if short:
         gc.disable()
     rc = main()

@@ -48,7 +48,8 @@ from motionhint.slam.params import OrbParams
 from motionhint.errors import MotionHintError
 
 __all__ = ["resolve_vocabulary", "extractor_settings", "settings_yaml", "require_pyorbslam3",
-           "run_sequence", "run_sequence_isolated", "summary_line", "assemble_keyframes", "slam_clock", "file_sha256", "INSTALL_HINT", "KITTI_PIXELS"]
+           "run_sequence", "run_sequence_isolated", "summary_line", "assemble_keyframes", "slam_clock",
+           "file_sha256", "INSTALL_HINT", "KITTI_PIXELS"]
 
 INSTALL_HINT = ('the orbslam3 engine needs the pyorbslam3 package (ORB-SLAM3, GPL-3.0): pip install ".[orbslam3]" '
                 "(or make setup); the simulated engine runs without it")
@@ -394,9 +395,9 @@ def _isolated_child(parent_pid: int, reads_log: str | None, args: tuple, kwargs:
     global _parent_pid
     _parent_pid = parent_pid
     if reads_log:                        # the stage's record of the files it reads covers its children's too
-        from motionhint.stage import _record_reads
+        from motionhint.stage import record_reads
 
-        _record_reads(reads_log)
+        record_reads(reads_log)
     return run_sequence(*args, log=lambda m: None, **kwargs)
 
 
