@@ -232,6 +232,59 @@ def test_isolated_runs_give_orbslam3s_memory_back_and_raise_the_childs_errors(re
 
 @pytest.mark.slow
 @needs_orbslam3
+def test_isolated_run_reports_a_killed_child_and_stops_its_child_when_the_caller_stops(
+        rendered: Path, vocabulary: Path, tmp_path: Path) -> None:
+    """A child that dies (a crash in ORB-SLAM3's C++, the OOM killer: here SIGKILL) is an error naming the
+    sequence; an exception in the caller (a stage's SIGTERM, Ctrl-C) terminates the child at once."""
+    import multiprocessing
+    import os
+    import signal
+    import threading
+    import time
+
+    from motionhint.slam.orbslam3 import run_sequence_isolated
+
+    seq = rendered / "sequences" / "00"
+
+    def kill_child_soon() -> None:
+        for _ in range(200):
+            time.sleep(0.05)
+            kids = multiprocessing.active_children()
+            if kids:
+                time.sleep(1.0)
+                os.kill(kids[0].pid, signal.SIGKILL)
+                return
+
+    killer = threading.Thread(target=kill_child_soon)
+    killer.start()
+    with pytest.raises(MotionHintError, match=r"ended without a result \(killed by signal 9") as err:
+        run_sequence_isolated(seq, tmp_path / "killed", vocabulary, OrbParams(), progress=False, pace=1.0)
+    killer.join()
+    assert str(seq) in str(err.value)
+
+    class Stop(Exception):
+        pass
+
+    def stop(signum: int, frame: object) -> None:
+        raise Stop()
+
+    previous = signal.signal(signal.SIGUSR1, stop)
+    timer = threading.Timer(2.0, os.kill, (os.getpid(), signal.SIGUSR1))
+    t0 = time.perf_counter()
+    try:
+        timer.start()
+        with pytest.raises(Stop):          # at half the camera's rate, the 60 frames would take 12 s
+            run_sequence_isolated(seq, tmp_path / "stopped", vocabulary, OrbParams(), progress=False, pace=0.5)
+    finally:
+        timer.cancel()
+        signal.signal(signal.SIGUSR1, previous)
+    assert multiprocessing.active_children() == []
+    assert time.perf_counter() - t0 < 7.0
+    assert not (tmp_path / "stopped" / "run.json").exists()
+
+
+@pytest.mark.slow
+@needs_orbslam3
 def test_engine_files_import_through_the_importer_as_a_users(rendered: Path, vocabulary: Path,
                                                               tmp_path: Path) -> None:
     from motionhint.importer.files import import_file, import_source, sequence_times

@@ -391,38 +391,79 @@ def summary_line(info: dict[str, Any], label: str) -> str:
 _parent_pid: int | None = None       # set in a run_sequence_isolated child: the run stops when its parent ends
 
 
-def _isolated_child(parent_pid: int, reads_log: str | None, args: tuple, kwargs: dict) -> dict[str, Any]:
+def _isolated_child(conn: Any, parent_pid: int, reads_log: str | None, args: tuple, kwargs: dict) -> None:
+    """The child of :func:`run_sequence_isolated`: run the sequence, send ("ok", run.json) or ("error", exception)."""
     global _parent_pid
     _parent_pid = parent_pid
+    import signal
+
+    def stop(signum: int, frame: Any) -> None:  # terminate(): leave through run_sequence's shutdown, not mid-run
+        raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, stop)
     if reads_log:                        # the stage's record of the files it reads covers its children's too
         from motionhint.stage import record_reads
 
         record_reads(reads_log)
-    return run_sequence(*args, log=lambda m: None, **kwargs)
+    try:
+        result: tuple[str, Any] = ("ok", run_sequence(*args, log=lambda m: None, **kwargs))
+    except BaseException as e:           # noqa: BLE001 - every failure goes back to the parent, which raises it
+        result = ("error", e)
+    try:
+        try:
+            conn.send(result)
+        except (OSError, EOFError):      # the parent is gone (it stopped, and terminated this run)
+            pass
+        except Exception:                # an exception that does not pickle: its text
+            e = result[1]
+            conn.send(("error", MotionHintError(f"{type(e).__name__}: {e}", args[0])))
+    except (OSError, EOFError):
+        pass
+    finally:
+        conn.close()
 
 
 def run_sequence_isolated(sequence_dir: str | Path, out_dir: str | Path, vocabulary: str | Path,
                           orb: OrbParams, progress: bool = True, label: str = "",
                           log: Callable[[str], None] = print, **kwargs: Any) -> dict[str, Any]:
     """:func:`run_sequence` in a fresh child process (spawned; its errors are raised here as they were raised
-    there); the memory ORB-SLAM3 holds is given back when it ends. Same arguments, same result."""
+    there); the memory ORB-SLAM3 holds is given back when it ends. Same arguments, same result. When the caller
+    stops (SIGTERM, Ctrl-C: an exception here), the child is terminated at once, not waited for."""
     import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
 
     from motionhint.stage import READS_LOG_ENV
 
     ctx = multiprocessing.get_context("spawn")
     args = (str(sequence_dir), str(out_dir), str(vocabulary), orb)
     kw = {"progress": progress, "label": label, **kwargs}
-    with ProcessPoolExecutor(1, mp_context=ctx) as pool:
-        future = pool.submit(_isolated_child, os.getpid(), os.environ.get(READS_LOG_ENV), args, kw)
+    receiver, sender = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_isolated_child, args=(sender, os.getpid(), os.environ.get(READS_LOG_ENV), args, kw),
+                       name=f"orbslam3-{label or Path(sequence_dir).name}")
+    proc.start()
+    sender.close()                       # the child holds the only sending end: its death ends recv() with EOF
+    try:
         try:
-            info = future.result()
-        except BrokenProcessPool:
-            raise MotionHintError(f"ORB-SLAM3 ended its process without a result on sequence "
-                                  f"{label or Path(sequence_dir).name} (a crash in its C++ code; its output "
-                                  "is in orbslam3.log)", Path(out_dir) / "orbslam3.log") from None
+            status, payload = receiver.recv()
+        except EOFError:
+            proc.join()
+            code = proc.exitcode
+            if progress:
+                sys.stderr.write("\n")            # past the child's unfinished progress bar
+            how = (f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}")
+            raise MotionHintError(f"ORB-SLAM3's process ended without a result ({how}: a crash in its C++ code, "
+                                  "or the system's out-of-memory killer)", sequence_dir) from None
+        proc.join()
+    finally:
+        receiver.close()
+        if proc.is_alive():
+            proc.terminate()
+            proc.join(10)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+    if status == "error":
+        raise payload
+    info = payload
     log(summary_line(info, label or Path(sequence_dir).name))
     return info
 
