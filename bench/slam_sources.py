@@ -1,6 +1,7 @@
 """What the orbslam3 engine's sources keep: ORB-SLAM3 over every sequence of the paired and unpaired sources.
 
-    python bench/slam_sources.py [--project DIR] [--relocalisation-frames N ...] [--repeats R] [--sources ...]
+    python bench/slam_sources.py [--project DIR] [--relocalisation-frames N ...] [--pace P ...] [--repeats R]
+                                 [--sources ...] [--parallel] [--ppnet VARIANT ...]
 
 Runs the two sources of ``params.yaml`` (``trajectories.sources``, engine orbslam3) on the frames the project
 has rendered (``dvc repro orb_vocabulary`` first: the frames and the vocabulary), once per
