@@ -425,8 +425,12 @@ def test_resume_digest_covers_the_code_training_loads_only():
             "from motionhint import kitti, fileio, shared_params, config\n"
             "from motionhint.runtime import loaded_modules, source_digest\n"
             "mods = loaded_modules()\n"
+            "from motionhint.ssmvo.resume import training_modules\n"
+            "untracked = source_digest(training_modules())\n"
+            "from motionhint.tracking import clients, server\n"
             "print(json.dumps({'mods': mods, 'loaded': source_digest(mods), 'again': source_digest(mods),\n"
-            "                  'all': source_digest()}))\n")
+            "                  'all': source_digest(), 'untracked': untracked,\n"
+            "                  'tracked': source_digest(training_modules())}))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          env={**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)})
     res = json.loads(out.stdout.strip().splitlines()[-1])
@@ -435,6 +439,8 @@ def test_resume_digest_covers_the_code_training_loads_only():
     strays = [m for m in mods if m.split(".")[1:2] and m.split(".")[1] in ("slam", "importer", "synthetic")]
     assert strays == []
     assert res["loaded"] == res["again"] and res["loaded"] != res["all"]
+    # tracking on or off (MLflow's client modules loaded or not) is the same training code
+    assert res["untracked"] == res["tracked"]
 
 
 def test_errors(root):

@@ -25,7 +25,7 @@ from motionhint.fileio import atomic_path
 from motionhint.ssmvo.train_params import TrainConfig
 
 __all__ = ["CHECKPOINT_NAME", "CHECKPOINT_VERSION", "NEUTRAL_FIELDS", "TrainingInterrupted", "rng_state",
-           "set_rng_state", "run_fingerprint", "load_checkpoint", "save_checkpoint", "STOP_SIGNALS", "StopFlag"]
+           "set_rng_state", "run_fingerprint", "training_modules", "load_checkpoint", "save_checkpoint", "STOP_SIGNALS", "StopFlag"]
 
 CHECKPOINT_NAME = "last.pt"
 CHECKPOINT_VERSION = 1
@@ -71,13 +71,21 @@ def set_rng_state(state: dict[str, Any]) -> None:
             torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def training_modules() -> list[str]:
+    """The library modules a resume state's code digest covers: those loaded when training starts, less the
+    tracking package (logging to MLflow changes no number, and it is loaded only where tracking is on)."""
+    from motionhint.runtime import loaded_modules
+
+    return [m for m in loaded_modules() if m != "motionhint.tracking" and not m.startswith("motionhint.tracking.")]
+
+
 def run_fingerprint(cfg: TrainConfig, system: torch.nn.Module, n_samples: int, world_size: int) -> str:
     """What a resume state must match: the settings that change the numbers, the dataset size, the world size,
     the starting weights (a checksum: another seed or ``init_from`` is another run) and the source of the library
     modules loaded by then (:func:`motionhint.runtime.source_digest`: a state saved by other code is not resumed;
     the system, its losses, the dataset and the trainer are loaded when it is taken, and a change to a module the
     training never imports, such as the SLAM engine, leaves it as it was)."""
-    from motionhint.runtime import loaded_modules, source_digest
+    from motionhint.runtime import source_digest
 
     c = to_dict(cfg)
     for k in NEUTRAL_FIELDS:
@@ -88,7 +96,8 @@ def run_fingerprint(cfg: TrainConfig, system: torch.nn.Module, n_samples: int, w
         sums = [[float(v.double().sum()), float(v.double().square().sum())] for v in state.values()
                 if v.is_floating_point()]
     return params_hash({"cfg": c, "system": type(system).__name__, "shapes": shapes, "start": sums,
-                        "samples": int(n_samples), "world_size": int(world_size), "code": source_digest(loaded_modules())})
+                        "samples": int(n_samples), "world_size": int(world_size),
+                        "code": source_digest(training_modules())})
 
 
 def load_checkpoint(path: Path) -> dict[str, Any]:
